@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Set up partpose on a fresh Debian/Ubuntu machine: system libraries (apt), a venv at .venv, the package.
+# Idempotent: rerunning only installs what is missing. Usage: scripts/setup.sh [--dev]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+APT_PKGS="libusb-1.0-0 libegl1 libgl1 libegl-mesa0 libgles2 libgomp1"
+missing=""
+for p in $APT_PKGS; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done
+if [ -n "$missing" ]; then
+  SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
+  echo "[setup] apt-get install$missing"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $missing >/dev/null
+fi
+
+PY=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+extra=""; [ "${1:-}" = "--dev" ] && extra="[dev]"
+stamp=".venv/.partpose-installed$extra"
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  echo "[setup] pip install -e .$extra"
+  .venv/bin/python -m pip install -q --upgrade pip
+  # torch first: the CPU wheel of this exact version (a range would pull a multi-GB CUDA build)
+  .venv/bin/python -m pip install -q "torch==2.13.0"
+  .venv/bin/python -m pip install -q -e ".$extra"
+  touch "$stamp"
+fi
+echo "[setup] ready: .venv/bin/partpose"

@@ -1,0 +1,36 @@
+"""``partpose info MODELS_DIR``: list the parts in a models folder with their size, symmetry and unit check."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from partpose.cli.config import arg
+
+HELP = "Show the parts of a models folder: diameter, extents, symmetries; flags unit mistakes."
+
+
+@dataclass(frozen=True)
+class Config:
+    models: Path = arg(help="folder of meshes (PLY/OBJ/STL), e.g. a BOP models/ folder", positional=True)
+    units: str = arg("mm", help="units of the mesh files", choices=["mm", "m"])
+
+
+def main(config: Config) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from partpose.data.catalog import Catalog
+
+    cat = Catalog.from_dir(config.models, units=config.units)
+    table = Table(title=f"{config.models} ({len(cat)} parts, mm)")
+    for col in ("obj_id", "file", "vertices", "faces", "diameter", "size x/y/z", "symmetric", "colours"):
+        table.add_column(col)
+    for oid in cat.obj_ids:
+        m = cat[oid]
+        i = m.info
+        table.add_row(str(oid), m.path.name, str(len(m.vertices)), str(len(m.faces)), f"{m.diameter:.1f}",
+                      f"{i['size_x']:.1f} / {i['size_y']:.1f} / {i['size_z']:.1f}", "yes" if m.symmetric else "no",
+                      "vertex" if m.colors is not None else ("texture" if m.texture is not None else "none"))
+    Console().print(table)
+    return 0

@@ -1,0 +1,254 @@
+"""Object catalog: CAD meshes (PLY, OBJ, STL) with their BOP ``models_info`` (mm).
+
+``models_info`` is computed like bop_toolkit ``calc_model_info``: ``diameter`` is the largest distance between
+two vertices (computed on the convex hull, which gives the same maximum), ``min_*`` / ``size_*`` the
+axis-aligned extents. Symmetries are taken from an existing ``models_info.json`` when present.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from partpose.errors import InputError
+from partpose.geometry.keypoints import bbox_corners, fps_keypoints
+from partpose.geometry.symmetry import is_symmetric, symmetry_transforms
+
+MESH_SUFFIXES = (".ply", ".obj", ".stl")
+#: Diameters (mm) outside this range are probably a unit mistake for an industrial part.
+PLAUSIBLE_DIAMETER_MM = (2.0, 5000.0)
+
+
+def check_units(diameter: float, units: str = "mm", name: str = "model") -> None:
+    """Raise InputError when a model's diameter looks like the wrong unit (metres given where mm are expected
+    or the reverse). ``diameter`` is in the file's units; ``units`` is what the caller expects them to be."""
+    if not np.isfinite(diameter) or diameter <= 0:
+        raise InputError(f"{name}: degenerate mesh (diameter {diameter})")
+    d_mm = diameter * (1000.0 if units == "m" else 1.0)
+    lo, hi = PLAUSIBLE_DIAMETER_MM
+    if d_mm < lo:
+        hint = " It looks like metres: pass --units m or scale the model by 1000." if units == "mm" else ""
+        raise InputError(f"{name}: diameter {diameter:g} {units} is implausibly small for a part.{hint}")
+    if d_mm > hi:
+        hint = " It looks like millimetres: pass --units mm." if units == "m" else " Is it in micrometres?"
+        raise InputError(f"{name}: diameter {diameter:g} {units} is implausibly large for a part.{hint}")
+
+
+def compute_model_info(vertices) -> dict:
+    """BOP models_info entry (mm) for a vertex array (N, 3)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    mn, mx = v.min(axis=0), v.max(axis=0)
+    info = {f"min_{a}": float(mn[i]) for i, a in enumerate("xyz")}
+    info.update({f"size_{a}": float(mx[i] - mn[i]) for i, a in enumerate("xyz")})
+    info["diameter"] = float(_diameter(v))
+    return info
+
+
+def _diameter(v: np.ndarray) -> float:
+    try:
+        from scipy.spatial import ConvexHull
+
+        hv = v[ConvexHull(v).vertices]
+    except Exception:  # flat or tiny point sets: use all points
+        hv = v
+    best = 0.0
+    for i in range(0, len(hv), 512):  # blockwise to keep memory bounded
+        d = np.linalg.norm(hv[i : i + 512, None, :] - hv[None, :, :], axis=-1)
+        best = max(best, float(d.max()))
+    return best
+
+
+@dataclass(eq=False)
+class ObjectModel:
+    """One part. ``vertices`` (N, 3) float32 mm in the object frame, ``faces`` (F, 3) int32, ``normals`` (N, 3),
+    ``colors`` (N, 3) uint8 vertex colours or None; ``texture`` (H, W, 3) uint8 with ``uv`` (N, 2) when textured."""
+
+    obj_id: int
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    colors: np.ndarray | None = None
+    uv: np.ndarray | None = None
+    texture: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+    path: Path | None = None
+
+    @property
+    def diameter(self) -> float:
+        return float(self.info["diameter"])
+
+    @property
+    def symmetric(self) -> bool:
+        return is_symmetric(self.info)
+
+    @cached_property
+    def symmetries(self):
+        """Symmetry transforms ``obj_from_obj`` (identity first), discretised like bop_toolkit."""
+        return symmetry_transforms(self.info)
+
+    @cached_property
+    def keypoints(self) -> np.ndarray:
+        """(9, 3) mm: 8 FPS surface keypoints + box centre (PVNet, seeds 001/002)."""
+        return fps_keypoints(self.vertices, 8)
+
+    @cached_property
+    def bbox_corners(self) -> np.ndarray:
+        return bbox_corners(self.info)
+
+    def sample_points(self, n: int, seed: int = 0) -> np.ndarray:
+        """``n`` points (n, 3) sampled uniformly on the surface (area-weighted), deterministic for ``seed``."""
+        import trimesh
+
+        mesh = trimesh.Trimesh(self.vertices, self.faces, process=False)
+        pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+        return np.asarray(pts, dtype=np.float64)
+
+    def decimated(self, target_faces: int) -> ObjectModel:
+        """A copy with at most ``target_faces`` triangles (quadric decimation, Open3D), for collision/registration."""
+        if len(self.faces) <= target_faces:
+            return self
+        import open3d as o3d
+
+        m = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(self.vertices.astype(np.float64)),
+            o3d.utility.Vector3iVector(self.faces.astype(np.int32)),
+        )
+        m = m.simplify_quadric_decimation(int(target_faces))
+        m.compute_vertex_normals()
+        return ObjectModel(
+            self.obj_id,
+            np.asarray(m.vertices, dtype=np.float32),
+            np.asarray(m.triangles, dtype=np.int32),
+            np.asarray(m.vertex_normals, dtype=np.float32),
+            None,
+            info=dict(self.info),
+            path=self.path,
+        )
+
+
+def load_mesh(path, obj_id: int = 0, units: str = "mm", info: dict | None = None) -> ObjectModel:
+    """Load a PLY/OBJ/STL mesh with trimesh; convert to mm; keep vertex colours or a texture when present."""
+    import trimesh
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: model file not found")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"{path}: unsupported mesh format {path.suffix!r} (use one of {', '.join(MESH_SUFFIXES)})")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            mesh = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as e:
+        raise InputError(f"{path}: could not read mesh ({type(e).__name__}: {e})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputError(f"{path}: file holds no triangles")
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    if not np.all(np.isfinite(v)):
+        raise InputError(f"{path}: mesh has NaN/inf vertices")
+    diam = _diameter(v)
+    check_units(diam, units, name=str(path))
+    if units == "m":
+        v = v * 1000.0
+    colors = uv = texture = None
+    visual = mesh.visual
+    if getattr(visual, "kind", None) == "vertex":
+        vc = np.asarray(visual.vertex_colors)
+        if vc.shape[0] == len(v):
+            colors = vc[:, :3].astype(np.uint8)
+    elif getattr(visual, "kind", None) == "texture" and getattr(visual, "uv", None) is not None:
+        img = getattr(visual.material, "image", None) or getattr(visual.material, "baseColorTexture", None)
+        if img is not None:
+            uv = np.asarray(visual.uv, dtype=np.float32)
+            texture = np.asarray(img.convert("RGB"), dtype=np.uint8)
+    normals = np.asarray(trimesh.Trimesh(v, mesh.faces, process=False).vertex_normals, dtype=np.float32)
+    model_info = compute_model_info(v)
+    if info:
+        # keep symmetries (and the published diameter) from models_info.json
+        model_info.update({k: info[k] for k in info if k.startswith("symmetries") or k == "diameter"})
+    return ObjectModel(
+        obj_id=int(obj_id),
+        vertices=v.astype(np.float32),
+        faces=np.asarray(mesh.faces, dtype=np.int32),
+        normals=normals,
+        colors=colors,
+        uv=uv,
+        texture=texture,
+        info=model_info,
+        path=path,
+    )
+
+
+_ID_RE = re.compile(r"(\d+)")
+
+
+class Catalog:
+    """The parts partpose knows: ``obj_id -> ObjectModel``. Meshes load lazily on first access."""
+
+    def __init__(self, paths: dict[int, Path], infos: dict[int, dict] | None = None, units: str = "mm"):
+        self._paths = {int(k): Path(v) for k, v in paths.items()}
+        self._infos = {int(k): v for k, v in (infos or {}).items()}
+        self._models: dict[int, ObjectModel] = {}
+        self.units = units
+
+    @classmethod
+    def from_dir(cls, models_dir, units: str = "mm") -> Catalog:
+        """A BOP ``models/`` folder (``obj_000001.ply`` + ``models_info.json``) or any folder of meshes; ids come
+        from the digits in each file name (``obj_000005.ply`` -> 5), else by sorted order from 1."""
+        from partpose.data.io import read_json
+
+        d = Path(models_dir)
+        if not d.is_dir():
+            raise InputError(f"{d}: models folder not found")
+        files = sorted(p for p in d.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+        if not files:
+            raise InputError(f"{d}: no mesh files ({', '.join(MESH_SUFFIXES)}) in the models folder")
+        paths: dict[int, Path] = {}
+        for i, p in enumerate(files, start=1):
+            m = _ID_RE.findall(p.stem)
+            oid = int(m[-1]) if m else i
+            if oid in paths:
+                raise InputError(f"{p}: obj_id {oid} also used by {paths[oid].name}")
+            paths[oid] = p
+        infos = {}
+        info_path = d / "models_info.json"
+        if info_path.exists():
+            raw = read_json(info_path)
+            infos = {int(k): v for k, v in raw.items()}
+        return cls(paths, infos, units=units)
+
+    @property
+    def obj_ids(self) -> list[int]:
+        return sorted(self._paths)
+
+    def __contains__(self, obj_id) -> bool:
+        return int(obj_id) in self._paths
+
+    def __len__(self) -> int:
+        return len(self._paths)
+
+    def __iter__(self):
+        return iter(self.obj_ids)
+
+    def __getitem__(self, obj_id) -> ObjectModel:
+        oid = int(obj_id)
+        if oid not in self._paths:
+            raise InputError(f"unknown obj_id {oid}; the catalog has {self.obj_ids}")
+        if oid not in self._models:
+            self._models[oid] = load_mesh(self._paths[oid], oid, units=self.units, info=self._infos.get(oid))
+        return self._models[oid]
+
+    def info(self, obj_id) -> dict:
+        """models_info entry; from models_info.json when given (no mesh load), else computed from the mesh."""
+        oid = int(obj_id)
+        if oid in self._infos and "diameter" in self._infos[oid]:
+            return self._infos[oid]
+        return self[oid].info
+
+    def models_info(self) -> dict[int, dict]:
+        return {oid: self.info(oid) for oid in self.obj_ids}
