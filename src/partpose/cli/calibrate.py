@@ -1,0 +1,126 @@
+"""``partpose calibrate handeye|intrinsics|example``: hand-eye and camera calibration from ChArUco images."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+from partpose.cli.config import add_dataclass_arguments, arg, config_from_namespace
+
+HELP = "Calibrate the robot cell: hand-eye (eye-in-hand / eye-to-hand), camera intrinsics, example data."
+
+
+@dataclass(frozen=True)
+class HandEyeConfig:
+    images: Path = arg(help="folder of board images named in --robot-poses")
+    robot_poses: Path = arg(help='JSON list of {"image": "000.png", "base_from_gripper": 16 numbers row-major, mm}')
+    board: Path = arg(help='board JSON {"type": "charuco", "squares_x", "squares_y", "square_mm", "marker_mm", '
+                      '"dictionary"}')
+    out: Path = arg(help="output HANDEYE.json (written atomically)")
+    camera: Path | None = arg(None, help="camera JSON {cam_K, width, height, dist}; omitted: calibrated from the images")
+    setup: str = arg("eye-in-hand", help="where the camera is mounted", choices=["eye-in-hand", "eye-to-hand"])
+    skip_missing: bool = arg(False, help="drop images where the board is not found instead of failing")
+    corner_noise_px: float = arg(0.0, help="add Gaussian noise (px) to detected corners (synthetic experiments)")
+    seed: int = arg(0, help="seed for --corner-noise-px")
+
+
+@dataclass(frozen=True)
+class IntrinsicsConfig:
+    images: Path = arg(help="folder of board images")
+    board: Path = arg(help="board JSON")
+    out: Path = arg(help="output CAMERA.json")
+
+
+@dataclass(frozen=True)
+class ExampleConfig:
+    out: Path = arg(help="folder to write images/, poses.json, board.json, camera.json, truth.json")
+    setup: str = arg("eye-in-hand", help="set-up to simulate", choices=["eye-in-hand", "eye-to-hand"])
+    views: int = arg(15, help="number of views")
+    seed: int = arg(0, help="random seed")
+
+
+def main_handeye(config: HandEyeConfig) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from partpose.data.io import write_json_atomic
+    from partpose.robot.handeye import calibrate_from_files, pose_error
+
+    res = calibrate_from_files(config.images, config.robot_poses, config.board, config.camera, config.setup,
+                               config.skip_missing, config.corner_noise_px, config.seed)
+    d = res.to_dict()
+    write_json_atomic(config.out, d)
+    con = Console()
+    t = Table(title=f"hand-eye {res.setup}: {res.x_name} ({res.method}, {res.seconds:.1f} s)")
+    for c in ("image", "corners", "reproj px", "loop mm", "loop deg", "outlier"):
+        t.add_column(c)
+    for p in res.per_image:
+        t.add_row(p["image"], str(p["n_corners"]), f"{p['reproj_rms_px']:.3f}", f"{p['residual_mm']:.3f}",
+                  f"{p['residual_deg']:.4f}", "yes" if p["outlier"] else "")
+    con.print(t)
+    for s in res.skipped:
+        con.print(f"skipped {s['image']}: {s['reason']}")
+    for k, (X, _) in res.initial.items():
+        mm, deg = pose_error(X, res.X)
+        con.print(f"  {k:>10}: differs from the refined result by {mm:.3f} mm / {deg:.4f} deg")
+    con.print(f"residual {res.residual_mm:.3f} mm / {res.residual_deg:.4f} deg, reprojection {res.reproj_rms_px:.3f} px"
+              f" -> {config.out}")
+    return 0
+
+
+def main_intrinsics(config: IntrinsicsConfig) -> int:
+    from partpose.data.io import read_image, write_json_atomic
+    from partpose.errors import InputError
+    from partpose.robot.board import BoardSpec, detect_charuco
+    from partpose.robot.handeye import IMAGE_SUFFIXES, calibrate_intrinsics
+
+    board = BoardSpec.from_json(config.board)
+    if not config.images.is_dir():
+        raise InputError(f"{config.images}: images folder not found")
+    files = sorted(p for p in config.images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    dets, shape = [], None
+    for f in files:
+        im = read_image(f, flags="gray")
+        shape = shape or im.shape
+        dets.append(detect_charuco(im, board))
+    if shape is None:
+        raise InputError(f"{config.images}: no images")
+    cam, rms = calibrate_intrinsics(dets, shape[1], shape[0])
+    d = cam.to_dict()
+    d["rms_px"] = rms
+    write_json_atomic(config.out, d)
+    print(f"fx={cam.fx:.2f} fy={cam.fy:.2f} cx={cam.cx:.2f} cy={cam.cy:.2f} dist={cam.dist.round(5).tolist()} "
+          f"rms={rms:.3f} px -> {config.out}")
+    return 0
+
+
+def main_example(config: ExampleConfig) -> int:
+    from partpose.robot.synthetic import make_set, write_set
+
+    s = make_set(config.setup, config.views, seed=config.seed)
+    write_set(s, config.out)
+    print(f"wrote {config.views} {config.setup} views to {config.out} (truth in truth.json); try:\n"
+          f"  partpose calibrate handeye --images {config.out}/images --robot-poses {config.out}/poses.json "
+          f"--board {config.out}/board.json --camera {config.out}/camera.json --setup {config.setup} "
+          f"--out {config.out}/handeye.json")
+    return 0
+
+
+def _runner(cls, fn):
+    def run(ns):
+        return fn(config_from_namespace(cls, ns))
+
+    return run
+
+
+def add_subcommands(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="subverb", metavar="SUBVERB", required=True)
+    for name, cls, fn, help_ in (
+        ("handeye", HandEyeConfig, main_handeye, "hand-eye calibration from ChArUco images and robot poses"),
+        ("intrinsics", IntrinsicsConfig, main_intrinsics, "camera intrinsics from ChArUco images"),
+        ("example", ExampleConfig, main_example, "write a synthetic calibration set with known answer"),
+    ):
+        p = sub.add_parser(name, help=help_, description=help_)
+        add_dataclass_arguments(p, cls)
+        p.set_defaults(_run=_runner(cls, fn))
