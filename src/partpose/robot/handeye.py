@@ -178,21 +178,32 @@ def refine(setup: str, X0: Pose, Y0: Pose, views: list[View], camera: Camera, lo
     """Minimise the corner reprojection error of all views over X and Y (12 parameters)."""
     from scipy.optimize import least_squares
 
-    bfg = [v.base_from_gripper for v in views]
+    # batched: all corners of all views at once (P_i = X^-1 @ B_i @ Y)
+    B = np.stack([(v.base_from_gripper.inverse() if setup == "eye-in-hand" else v.base_from_gripper).matrix
+                  for v in views])
+    idx = np.concatenate([np.full(len(v.det), i) for i, v in enumerate(views)])
+    xyz = np.concatenate([v.det.xyz for v in views])
+    uv = np.concatenate([v.det.uv for v in views])
+    X0m, Y0m = X0.matrix, Y0.matrix
+
+    def T(p):
+        M = np.eye(4)
+        M[:3, :3] = axis_angle_to_rotmat(p[:3])
+        M[:3, 3] = p[3:6]
+        return M
 
     def unpack(p):
-        return X0 @ _exp(p[:6]), Y0 @ _exp(p[6:])
+        return Pose.from_matrix(X0m @ T(p[:6])), Pose.from_matrix(Y0m @ T(p[6:]))
 
     def residuals(p):
-        X, Y = unpack(p)
-        res = []
-        for v, b in zip(views, bfg):
-            P = predict_cam_from_board(setup, X, Y, b)
-            res.append((_project(P.apply(v.det.xyz), camera) - v.det.uv).reshape(-1))
-        return np.concatenate(res)
+        Xm, Ym = X0m @ T(p[:6]), Y0m @ T(p[6:])
+        P = np.linalg.inv(Xm)[None] @ B @ Ym[None]  # (N, 4, 4)
+        Pi = P[idx]
+        pts = np.einsum("nij,nj->ni", Pi[:, :3, :3], xyz) + Pi[:, :3, 3]
+        return (_project(pts, camera) - uv).reshape(-1)
 
     sol = least_squares(residuals, np.zeros(12), method="trf", loss=loss, f_scale=f_scale_px, x_scale="jac",
-                        xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
+                        xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100)
     return unpack(sol.x)
 
 
