@@ -1,0 +1,208 @@
+"""The real server on 127.0.0.1 over HTTP: good requests return poses, bad ones a 4xx JSON message, and the
+server keeps answering after each."""
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+import requests
+
+from partpose.geometry.pose import Pose
+
+
+def post(server, image, camera, depth=None, ctype="image/png", **data):
+    files = {"image": ("rgb.png", image, ctype)}
+    if depth is not None:
+        files["depth"] = ("depth.png", depth, "image/png")
+    return requests.post(server.url + "/v1/estimate", files=files, data={"camera": camera, **data}, timeout=60)
+
+
+def assert_alive(server):
+    r = requests.get(server.url + "/v1/health", timeout=10)
+    assert r.status_code == 200 and r.json()["status"] == "ok"
+
+
+def assert_json_4xx(r, status):
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/json")
+    body = r.json()
+    assert isinstance(body["detail"], str) and body["detail"]
+
+
+def test_health_objects_openapi(server, mini_catalog):
+    h = requests.get(server.url + "/v1/health", timeout=10).json()
+    assert h["warm"] is True and h["capacity"] == 3 and h["objects"] == len(mini_catalog)
+    objs = requests.get(server.url + "/v1/objects", timeout=10).json()["objects"]
+    assert [o["obj_id"] for o in objs] == mini_catalog.obj_ids
+    assert objs[0]["diameter"] == pytest.approx(102.099)
+    spec = requests.get(server.url + "/openapi.json", timeout=10).json()
+    assert "/v1/estimate" in spec["paths"] and "multipart/form-data" in json.dumps(spec["paths"]["/v1/estimate"])
+
+
+def test_lmo_image_returns_poses(server, lmo_image_bytes, camera_json):
+    r = post(server, lmo_image_bytes, camera_json)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["poses"], body
+    for p in body["poses"]:
+        assert len(p["cam_from_obj"]) == 16 and np.isfinite(p["cam_from_obj"]).all()
+        T = Pose.from_matrix(p["cam_from_obj"])
+        assert np.allclose(T.R @ T.R.T, np.eye(3), atol=1e-6)
+        assert 50 < T.t[2] < 5000  # in front of the camera (LM-O parts are ~1 m away)
+        assert p["obj_id"] in server.service.catalog
+    assert body["timing_ms"]["estimate"] > 0 and "grasps" not in body
+
+
+def test_depth_accepted_and_used(server, lmo_image_bytes, lmo_depth_bytes, camera_json):
+    r = post(server, lmo_image_bytes, camera_json, depth=lmo_depth_bytes)
+    assert r.status_code == 200, r.text
+    assert r.json()["poses"]
+
+
+def test_jpeg_accepted(server, lmo_image_bytes, camera_json):
+    import cv2
+
+    im = cv2.imdecode(np.frombuffer(lmo_image_bytes, np.uint8), cv2.IMREAD_COLOR)
+    ok, jpg = cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    r = post(server, jpg.tobytes(), camera_json, ctype="image/jpeg")
+    assert r.status_code == 200, r.text
+
+
+def test_corrupt_image(server, lmo_image_bytes, camera_json):
+    truncated = lmo_image_bytes[: len(lmo_image_bytes) // 3]
+    assert_json_4xx(post(server, truncated, camera_json), 400)
+    flipped = bytearray(lmo_image_bytes)
+    flipped[16:24] = b"\xff" * 8  # IHDR width/height -> nonsense
+    r = post(server, bytes(flipped), camera_json)
+    assert 400 <= r.status_code < 500 and isinstance(r.json()["detail"], str)
+    assert_json_4xx(post(server, b"GIF89a not an image", camera_json), 415)
+    assert_alive(server)
+
+
+def test_wrong_content_type(server, lmo_image_bytes, camera_json):
+    assert_json_4xx(post(server, lmo_image_bytes, camera_json, ctype="text/plain"), 415)
+    r = requests.post(server.url + "/v1/estimate", json={"camera": camera_json}, timeout=10)
+    assert_json_4xx(r, 415)
+    r = requests.post(server.url + "/v1/estimate", data=lmo_image_bytes, headers={"Content-Type": "image/png"},
+                      timeout=10)
+    assert_json_4xx(r, 415)
+    assert_alive(server)
+
+
+def test_nan_and_bad_intrinsics(server, lmo_image_bytes, camera_json):
+    cam = json.loads(camera_json)
+    bad = dict(cam, fx=float("nan"))
+    r = post(server, lmo_image_bytes, json.dumps(bad))  # json.dumps writes NaN
+    assert_json_4xx(r, 422)
+    assert "nan" in r.json()["detail"].lower()
+    assert_json_4xx(post(server, lmo_image_bytes, json.dumps(dict(cam, fy=-5))), 422)
+    assert_json_4xx(post(server, lmo_image_bytes, "{not json"), 422)
+    assert_json_4xx(post(server, lmo_image_bytes, json.dumps(dict(cam, width=320))), 422)  # size mismatch
+    r = requests.post(server.url + "/v1/estimate", files={"image": ("a.png", lmo_image_bytes, "image/png")},
+                      timeout=10)
+    assert_json_4xx(r, 422)  # camera missing
+    assert_alive(server)
+
+
+def test_oversized_upload(server, lmo_image_bytes, camera_json):
+    limit = server.service.limits.max_body_bytes
+    big = lmo_image_bytes + b"\0" * (limit + 1)
+    r = post(server, big, camera_json)
+    assert_json_4xx(r, 413)
+
+    def chunks():  # no Content-Length: the limit is enforced while streaming
+        yield (b'--xyz\r\nContent-Disposition: form-data; name="image"; filename="a.png"\r\n'
+               b"Content-Type: image/png\r\n\r\n")
+        for _ in range(limit // 65536 + 2):
+            yield b"\0" * 65536
+
+    r = requests.post(server.url + "/v1/estimate", data=chunks(),
+                      headers={"Content-Type": "multipart/form-data; boundary=xyz"}, timeout=30)
+    assert_json_4xx(r, 413)
+    assert_alive(server)
+
+
+def test_image_pixel_limit(server, camera_json):
+    import cv2
+
+    im = np.zeros((4200, 4200), np.uint8)  # 17.6 Mpx > 16.8 Mpx; compresses to a few kB
+    ok, png = cv2.imencode(".png", im)
+    r = post(server, png.tobytes(), camera_json)
+    assert_json_4xx(r, 413)
+    assert_alive(server)
+
+
+def test_busy_gives_503_quickly_and_recovers(mini_catalog, lmo_image_bytes, camera_json):
+    """1 worker + 1 queue slot and a slow estimator: of 6 simultaneous requests some get a fast 503."""
+    from blob_estimator import BlobEstimator
+
+    from conftest import LiveServer
+    from partpose.serve.app import ServeSettings, create_app
+    from partpose.serve.service import PoseService
+
+    svc = PoseService(BlobEstimator(sleep_s=1.0), mini_catalog)
+    app = create_app(svc, ServeSettings(workers=1, queue=1, timeout_s=30, warmup=False))
+    results = []
+    with LiveServer(app) as s:
+        def one():
+            t0 = time.perf_counter()
+            r = post(s, lmo_image_bytes, camera_json)
+            results.append((r.status_code, time.perf_counter() - t0, r))
+
+        ts = [threading.Thread(target=one) for _ in range(6)]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+        codes = sorted(c for c, _, _ in results)
+        assert set(codes) <= {200, 503} and codes.count(200) >= 1 and codes.count(503) >= 1, codes
+        for c, dt, r in results:
+            if c == 503:
+                assert dt < 1.0 and r.headers.get("retry-after") == "1" and r.json()["detail"]
+        r = post(s, lmo_image_bytes, camera_json)
+        assert r.status_code == 200
+        assert requests.get(s.url + "/v1/health", timeout=10).json()["in_flight"] == 0
+
+
+def test_timeout_gives_504_and_keeps_capacity_honest(mini_catalog, lmo_image_bytes, camera_json):
+    from blob_estimator import BlobEstimator
+
+    from conftest import LiveServer
+    from partpose.serve.app import ServeSettings, create_app
+    from partpose.serve.service import PoseService
+
+    svc = PoseService(BlobEstimator(sleep_s=1.5), mini_catalog)
+    app = create_app(svc, ServeSettings(workers=1, queue=0, timeout_s=0.3, warmup=False))
+    with LiveServer(app) as s:
+        r = post(s, lmo_image_bytes, camera_json)
+        assert_json_4xx_or_5xx = r.status_code == 504 and isinstance(r.json()["detail"], str)
+        assert assert_json_4xx_or_5xx, r.text
+        # the timed-out inference still runs: capacity stays taken until it ends, so no pile-up
+        assert post(s, lmo_image_bytes, camera_json).status_code == 503
+        time.sleep(1.6)
+        assert requests.get(s.url + "/v1/health", timeout=10).json()["in_flight"] == 0
+
+
+def test_cell_adds_base_poses_and_grasps(mini_catalog, lmo_image_bytes, lmo_depth_bytes, camera_json, tmp_path):
+    from lmo_cell import write_lmo_cell
+
+    from conftest import MINI, REPO, LiveServer, make_estimator
+    from partpose.serve.app import ServeSettings, create_app
+    from partpose.serve.cell import CellAdapter
+    from partpose.serve.service import PoseService
+
+    cell_path = write_lmo_cell(tmp_path / "cell.json", MINI / "models", REPO / "examples" / "camera_lmo.json",
+                               MINI / "test" / "000002" / "depth" / "000003.png")
+    cell = CellAdapter.from_json(cell_path)
+    svc = PoseService(make_estimator(mini_catalog), mini_catalog, cell=cell)
+    with LiveServer(create_app(svc, ServeSettings(warmup=False))) as s:
+        body = post(s, lmo_image_bytes, camera_json, depth=lmo_depth_bytes).json()
+    assert body["poses"] and "grasps" in body and "grasp" in body["timing_ms"]
+    bfc = cell.base_from_cam()
+    for p in body["poses"]:
+        expect = (bfc @ Pose.from_matrix(p["cam_from_obj"])).matrix
+        assert np.allclose(np.reshape(p["base_from_obj"], (4, 4)), expect, atol=1e-6)
+    for g in body["grasps"]:
+        assert 0 <= g["instance"] < len(body["poses"]) and len(g["base_from_gripper"]) == 16
