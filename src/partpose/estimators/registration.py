@@ -1,0 +1,692 @@
+"""Depth-based estimator (seed 004): CAD model -> point cloud registration from RGB-D or stereo depth.
+
+Pipeline per object (all mm, camera frame):
+
+1. **Instances**: masks with scores (from a network or a user mask image), de-duplicated with Shape-NMS
+   (mask-IoU NMS, seed 004 Sec. 3.1) -- or, without masks, the *mask-free* mode: the dominant (table) plane is
+   removed and the CAD model is searched in overlapping crops of the remaining scene cloud.
+2. **View selection** (seed 004 Algorithm 1): the CAD model is rendered from a view sphere (x in-plane
+   rotations); views and the observed crop are described by a classical descriptor (surface normals of the
+   depth crop, 24x24 -- a network encoder can replace ``NormalMapDescriptor``), cosine similarity votes for
+   initial rotations.
+3. **Registration** (Open3D): voxel downsampling, FPFH, RANSAC on feature matches (``FpfhRansac``), point-to-
+   plane ICP against the model points visible from the hypothesis (``Icp``).
+4. **Scoring**: every refined hypothesis is rendered; the score is the agreement of rendered and observed depth
+   (``DepthScorer``): ``fit`` = inliers / (inliers + free-space violations), ``coverage`` = inliers / rendered
+   pixels, ``score = fit * coverage``. Hypotheses that are equal up to an object symmetry are merged (pose NMS
+   with the ADD-S distance). A poor fit keeps its low score -- nothing is promoted to "good".
+
+Strategies are small objects with frozen dataclass configs (Open3D style): ``FpfhRansac(cfg).run(src, tgt)``,
+``Icp(cfg).run(src, tgt, init)`` return ``RegistrationResult``. The estimator is
+``RegistrationEstimator(catalog, config).estimate(frame, obj_ids=..., masks=...) -> PoseEstimates``.
+
+``PoseEstimate`` / ``PoseEstimates`` are defined here until the shared estimator types exist
+(``partpose.estimators.base``); they carry ``obj_id, cam_from_obj, score`` like ``data.results.PoseResult``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from partpose.errors import InputError
+from partpose.estimators.depth import CloudConfig, DepthFrame, check_mask, depth_to_cloud
+from partpose.estimators.registration_render import RaycastRenderer
+from partpose.geometry.camera import Camera, backproject_depth
+from partpose.geometry.pose import Pose
+from partpose.geometry.rotations import look_at_rotmat
+
+
+# =============================================================================================== results
+@dataclass(frozen=True)
+class RegistrationResult:
+    """Outcome of one registration strategy: ``target_from_source`` and Open3D-style quality figures."""
+
+    transformation: Pose  # target_from_source (here: cam_from_obj)
+    fitness: float = 0.0  # fraction of source points with a target point within the max distance
+    inlier_rmse: float = float("inf")  # RMS distance (mm) of those inlier pairs
+    n_correspondences: int = 0  # inlier correspondences (RANSAC) / pairs (ICP)
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """One estimated instance. ``score`` in [0, 1] is the depth agreement; ``fit``/``coverage`` its parts."""
+
+    obj_id: int
+    cam_from_obj: Pose
+    score: float
+    fit: float = 0.0  # inliers / (inliers + free-space violations) of the rendered model
+    coverage: float = 0.0  # inliers / rendered pixels
+    time: float = -1.0  # seconds spent on this object
+    source: str = ""  # which hypothesis generator won: "ransac", "view", "crop-ransac"
+
+
+@dataclass
+class PoseEstimates:
+    """The estimates for one image, best first per object (to be unified with ``partpose.estimators.base``)."""
+
+    items: list[PoseEstimate] = field(default_factory=list)
+    time: float = 0.0
+
+    def __iter__(self):
+        return iter(self.items)
+
+    def __len__(self):
+        return len(self.items)
+
+    def best(self, obj_id: int) -> PoseEstimate | None:
+        c = [e for e in self.items if e.obj_id == int(obj_id)]
+        return max(c, key=lambda e: e.score) if c else None
+
+    def to_results(self, scene_id: int, im_id: int):
+        from partpose.data.results import PoseResult
+
+        return [PoseResult(scene_id, im_id, e.obj_id, e.score, e.cam_from_obj, e.time) for e in self.items]
+
+
+# =============================================================================================== point sets
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Voxel downsampling + normals + FPFH (radii as multiples of the voxel)."""
+
+    voxel_mm: float = 5.0  # voxel size (mm)
+    normal_radius_factor: float = 2.5  # normal neighbourhood radius = factor * voxel
+    fpfh_radius_factor: float = 5.0  # FPFH radius = factor * voxel
+    fpfh_max_nn: int = 100  # FPFH neighbours
+
+
+@dataclass
+class PointSet:
+    """Downsampled Open3D cloud with normals and (optionally) FPFH features."""
+
+    pcd: object
+    fpfh: object | None = None
+
+    @property
+    def points(self) -> np.ndarray:
+        return np.asarray(self.pcd.points)
+
+    def __len__(self):
+        return len(self.pcd.points)
+
+
+def make_point_set(points, normals=None, config: FeatureConfig = FeatureConfig(), fpfh: bool = True,
+                   camera_normals: bool = True) -> PointSet:
+    """(N, 3) mm (and normals) -> voxel-downsampled PointSet with normals and FPFH."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    if normals is not None:
+        pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+    pcd = pcd.voxel_down_sample(config.voxel_mm)
+    if normals is None:
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(config.voxel_mm * config.normal_radius_factor, 30))
+        if camera_normals:
+            pcd.orient_normals_towards_camera_location(np.zeros(3))
+    else:
+        pcd.normalize_normals()
+    f = None
+    if fpfh and len(pcd.points) > 0:
+        f = o3d.pipelines.registration.compute_fpfh_feature(
+            pcd, o3d.geometry.KDTreeSearchParamHybrid(config.voxel_mm * config.fpfh_radius_factor, config.fpfh_max_nn))
+    return PointSet(pcd, f)
+
+
+def subset(ps: PointSet, idx) -> PointSet:
+    import open3d as o3d
+
+    idx = np.asarray(idx, dtype=np.int64)
+    pcd = ps.pcd.select_by_index(idx.tolist())
+    f = None
+    if ps.fpfh is not None:
+        f = o3d.pipelines.registration.Feature()
+        f.data = np.asarray(ps.fpfh.data)[:, idx]
+    return PointSet(pcd, f)
+
+
+def model_surface_points(model, n: int = 20000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Uniform surface samples (n, 3) mm with face normals (n, 3), deterministic."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(np.asarray(model.vertices, np.float64), np.asarray(model.faces), process=False)
+    pts, fi = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return np.asarray(pts), np.asarray(mesh.face_normals[fi])
+
+
+# =============================================================================================== strategies
+@dataclass(frozen=True)
+class FpfhRansacConfig:
+    """Global registration: RANSAC over FPFH nearest-neighbour matches (Open3D)."""
+
+    max_corr_factor: float = 1.5  # inlier distance = factor * voxel
+    max_iterations: int = 100000  # RANSAC iterations at most
+    confidence: float = 0.999  # early-stop confidence
+    ransac_n: int = 3  # points per sample
+    edge_length_ratio: float = 0.9  # edge-length consistency checker (similar triangles)
+    mutual_filter: bool = False  # keep only mutual nearest feature matches
+    seed: int | None = 0  # Open3D random seed (None: not set)
+
+
+class FpfhRansac:
+    """``run(source, target, voxel_mm) -> RegistrationResult`` with ``target_from_source``."""
+
+    def __init__(self, config: FpfhRansacConfig = FpfhRansacConfig()):
+        self.config = config
+
+    def run(self, source: PointSet, target: PointSet, voxel_mm: float) -> RegistrationResult:
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+        c = self.config
+        if source.fpfh is None or target.fpfh is None:
+            raise InputError("FpfhRansac needs FPFH features on both point sets")
+        if len(source) < c.ransac_n or len(target) < c.ransac_n:
+            return RegistrationResult(Pose.identity())
+        if c.seed is not None:
+            o3d.utility.random.seed(int(c.seed))
+        dist = c.max_corr_factor * voxel_mm
+        r = reg.registration_ransac_based_on_feature_matching(
+            source.pcd, target.pcd, source.fpfh, target.fpfh, c.mutual_filter, dist,
+            reg.TransformationEstimationPointToPoint(False), c.ransac_n,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(c.edge_length_ratio), reg.CorrespondenceCheckerBasedOnDistance(dist)],
+            reg.RANSACConvergenceCriteria(c.max_iterations, c.confidence))
+        return RegistrationResult(Pose.from_matrix(np.asarray(r.transformation)), float(r.fitness),
+                                  float(r.inlier_rmse), len(r.correspondence_set))
+
+
+@dataclass(frozen=True)
+class IcpConfig:
+    """Point-to-plane ICP, coarse to fine, with a Tukey robust kernel."""
+
+    distances_factor: tuple[float, ...] = (3.0, 1.5, 0.75)  # max pair distance per stage, x voxel
+    iterations: tuple[int, ...] = (15, 15, 20)  # ICP iterations per stage
+    tukey_factor: float = 1.0  # Tukey kernel width = factor * stage distance (0 = no kernel)
+
+
+class Icp:
+    """``run(source, target, init, voxel_mm) -> RegistrationResult``; the target needs normals."""
+
+    def __init__(self, config: IcpConfig = IcpConfig()):
+        self.config = config
+
+    def run(self, source: PointSet, target: PointSet, init: Pose, voxel_mm: float) -> RegistrationResult:
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+        T = init.matrix
+        r = None
+        for fac, it in zip(self.config.distances_factor, self.config.iterations):
+            d = fac * voxel_mm
+            est = (reg.TransformationEstimationPointToPlane(reg.TukeyLoss(self.config.tukey_factor * d))
+                   if self.config.tukey_factor > 0 else reg.TransformationEstimationPointToPlane())
+            r = reg.registration_icp(source.pcd, target.pcd, d, T, est, reg.ICPConvergenceCriteria(max_iteration=it))
+            if len(r.correspondence_set) >= 6:
+                T = np.asarray(r.transformation)
+        if r is None:
+            return RegistrationResult(init)
+        return RegistrationResult(Pose.from_matrix(T).orthonormalized(), float(r.fitness), float(r.inlier_rmse),
+                                  len(r.correspondence_set))
+
+
+# =============================================================================================== scoring
+@dataclass(frozen=True)
+class DepthScoreConfig:
+    """Rendered-vs-observed depth agreement."""
+
+    tau_mm: float = 10.0  # |observed - rendered| below this is an inlier (mm)
+    tau_diameter: float = 0.05  # ... or below this fraction of the diameter, whichever is larger
+    min_pixels: int = 30  # fewer rendered pixels: score 0
+    edge_px: int = 2  # free-space violations are not counted this close to the rendered silhouette (px)
+
+
+@dataclass(frozen=True)
+class DepthScore:
+    score: float
+    fit: float
+    coverage: float
+    n_rendered: int
+
+
+class DepthScorer:
+    """How well the CAD model rendered at a pose explains the observed depth."""
+
+    def __init__(self, renderer: RaycastRenderer, config: DepthScoreConfig = DepthScoreConfig()):
+        self.renderer = renderer
+        self.config = config
+
+    def score(self, key, pose: Pose, depth: np.ndarray, camera: Camera, diameter: float, mask=None) -> DepthScore:
+        rd, roi = self.renderer.render_depth_roi(key, pose, camera)
+        if rd is None:
+            return DepthScore(0.0, 0.0, 0.0, 0)
+        u0, v0, w, h = roi
+        obs = depth[v0 : v0 + h, u0 : u0 + w]
+        ren = rd > 0
+        n = int(ren.sum())
+        if n < self.config.min_pixels:
+            return DepthScore(0.0, 0.0, 0.0, n)
+        tau = max(self.config.tau_mm, self.config.tau_diameter * diameter)
+        valid = ren & (obs > 0)
+        diff = obs - rd
+        inl = valid & (np.abs(diff) < tau)
+        inner = ren
+        if self.config.edge_px > 0:  # silhouette pixels mix depths (and RGB-D misregistration): no violations
+            import cv2
+
+            k = 2 * self.config.edge_px + 1
+            inner = cv2.erode(ren.astype(np.uint8), np.ones((k, k), np.uint8), borderValue=0).astype(bool)
+        viol = valid & inner & (diff >= tau)  # we see behind the model: free space where the model should be
+        if mask is not None:  # observed pixels of this instance that the model leaves unexplained also count
+            m = mask[v0 : v0 + h, u0 : u0 + w]
+            n_mask_out = int(mask.sum()) - int((m & ren).sum())
+        else:
+            n_mask_out = 0
+        ni, nv = int(inl.sum()), int(viol.sum())
+        fit = ni / max(ni + nv + n_mask_out, 1)
+        cov = ni / n
+        return DepthScore(float(fit * cov), float(fit), float(cov), n)
+
+
+# =============================================================================================== Shape-NMS
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    inter = np.count_nonzero(a & b)
+    union = np.count_nonzero(a | b)
+    return inter / union if union else 0.0
+
+
+def shape_nms(masks, scores, iou_threshold: float = 0.5, top_n: int | None = None) -> list[int]:
+    """Shape-NMS (seed 004, Eq. 1): greedy NMS on mask IoU. Returns the kept indices, best score first."""
+    masks = [np.asarray(m, dtype=bool) for m in masks]
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if len(masks) != len(scores):
+        raise InputError(f"shape_nms: {len(masks)} masks but {len(scores)} scores")
+    order = list(np.argsort(-scores, kind="stable"))
+    keep: list[int] = []
+    for i in order:
+        if all(mask_iou(masks[i], masks[j]) <= iou_threshold for j in keep):
+            keep.append(int(i))
+            if top_n is not None and len(keep) >= top_n:
+                break
+    return keep
+
+
+def pose_distance_sym(a: Pose, b: Pose, pts: np.ndarray, syms) -> float:
+    """Smallest mean point distance between ``a`` and ``b @ S`` over the object symmetries ``S`` (mm)."""
+    pa = a.apply(pts)
+    return min(float(np.linalg.norm(pa - (b @ s).apply(pts), axis=1).mean()) for s in syms)
+
+
+# =============================================================================================== view selection
+def view_sphere(n: int) -> np.ndarray:
+    """``n`` unit directions on a Fibonacci sphere (object-to-camera directions)."""
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * i / n)
+    th = np.pi * (1 + 5**0.5) * i
+    return np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], axis=1)
+
+
+def normal_map(depth: np.ndarray, K: np.ndarray, u0: float = 0.0, v0: float = 0.0) -> np.ndarray:
+    """Camera-frame unit normals (H, W, 3) from a depth crop whose top-left pixel is (u0, v0); 0 where invalid."""
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w) + u0, np.arange(h) + v0)
+    z = depth.astype(np.float64)
+    P = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
+    du = np.zeros_like(P)
+    dv = np.zeros_like(P)
+    du[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dv[1:-1] = P[2:] - P[:-2]
+    n = np.cross(du, dv)
+    ok = (z > 0)
+    ok[:, 1:-1] &= (z[:, 2:] > 0) & (z[:, :-2] > 0)
+    ok[1:-1] &= (z[2:] > 0) & (z[:-2] > 0)
+    ok[[0, -1]] = False
+    ok[:, [0, -1]] = False
+    nn = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.where(ok[..., None] & (nn > 0), n / np.maximum(nn, 1e-12), 0.0)
+    n *= np.where(n[..., 2:3] > 0, -1.0, 1.0)  # towards the camera
+    return n
+
+
+class NormalMapDescriptor:
+    """Classical view descriptor for Algorithm 1 when no network is trained: the normal map of the depth
+    crop, square-resized to ``size`` x ``size`` (3 channels), flattened and L2-normalised."""
+
+    def __init__(self, size: int = 24):
+        self.size = size
+
+    def __call__(self, depth_crop: np.ndarray, K: np.ndarray, u0: float, v0: float, mask_crop=None) -> np.ndarray:
+        import cv2
+
+        d = depth_crop.astype(np.float32)
+        if mask_crop is not None:
+            d = np.where(mask_crop, d, 0.0)
+        n = normal_map(d, K, u0, v0).astype(np.float32)
+        h, w = d.shape
+        s = max(h, w)
+        pad = np.zeros((s, s, 3), np.float32)
+        pad[(s - h) // 2 : (s - h) // 2 + h, (s - w) // 2 : (s - w) // 2 + w] = n
+        f = cv2.resize(pad, (self.size, self.size), interpolation=cv2.INTER_AREA).reshape(-1)
+        return f / max(float(np.linalg.norm(f)), 1e-9)
+
+
+@dataclass(frozen=True)
+class ViewSelectionConfig:
+    """Templates on a view sphere and cosine-similarity voting (seed 004, Algorithm 1)."""
+
+    n_views: int = 300  # viewpoints on the sphere
+    n_inplane: int = 12  # in-plane rotations per viewpoint
+    template_px: int = 48  # template render size (px); the object spans ~80 % of it
+    threshold: float = 0.6  # a template votes for its viewpoint when its similarity exceeds this
+    top_k: int = 6  # initial rotations returned
+
+
+class ViewSelector:
+    """Render CAD templates once per model; ``select(...)`` -> initial rotations (cam_from_obj R), best first."""
+
+    def __init__(self, renderer: RaycastRenderer, config: ViewSelectionConfig = ViewSelectionConfig(),
+                 descriptor: NormalMapDescriptor | None = None):
+        self.renderer = renderer
+        self.config = config
+        self.descriptor = descriptor or NormalMapDescriptor()
+        self._templates: dict = {}
+
+    def templates(self, key, diameter: float):
+        if key in self._templates:
+            return self._templates[key]
+        c = self.config
+        px = c.template_px
+        dist = 3.0 * diameter
+        f = 0.8 * px * dist / diameter
+        cam = Camera(np.array([[f, 0, (px - 1) / 2], [0, f, (px - 1) / 2], [0, 0, 1]]), px, px)
+        Rs, descs, views = [], [], []
+        for vi, d in enumerate(view_sphere(c.n_views)):
+            up = (0, 0, 1) if abs(d[2]) < 0.95 else (0, 1, 0)
+            R_wc = look_at_rotmat(d * dist, np.zeros(3), up)  # obj_from_cam
+            R0 = R_wc.T
+            for k in range(c.n_inplane):
+                a = 2 * np.pi * k / c.n_inplane
+                Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+                R = Rz @ R0
+                depth = self.renderer.render_depth(key, Pose(R, [0, 0, dist]), cam)
+                descs.append(self.descriptor(depth, cam.K, 0, 0))
+                Rs.append(R)
+                views.append(vi)
+        out = (np.asarray(Rs), np.asarray(descs, np.float32), np.asarray(views))
+        self._templates[key] = out
+        return out
+
+    def select(self, key, diameter: float, depth: np.ndarray, mask: np.ndarray, camera: Camera) -> list[np.ndarray]:
+        v, u = np.nonzero(mask & (depth > 0))
+        if len(v) == 0:
+            return []
+        u0, v0, u1, v1 = u.min(), v.min(), u.max() + 1, v.max() + 1
+        # square crop around the mask centre so that the scale matches the templates' framing
+        z = float(np.median(depth[v, u]))
+        side = int(np.ceil(diameter / 0.8 * camera.fx / z * 0.8 / 0.8))
+        cu, cv = (u0 + u1) / 2, (v0 + v1) / 2
+        a0, b0 = int(round(cu - side / 2)), int(round(cv - side / 2))
+        crop = np.zeros((side, side), np.float32)
+        mc = np.zeros((side, side), bool)
+        ya, yb = max(b0, 0), min(b0 + side, depth.shape[0])
+        xa, xb = max(a0, 0), min(a0 + side, depth.shape[1])
+        crop[ya - b0 : yb - b0, xa - a0 : xb - a0] = depth[ya:yb, xa:xb]
+        mc[ya - b0 : yb - b0, xa - a0 : xb - a0] = mask[ya:yb, xa:xb]
+        q = self.descriptor(crop, camera.K, a0, b0, mc)
+        Rs, descs, views = self.templates(key, diameter)
+        sim = descs @ q
+        # voting (Algorithm 1): each template above threshold votes for its viewpoint; ties -> best similarity
+        votes = np.bincount(views[sim > self.config.threshold], minlength=views.max() + 1)
+        best_sim = np.full(views.max() + 1, -1.0)
+        np.maximum.at(best_sim, views, sim)
+        order = np.lexsort((-best_sim, -votes))
+        out = []
+        for vi in order[: self.config.top_k]:
+            j = np.flatnonzero(views == vi)
+            out.append(Rs[j[np.argmax(sim[j])]])
+        return out
+
+
+# =============================================================================================== estimator
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """The whole depth-based estimator."""
+
+    voxel_diameter: float = 0.04  # voxel = this fraction of the model diameter ...
+    voxel_min_mm: float = 2.5  # ... clamped to [min, max] mm
+    voxel_max_mm: float = 8.0
+    model_points: int = 20000  # surface samples of the CAD model before downsampling
+    ransac: FpfhRansacConfig = FpfhRansacConfig(max_iterations=30000)  # global registration per mask/crop
+    ransac_restarts: int = 2  # RANSAC runs (different seeds) per mask
+    icp: IcpConfig = IcpConfig()  # refinement
+    score: DepthScoreConfig = DepthScoreConfig()  # hypothesis scoring
+    views: ViewSelectionConfig = ViewSelectionConfig()  # Algorithm 1 (masked mode)
+    use_view_selection: bool = True  # add view-selection hypotheses in masked mode
+    nms_iou: float = 0.5  # Shape-NMS threshold on mask IoU
+    # mask-free mode
+    plane_distance_mm: float = 8.0  # RANSAC plane inlier distance for the table
+    plane_min_fraction: float = 0.2  # remove the plane only when it holds this fraction of points
+    crop_radius: float = 0.75  # crop ball radius = factor * diameter
+    crop_spacing: float = 0.35  # crop centres at least factor * diameter apart (FPS)
+    crop_ransac_iterations: int = 20000  # RANSAC iterations per crop
+    max_crops: int = 60  # crops per object at most
+    top_hypotheses: int = 8  # coarse hypotheses refined by ICP (mask-free)
+    refine_rounds: int = 2  # ICP rounds, each re-rendering the visible model points
+    cloud: CloudConfig = CloudConfig()  # depth back-projection
+
+
+class RegistrationEstimator:
+    """CAD-model-to-depth registration (seed 004). One instance per catalog; caches models and templates."""
+
+    def __init__(self, catalog, config: RegistrationConfig = RegistrationConfig()):
+        self.catalog = catalog
+        self.config = config
+        self.renderer = RaycastRenderer()
+        self.scorer = DepthScorer(self.renderer, config.score)
+        self.views = ViewSelector(self.renderer, config.views)
+        self._models: dict = {}
+
+    # ---- per-model data ----------------------------------------------------------------------------------
+    def voxel(self, diameter: float) -> float:
+        c = self.config
+        return float(np.clip(c.voxel_diameter * diameter, c.voxel_min_mm, c.voxel_max_mm))
+
+    def _model(self, obj_id: int):
+        if obj_id not in self._models:
+            m = self.catalog[obj_id]
+            self.renderer.add_model(m, obj_id)
+            vox = self.voxel(m.diameter)
+            pts, nrm = model_surface_points(m, self.config.model_points)
+            ps = make_point_set(pts, nrm, FeatureConfig(vox))
+            eval_pts = pts[:: max(1, len(pts) // 1000)]
+            self._models[obj_id] = (m, vox, ps, eval_pts)
+        return self._models[obj_id]
+
+    def visible_model_points(self, obj_id: int, pose: Pose, camera: Camera, voxel: float) -> PointSet | None:
+        """The model surface seen from the camera at ``pose`` (object frame), as in seed 004's rendered view."""
+        d, roi = self.renderer.render_depth_roi(obj_id, pose, camera)
+        if d is None or not np.any(d > 0):
+            return None
+        u0, v0, w, h = roi
+        pts, _ = backproject_depth(d, camera.cropped(u0, v0, w, h).K)
+        pts_obj = pose.inverse().apply(pts)
+        ps = make_point_set(pts_obj, None, FeatureConfig(voxel), fpfh=False, camera_normals=False)
+        # orient normals away from the object centre-ish: towards the camera in the object frame
+        import open3d as o3d
+
+        ps.pcd.orient_normals_towards_camera_location(pose.inverse().t)
+        del o3d
+        return ps
+
+    # ---- refinement + scoring ---------------------------------------------------------------------------
+    def refine(self, obj_id: int, init: Pose, target: PointSet, frame: DepthFrame, voxel: float) -> Pose:
+        icp = Icp(self.config.icp)
+        pose = init
+        for _ in range(self.config.refine_rounds):
+            src = self.visible_model_points(obj_id, pose, frame.camera, voxel)
+            if src is None or len(src) < 6:
+                break
+            pose = icp.run(src, target, pose, voxel).transformation
+        return pose
+
+    def _score(self, obj_id, pose, frame, diameter, mask=None) -> DepthScore:
+        return self.scorer.score(obj_id, pose, frame.depth, frame.camera, diameter, mask)
+
+    def _dedupe(self, obj_id, cands):
+        """Pose NMS, symmetry-aware: drop hypotheses within 0.05 d (ADD-S-like) of a better one."""
+        m, _, _, pts = self._model(obj_id)
+        syms = m.symmetries if m.symmetric else [Pose.identity()]
+        syms = syms[:: max(1, len(syms) // 36)]
+        out = []
+        for c in sorted(cands, key=lambda c: -c[1].score):
+            if all(pose_distance_sym(c[0], o[0], pts[::4], syms) > 0.05 * m.diameter for o in out):
+                out.append(c)
+        return out
+
+    # ---- masked mode -------------------------------------------------------------------------------------
+    def estimate_masked(self, frame: DepthFrame, obj_id: int, mask: np.ndarray) -> PoseEstimate:
+        t0 = time.perf_counter()
+        m, vox, model_ps, _ = self._model(obj_id)
+        mask = check_mask(mask, frame.depth, name=f"mask of object {obj_id}")
+        pcd = depth_to_cloud(frame.depth, frame.camera, mask, replace(self.config.cloud, normal_radius_mm=2.5 * vox),
+                             normals=False)
+        pts = np.asarray(pcd.points)
+        pts = _remove_outliers(pts, m.diameter)
+        target = make_point_set(pts, None, FeatureConfig(vox))
+        if len(target) < 6:
+            raise InputError(f"mask of object {obj_id}: too few depth points ({len(target)}) to register")
+        inits: list[tuple[Pose, str]] = []
+        for k in range(self.config.ransac_restarts):
+            cfg = replace(self.config.ransac, seed=(self.config.ransac.seed or 0) + k)
+            inits.append((FpfhRansac(cfg).run(model_ps, target, vox).transformation, "ransac"))
+        if self.config.use_view_selection:
+            centre = pts.mean(axis=0)
+            for R in self.views.select(obj_id, m.diameter, frame.depth, mask, frame.camera):
+                # translation: put the visible-surface centroid of the template on the observed centroid
+                p0 = Pose(R, centre + R @ np.zeros(3))
+                vis = self.visible_model_points(obj_id, Pose(R, centre + np.array([0, 0, 0.3 * m.diameter])),
+                                                frame.camera, vox)
+                off = R @ vis.points.mean(axis=0) if vis is not None and len(vis) else np.zeros(3)
+                p0 = Pose(R, centre - off)
+                inits.append((p0, "view"))
+        cands = []
+        for p, src in inits:
+            p = self.refine(obj_id, p, target, frame, vox)
+            cands.append((p, self._score(obj_id, p, frame, m.diameter, mask), src))
+        best = max(cands, key=lambda c: c[1].score)
+        return PoseEstimate(obj_id, best[0], best[1].score, best[1].fit, best[1].coverage,
+                            time.perf_counter() - t0, best[2])
+
+    # ---- mask-free mode ----------------------------------------------------------------------------------
+    def scene_points(self, frame: DepthFrame) -> np.ndarray:
+        """Scene cloud (mm) without the dominant plane (the table), points on the camera side of it only."""
+        import open3d as o3d
+
+        pcd = depth_to_cloud(frame.depth, frame.camera, None, self.config.cloud, normals=False)
+        pcd = pcd.voxel_down_sample(2.0)
+        pts = np.asarray(pcd.points)
+        plane, inl = pcd.segment_plane(self.config.plane_distance_mm, 3, 500)
+        if len(inl) >= self.config.plane_min_fraction * len(pts):
+            n, d = np.asarray(plane[:3]), float(plane[3])
+            if d < 0:  # signed distance positive on the camera side (camera at origin: n.0 + d = d)
+                n, d = -n, -d
+            s = pts @ n + d
+            pts = pts[s > self.config.plane_distance_mm]
+        del o3d
+        return pts
+
+    def estimate_maskfree(self, frame: DepthFrame, obj_id: int, scene_pts: np.ndarray, scene_cache: dict) -> PoseEstimate:
+        t0 = time.perf_counter()
+        m, vox, model_ps, _ = self._model(obj_id)
+        if vox not in scene_cache:
+            scene_cache[vox] = make_point_set(scene_pts, None, FeatureConfig(vox))
+        scene = scene_cache[vox]
+        P = scene.points
+        if len(P) < 10:
+            return PoseEstimate(obj_id, Pose.identity(), 0.0, time=time.perf_counter() - t0)
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(P)
+        centres = _fps_spacing(P, self.config.crop_spacing * m.diameter, self.config.max_crops)
+        cfg = replace(self.config.ransac, max_iterations=self.config.crop_ransac_iterations)
+        coarse = []
+        for ci, c in enumerate(centres):
+            idx = tree.query_ball_point(c, self.config.crop_radius * m.diameter)
+            if len(idx) < 20:
+                continue
+            tgt = subset(scene, idx)
+            r = FpfhRansac(replace(cfg, seed=ci)).run(model_ps, tgt, vox)
+            if r.n_correspondences < 6:
+                continue
+            s = self._score(obj_id, r.transformation, frame, m.diameter)
+            coarse.append((r.transformation, s, "crop-ransac"))
+        if not coarse:
+            return PoseEstimate(obj_id, Pose.identity(), 0.0, time=time.perf_counter() - t0)
+        coarse = self._dedupe(obj_id, coarse)[: self.config.top_hypotheses]
+        cands = []
+        for p, _, src in coarse:
+            idx = tree.query_ball_point(p.t, 0.8 * m.diameter)
+            if len(idx) < 10:
+                continue
+            p = self.refine(obj_id, p, subset(scene, idx), frame, vox)
+            cands.append((p, self._score(obj_id, p, frame, m.diameter), src))
+        if not cands:
+            return PoseEstimate(obj_id, coarse[0][0], coarse[0][1].score, time=time.perf_counter() - t0)
+        best = max(cands, key=lambda c: c[1].score)
+        return PoseEstimate(obj_id, best[0], best[1].score, best[1].fit, best[1].coverage,
+                            time.perf_counter() - t0, best[2])
+
+    # ---- entry point -------------------------------------------------------------------------------------
+    def estimate(self, frame: DepthFrame, obj_ids=None, masks=None, mask_obj_ids=None, mask_scores=None) -> PoseEstimates:
+        """Estimate poses in one frame.
+
+        With ``masks`` (list of (H, W) bool), ``mask_obj_ids`` (one obj_id per mask) and optional ``mask_scores``:
+        Shape-NMS, then one registration per kept mask. Without masks: mask-free search of every object in
+        ``obj_ids`` (default: the whole catalog), one instance each.
+        """
+        t0 = time.perf_counter()
+        out = PoseEstimates()
+        if masks is not None and len(masks):
+            if mask_obj_ids is None or len(mask_obj_ids) != len(masks):
+                raise InputError("each mask needs an obj_id (mask_obj_ids has a different length)")
+            scores = np.ones(len(masks)) if mask_scores is None else np.asarray(mask_scores, np.float64)
+            masks = [check_mask(mk, frame.depth, name=f"mask {i}") for i, mk in enumerate(masks)]
+            keep = []
+            for oid in sorted(set(int(o) for o in mask_obj_ids)):  # NMS per object class
+                ii = [i for i, o in enumerate(mask_obj_ids) if int(o) == oid]
+                keep += [ii[k] for k in shape_nms([masks[i] for i in ii], scores[ii], self.config.nms_iou)]
+            for i in sorted(keep):
+                out.items.append(self.estimate_masked(frame, int(mask_obj_ids[i]), masks[i]))
+        else:
+            ids = list(self.catalog.obj_ids) if obj_ids is None else [int(o) for o in obj_ids]
+            for oid in ids:
+                if oid not in self.catalog:
+                    raise InputError(f"unknown obj_id {oid}; the catalog has {self.catalog.obj_ids}")
+            scene = self.scene_points(frame)
+            cache: dict = {}
+            for oid in ids:
+                out.items.append(self.estimate_maskfree(frame, oid, scene, cache))
+        out.time = time.perf_counter() - t0
+        return out
+
+
+def _remove_outliers(pts: np.ndarray, diameter: float) -> np.ndarray:
+    """Drop mask points far from the mask's median (bleeding background through the mask edge)."""
+    if len(pts) < 10:
+        return pts
+    med = np.median(pts, axis=0)
+    keep = np.linalg.norm(pts - med, axis=1) < 0.75 * diameter
+    return pts[keep] if keep.sum() >= 10 else pts
+
+
+def _fps_spacing(P: np.ndarray, spacing: float, max_n: int) -> np.ndarray:
+    """Farthest-point centres until the largest gap is below ``spacing`` (or ``max_n`` centres)."""
+    d = np.linalg.norm(P - P.mean(axis=0), axis=1)
+    out = []
+    for _ in range(max_n):
+        j = int(np.argmax(d))
+        if out and d[j] < spacing:
+            break
+        out.append(P[j])
+        d = np.minimum(d, np.linalg.norm(P - P[j], axis=1))
+    return np.asarray(out)

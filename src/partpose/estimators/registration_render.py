@@ -1,0 +1,111 @@
+"""CPU depth rendering for registration (Open3D ray casting), used to score hypotheses and to render CAD views.
+
+The project renderer (``partpose.render.Renderer``, moderngl EGL) renders full frames with RGB; registration
+needs many small depth-only renders inside a region of interest, on machines without a GPU, so it casts rays
+with Open3D's ``RaycastingScene`` (same pinhole/pixel-centre convention: pixel (u, v) looks along
+``K^-1 [u, v, 1]``, depth is z in mm, 0 = background).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from partpose.geometry.camera import Camera
+from partpose.geometry.pose import Pose
+
+
+def _rays(K: np.ndarray, u0: int, v0: int, w: int, h: int) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(u0, u0 + w, dtype=np.float64), np.arange(v0, v0 + h, dtype=np.float64))
+    x = (u - K[0, 2]) / K[0, 0]
+    y = (v - K[1, 2]) / K[1, 1]
+    return np.stack([x, y, np.ones_like(x)], axis=-1)  # (h, w, 3), z = 1 so ray parameter = depth
+
+
+class RaycastRenderer:
+    """Depth of one or several CAD models (mm, object frame) seen by a pinhole camera."""
+
+    def __init__(self):
+        self._meshes: dict = {}
+        self._scenes: dict = {}
+
+    def add_model(self, model, key=None) -> None:
+        key = model.obj_id if key is None else key
+        if key in self._meshes:
+            return
+        self._meshes[key] = (np.asarray(model.vertices, np.float32), np.asarray(model.faces, np.uint32))
+
+    def _scene(self, key):
+        import open3d as o3d
+
+        if key not in self._scenes:
+            v, f = self._meshes[key]
+            s = o3d.t.geometry.RaycastingScene()
+            s.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
+            self._scenes[key] = s
+        return self._scenes[key]
+
+    def roi(self, key, pose: Pose, camera: Camera, margin: int = 2) -> tuple[int, int, int, int] | None:
+        """Pixel box (u0, v0, w, h) covering the projected model, clipped to the image; None when off-image."""
+        v, _ = self._meshes[key]
+        p = pose.apply(v[:: max(1, len(v) // 2000)])
+        if np.any(p[:, 2] <= 1e-3):
+            return 0, 0, camera.width, camera.height
+        uv = p[:, :2] / p[:, 2:3] * np.array([camera.fx, camera.fy]) + np.array([camera.cx, camera.cy])
+        u0, v0 = np.floor(uv.min(axis=0)).astype(int) - margin
+        u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + margin
+        u0, v0 = max(u0, 0), max(v0, 0)
+        u1, v1 = min(u1, camera.width - 1), min(v1, camera.height - 1)
+        if u1 < u0 or v1 < v0:
+            return None
+        return int(u0), int(v0), int(u1 - u0 + 1), int(v1 - v0 + 1)
+
+    def render_depth_roi(self, key, pose: Pose, camera: Camera, roi=None):
+        """Depth (h, w) float32 of one model inside ``roi`` = (u0, v0, w, h) (default: its projected box).
+        Returns (depth, roi); depth is None when the model is off-image."""
+        import open3d as o3d
+
+        roi = self.roi(key, pose, camera) if roi is None else roi
+        if roi is None:
+            return None, None
+        u0, v0, w, h = roi
+        d_cam = _rays(camera.K, u0, v0, w, h).reshape(-1, 3)
+        Rt = pose.R.T
+        d_obj = d_cam @ Rt.T  # R^T d
+        o_obj = -Rt @ pose.t
+        rays = np.concatenate([np.broadcast_to(o_obj, d_obj.shape), d_obj], axis=1).astype(np.float32)
+        hit = self._scene(key).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        depth = np.where(np.isfinite(hit), hit, 0.0).astype(np.float32).reshape(h, w)
+        return depth, roi
+
+    def render_depth(self, key, pose: Pose, camera: Camera) -> np.ndarray:
+        """Full-frame depth (H, W) of one model."""
+        out = np.zeros((camera.height, camera.width), np.float32)
+        d, roi = self.render_depth_roi(key, pose, camera)
+        if d is not None:
+            u0, v0, w, h = roi
+            out[v0 : v0 + h, u0 : u0 + w] = d
+        return out
+
+    def render_scene(self, items, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+        """Several models at once: ``items`` = [(key, cam_from_obj), ...] -> depth (H, W) float32 mm and
+        instance map (H, W) int16 (index into ``items``, -1 = background)."""
+        import open3d as o3d
+
+        s = o3d.t.geometry.RaycastingScene()
+        ids = []
+        for key, pose in items:
+            v, f = self._meshes[key]
+            vc = pose.apply(v).astype(np.float32)
+            ids.append(s.add_triangles(o3d.core.Tensor(vc), o3d.core.Tensor(f)))
+        d = _rays(camera.K, 0, 0, camera.width, camera.height).reshape(-1, 3)
+        rays = np.concatenate([np.zeros_like(d), d], axis=1).astype(np.float32)
+        ans = s.cast_rays(o3d.core.Tensor(rays))
+        hit = ans["t_hit"].numpy()
+        gid = ans["geometry_ids"].numpy().astype(np.int64)
+        ok = np.isfinite(hit)
+        depth = np.where(ok, hit, 0.0).astype(np.float32).reshape(camera.height, camera.width)
+        lut = {g: i for i, g in enumerate(ids)}
+        inst = np.full(gid.shape, -1, np.int16)
+        for g, i in lut.items():
+            inst[ok & (gid == g)] = i
+        return depth, inst.reshape(camera.height, camera.width)
