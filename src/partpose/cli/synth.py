@@ -58,9 +58,9 @@ def main(config: Config) -> int:
     console = Console()
     settings = settings_from(config)
     if config.ray:
-        from partpose.synth.ray_runner import generate_ray
+        from partpose.errors import InputError
 
-        rep = generate_ray(config.models, config.out, config.images, settings, address=config.ray)
+        raise InputError("--ray is not implemented yet; use --workers on one machine (see docs/synth.md)")
     else:
         rep = generate(config.models, config.out, config.images, settings, workers=config.workers)
     console.print(f"made {rep.made} images ({rep.skipped} already there) in {rep.seconds:.1f} s: "

@@ -186,7 +186,7 @@ class Worker:
         bodies = self.physics.drop(rng, parts, cont, distr)
         look = {
             "floor": self.floor_keys[int(rng.integers(len(self.floor_keys)))],
-            "floor_scale": float(rng.uniform(2.0, 4.0) * side),
+            "floor_scale": float(rng.uniform(6.0, 12.0) * side),
             "bin_color": tuple(rng.uniform(0.1, 0.9, 3)),
             "distractor_colors": [tuple(rng.uniform(0.1, 0.9, 3)) for _ in distr],
         }
