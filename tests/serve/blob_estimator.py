@@ -33,7 +33,7 @@ class BlobEstimator:
         import cv2
 
         self.calls += 1
-        rgb = observation.rgb
+        rgb = observation.image
         small = cv2.resize(rgb, (rgb.shape[1] // 4, rgb.shape[0] // 4), interpolation=cv2.INTER_AREA)
         hsv = cv2.cvtColor(small, cv2.COLOR_RGB2HSV)
         mask = ((hsv[..., 1] > 90) & (hsv[..., 2] > 40)).astype(np.uint8)

@@ -137,8 +137,8 @@ def test_image_pixel_limit(server, camera_json):
 def test_busy_gives_503_quickly_and_recovers(mini_catalog, lmo_image_bytes, camera_json):
     """1 worker + 1 queue slot and a slow estimator: of 6 simultaneous requests some get a fast 503."""
     from blob_estimator import BlobEstimator
+    from serve_helpers import LiveServer
 
-    from conftest import LiveServer
     from partpose.serve.app import ServeSettings, create_app
     from partpose.serve.service import PoseService
 
@@ -168,8 +168,8 @@ def test_busy_gives_503_quickly_and_recovers(mini_catalog, lmo_image_bytes, came
 
 def test_timeout_gives_504_and_keeps_capacity_honest(mini_catalog, lmo_image_bytes, camera_json):
     from blob_estimator import BlobEstimator
+    from serve_helpers import LiveServer
 
-    from conftest import LiveServer
     from partpose.serve.app import ServeSettings, create_app
     from partpose.serve.service import PoseService
 
@@ -187,8 +187,8 @@ def test_timeout_gives_504_and_keeps_capacity_honest(mini_catalog, lmo_image_byt
 
 def test_cell_adds_base_poses_and_grasps(mini_catalog, lmo_image_bytes, lmo_depth_bytes, camera_json, tmp_path):
     from lmo_cell import write_lmo_cell
+    from serve_helpers import MINI, REPO, LiveServer, make_estimator
 
-    from conftest import MINI, REPO, LiveServer, make_estimator
     from partpose.serve.app import ServeSettings, create_app
     from partpose.serve.cell import CellAdapter
     from partpose.serve.service import PoseService

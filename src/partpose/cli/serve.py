@@ -30,6 +30,7 @@ class Config:
     max_image_mpx: float = arg(16.8, help="largest accepted image, megapixels (413 above)")
     twin: bool = arg(True, help="serve the viser digital twin (on --twin-port) and embed it at GET /")
     twin_port: int = arg(8081, help="port of the viser server of the digital twin")
+    threads: int = arg(0, help="torch intra-op threads for inference (0: torch's default)")
     log_level: str = arg("info", help="uvicorn log level", choices=["critical", "error", "warning", "info", "debug"])
 
 
@@ -46,6 +47,10 @@ def build(config: Config):
             raise InputError(f"{name} must be >= 1, got {v}")
     if config.queue < 0 or not config.timeout_s > 0 or not config.max_upload_mb > 0 or not config.max_image_mpx > 0:
         raise InputError("--queue must be >= 0 and --timeout-s, --max-upload-mb, --max-image-mpx positive")
+    if config.threads > 0:
+        import torch
+
+        torch.set_num_threads(config.threads)
     catalog = Catalog.from_dir(config.models) if config.models is not None else None
     estimator = load_estimator(config.estimator, catalog)
     if catalog is None:

@@ -29,6 +29,7 @@ from partpose.serve.service import IMAGE_TYPES, PoseService, RequestError
 
 API_VERSION = "1"
 ESTIMATE_PATH = "/v1/estimate"
+CAMERA_EXAMPLE = '{"fx": 572.4114, "fy": 573.57043, "cx": 325.2611, "cy": 242.04899, "width": 640, "height": 480}'
 
 
 @dataclass(frozen=True)
@@ -274,7 +275,8 @@ def create_app(service: PoseService, settings: ServeSettings = ServeSettings(), 
         request: Request,
         image: Annotated[UploadFile, File(description="colour image, PNG or JPEG")],
         camera: Annotated[str, Form(description='intrinsics JSON: {"cam_K": 9 numbers | "fx","fy","cx","cy", '
-                                    '"width", "height", "dist"?, "depth_scale"?}')],
+                                    '"width", "height", "dist"?, "depth_scale"?}',
+                                    examples=[CAMERA_EXAMPLE])],
         depth: Annotated[UploadFile | None, File(description="optional depth PNG (uint16, value * depth_scale = mm)")] = None,
         depth_scale: Annotated[float | None, Form(description="mm per depth unit (default: camera's, else 1)")] = None,
         base_from_gripper: Annotated[str | None, Form(description="eye-in-hand cells: robot pose at capture, JSON "

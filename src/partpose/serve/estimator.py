@@ -16,6 +16,7 @@ import importlib
 import importlib.util
 import inspect
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -27,25 +28,25 @@ from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
 
 #: Tried in order by ``load_estimator("auto")``: the shipped monocular keypoint estimator.
-DEFAULT_ESTIMATOR_SPECS = (
-    "partpose.estimators.keypoint:KeypointEstimator",
-    "partpose.estimators.keypoint:load_estimator",
-    "partpose.estimators:KeypointEstimator",
-)
+DEFAULT_ESTIMATOR_SPECS = ("partpose.estimators.keypoint:KeypointPoseEstimator.from_weights",)
 
 
 @dataclass(frozen=True, eq=False)
-class Observation:
-    """One request's input. ``rgb`` (H, W, 3) uint8 RGB; ``depth`` (H, W) float32 mm or None; ``camera``."""
+class _FallbackObservation:
+    """Same fields as ``partpose.estimators.base.Observation``, used only where that module is missing."""
 
-    rgb: np.ndarray
+    image: np.ndarray
     camera: Camera
     depth: np.ndarray | None = None
 
-    # aliases used by some estimators
-    @property
-    def image(self) -> np.ndarray:
-        return self.rgb
+
+def observation_type():
+    try:
+        from partpose.estimators.base import Observation
+
+        return Observation
+    except ImportError:
+        return _FallbackObservation
 
 
 @runtime_checkable
@@ -68,7 +69,7 @@ def make_observation(est, rgb: np.ndarray, depth: np.ndarray | None, camera: Cam
     hook = getattr(est, "make_observation", None)
     if callable(hook):
         return hook(rgb, depth, camera)
-    return Observation(rgb=rgb, camera=camera, depth=depth)
+    return observation_type()(image=rgb, camera=camera, depth=depth)
 
 
 def normalize_estimates(result, catalog=None) -> list[Detection]:
@@ -112,18 +113,23 @@ def _load_attr(spec: str):
         path = Path(mod_name)
         if not path.is_file():
             raise InputError(f"estimator file {path} not found")
-        modspec = importlib.util.spec_from_file_location(f"partpose_user_estimator_{path.stem}", path)
+        name = f"partpose_user_estimator_{path.stem}"
+        modspec = importlib.util.spec_from_file_location(name, path)
         mod = importlib.util.module_from_spec(modspec)
+        sys.modules[name] = mod  # dataclasses and pickling look the module up by name
         modspec.loader.exec_module(mod)
     else:
         try:
             mod = importlib.import_module(mod_name)
         except ModuleNotFoundError as e:
             raise InputError(f"estimator module {mod_name!r} not found ({e})") from None
-    try:
-        return getattr(mod, attr)
-    except AttributeError:
-        raise InputError(f"estimator module {mod_name!r} has no {attr!r}") from None
+    obj = mod
+    for part in attr.split("."):  # "Class.from_weights" allowed
+        try:
+            obj = getattr(obj, part)
+        except AttributeError:
+            raise InputError(f"estimator module {mod_name!r} has no {attr!r}") from None
+    return obj
 
 
 def load_estimator(spec: str = "auto", catalog=None):
@@ -133,8 +139,8 @@ def load_estimator(spec: str = "auto", catalog=None):
         for s in DEFAULT_ESTIMATOR_SPECS:
             try:
                 return load_estimator(s, catalog)
-            except InputError as e:
-                errors.append(str(e))
+            except Exception as e:  # missing module or weights: report them all
+                errors.append(f"{s}: {type(e).__name__}: {e}")
         raise InputError("no default estimator available (" + "; ".join(errors) + "); pass --estimator MODULE:NAME")
     factory = _load_attr(spec)
     if not callable(factory):

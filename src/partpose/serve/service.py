@@ -193,6 +193,7 @@ class PoseService:
     def run(self, image: bytes, camera_text: str | bytes | None, depth: bytes | None = None,
             depth_scale: float | None = None, base_from_gripper: str | None = None) -> EstimateResult:
         t0 = time.perf_counter()
+        image_header(image, "image", self.limits)  # cheap checks first: signature, size from the header
         camera = parse_camera(camera_text)
         capture = parse_pose16(base_from_gripper, "base_from_gripper") if base_from_gripper else None
         base_from_cam = None

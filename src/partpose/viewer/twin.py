@@ -85,9 +85,12 @@ class DigitalTwin:
             self.server.initial_camera.look_at = (0.5, 0.0, 0.0)
 
     def _set_view(self, world_from_cam: Pose) -> None:
+        look = world_from_cam.apply([0.0, 0.0, 1000.0]) * MM  # ~ where the camera looks at the parts
+        look[2] = max(look[2], 0.0)
         c = world_from_cam.t * MM
-        look = world_from_cam.apply([0.0, 0.0, 900.0]) * MM
-        self.server.initial_camera.position = tuple(c + np.array([0.9, -0.9, 0.35]))
+        side = np.array([c[0] - look[0], c[1] - look[1], 0.0])
+        side = side / max(np.linalg.norm(side), 1e-9)
+        self.server.initial_camera.position = tuple(look + 0.45 * side + np.array([0.45 * side[1], -0.45 * side[0], 0.55]))
         self.server.initial_camera.look_at = tuple(look)
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
 
