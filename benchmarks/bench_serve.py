@@ -42,6 +42,10 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def pct(x, k) -> float:
+    return float(np.percentile(x, k)) if len(x) else float("nan")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--clients", type=int, default=8)
@@ -133,15 +137,14 @@ def main() -> int:
         r_mb = np.array([m for _, m in rss])
         q = max(1, len(r_mb) // 4)
         growth = float(np.median(r_mb[-q:]) - np.median(r_mb[q - 1: 2 * q])) if len(r_mb) >= 4 else 0.0
-        p = (lambda x, k: float(np.percentile(x, k)) if len(x) else float("nan"))
         fig = {
             "clients": a.clients, "duration_s": round(wall, 1), "estimator": h["estimator"],
             "requests": int(len(st)), "status_counts": counts,
             "throughput_ok_per_s": round(float(ok.sum()) / wall, 2),
             "throughput_all_per_s": round(len(st) / wall, 2),
-            "latency_ok_ms": {"p50": round(p(lat[ok], 50), 1), "p99": round(p(lat[ok], 99), 1),
+            "latency_ok_ms": {"p50": round(pct(lat[ok], 50), 1), "p99": round(pct(lat[ok], 99), 1),
                               "max": round(float(lat[ok].max()) if ok.any() else float("nan"), 1)},
-            "latency_503_ms": {"p50": round(p(lat[st == 503], 50), 1), "p99": round(p(lat[st == 503], 99), 1)},
+            "latency_503_ms": {"p50": round(pct(lat[st == 503], 50), 1), "p99": round(pct(lat[st == 503], 99), 1)},
             "rss_mb": {"start": round(float(r_mb[0]), 1), "after_first_quarter": round(float(np.median(r_mb[q - 1: 2 * q])), 1),
                        "end": round(float(r_mb[-1]), 1), "max": round(float(r_mb.max()), 1),
                        "growth_last_vs_second_quarter": round(growth, 1)},

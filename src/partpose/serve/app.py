@@ -277,9 +277,9 @@ def create_app(service: PoseService, settings: ServeSettings = ServeSettings(), 
         camera: Annotated[str, Form(description='intrinsics JSON: {"cam_K": 9 numbers | "fx","fy","cx","cy", '
                                     '"width", "height", "dist"?, "depth_scale"?}',
                                     examples=[CAMERA_EXAMPLE])],
-        depth: Annotated[UploadFile | None, File(description="optional depth PNG (uint16, value * depth_scale = mm)")] = None,
-        depth_scale: Annotated[float | None, Form(description="mm per depth unit (default: camera's, else 1)")] = None,
-        base_from_gripper: Annotated[str | None, Form(description="eye-in-hand cells: robot pose at capture, JSON "
+        depth: Annotated[UploadFile, File(description="optional depth PNG (uint16, value * depth_scale = mm)")] = None,
+        depth_scale: Annotated[float, Form(gt=0, description="mm per depth unit (default: camera's, else 1)")] = None,
+        base_from_gripper: Annotated[str, Form(description="eye-in-hand cells: robot pose at capture, JSON "
                                                       "list of 16 numbers row-major, mm")] = None,
     ):
         t0 = time.perf_counter()
