@@ -4,8 +4,8 @@ Scene (metres in the viewer; partpose is mm inside): the world is the robot base
 (table/bin drawn from the cell's obstacle boxes, the camera placed by the hand-eye result), else the camera frame
 (viewer up = -y, OpenCV). After each estimate: the camera frustum with the last image, the point cloud when depth
 was sent, every detected part as its CAD mesh at the estimated pose, and the chosen grasp frames (the best one
-large, the next ones small). Redrawing runs in the twin's own thread and always takes the latest result, so a
-burst of requests never queues up scene updates or slows the service down.
+large, the next ones small). Redrawing runs in the twin's own thread, at most once per ``min_interval_s``, and
+always takes the latest result, so a burst of requests never queues up scene updates.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def _wxyz(R: np.ndarray) -> np.ndarray:
 
 class DigitalTwin:
     def __init__(self, catalog, cell=None, host: str = "127.0.0.1", port: int = 8081, max_points: int = 60000,
-                 max_mesh_faces: int = 6000):
+                 max_mesh_faces: int = 6000, min_interval_s: float = 0.5):
         import viser
 
         self.catalog = catalog
@@ -38,6 +38,7 @@ class DigitalTwin:
         self.host = host
         self.max_points = int(max_points)
         self.max_mesh_faces = int(max_mesh_faces)
+        self.min_interval_s = float(min_interval_s)  # at most one redraw per interval (latest result wins)
         self.server = viser.ViserServer(host=host, port=port, label="partpose digital twin", verbose=False)
         self.port = self.server.get_port()
         self.revision = 0  # number of results drawn
@@ -117,13 +118,18 @@ class DigitalTwin:
         self.server.stop()
 
     def _loop(self) -> None:
+        last = 0.0
         while True:
+            wait = self.min_interval_s - (time.monotonic() - last)
+            if wait > 0:
+                time.sleep(wait)
             with self._cv:
                 while self._latest is None and not self._stop:
                     self._cv.wait()
                 if self._stop:
                     return
                 result, self._latest = self._latest, None
+            last = time.monotonic()
             try:
                 self._draw(result)
                 self.last_error = None
