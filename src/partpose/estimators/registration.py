@@ -34,7 +34,7 @@ import numpy as np
 from partpose.errors import InputError
 from partpose.estimators.depth import CloudConfig, DepthFrame, check_mask, depth_to_cloud
 from partpose.estimators.registration_render import RaycastRenderer
-from partpose.geometry.camera import Camera, backproject_depth
+from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
 from partpose.geometry.rotations import look_at_rotmat
 
@@ -200,8 +200,8 @@ class FpfhRansac:
 class IcpConfig:
     """Point-to-plane ICP, coarse to fine, with a Tukey robust kernel."""
 
-    distances_factor: tuple[float, ...] = (3.0, 1.5, 0.75)  # max pair distance per stage, x voxel
-    iterations: tuple[int, ...] = (15, 15, 20)  # ICP iterations per stage
+    distances_factor: tuple[float, ...] = (2.5, 1.0)  # max pair distance per stage, x voxel
+    iterations: tuple[int, ...] = (20, 20)  # ICP iterations per stage
     tukey_factor: float = 1.0  # Tukey kernel width = factor * stage distance (0 = no kernel)
 
 
@@ -238,7 +238,8 @@ class DepthScoreConfig:
     tau_mm: float = 10.0  # |observed - rendered| below this is an inlier (mm)
     tau_diameter: float = 0.05  # ... or below this fraction of the diameter, whichever is larger
     min_pixels: int = 30  # fewer rendered pixels: score 0
-    edge_px: int = 2  # free-space violations are not counted this close to the rendered silhouette (px)
+    stride: int = 2  # render every stride-th pixel (speed)
+    edge_px: int = 1  # free-space violations are not counted this close to the rendered silhouette (px)
 
 
 @dataclass(frozen=True)
@@ -257,14 +258,15 @@ class DepthScorer:
         self.config = config
 
     def score(self, key, pose: Pose, depth: np.ndarray, camera: Camera, diameter: float, mask=None) -> DepthScore:
-        rd, roi = self.renderer.render_depth_roi(key, pose, camera)
+        st = self.config.stride
+        rd, roi = self.renderer.render_depth_roi(key, pose, camera, stride=st)
         if rd is None:
             return DepthScore(0.0, 0.0, 0.0, 0)
         u0, v0, w, h = roi
-        obs = depth[v0 : v0 + h, u0 : u0 + w]
+        obs = depth[v0 : v0 + h : st, u0 : u0 + w : st]
         ren = rd > 0
         n = int(ren.sum())
-        if n < self.config.min_pixels:
+        if n * st * st < self.config.min_pixels:
             return DepthScore(0.0, 0.0, 0.0, n)
         tau = max(self.config.tau_mm, self.config.tau_diameter * diameter)
         valid = ren & (obs > 0)
@@ -278,8 +280,8 @@ class DepthScorer:
             inner = cv2.erode(ren.astype(np.uint8), np.ones((k, k), np.uint8), borderValue=0).astype(bool)
         viol = valid & inner & (diff >= tau)  # we see behind the model: free space where the model should be
         if mask is not None:  # observed pixels of this instance that the model leaves unexplained also count
-            m = mask[v0 : v0 + h, u0 : u0 + w]
-            n_mask_out = int(mask.sum()) - int((m & ren).sum())
+            m = mask[v0 : v0 + h : st, u0 : u0 + w : st]
+            n_mask_out = max(int(mask[::st, ::st].sum()) - int((m & ren).sum()), 0)
         else:
             n_mask_out = 0
         ni, nv = int(inl.sum()), int(viol.sum())
@@ -374,8 +376,8 @@ class NormalMapDescriptor:
 class ViewSelectionConfig:
     """Templates on a view sphere and cosine-similarity voting (seed 004, Algorithm 1)."""
 
-    n_views: int = 300  # viewpoints on the sphere
-    n_inplane: int = 12  # in-plane rotations per viewpoint
+    n_views: int = 100  # viewpoints on the sphere
+    n_inplane: int = 8  # in-plane rotations per viewpoint
     template_px: int = 48  # template render size (px); the object spans ~80 % of it
     threshold: float = 0.6  # a template votes for its viewpoint when its similarity exceeds this
     top_k: int = 6  # initial rotations returned
@@ -456,7 +458,7 @@ class RegistrationConfig:
     voxel_min_mm: float = 2.5  # ... clamped to [min, max] mm
     voxel_max_mm: float = 8.0
     model_points: int = 20000  # surface samples of the CAD model before downsampling
-    ransac: FpfhRansacConfig = FpfhRansacConfig(max_iterations=30000)  # global registration per mask/crop
+    ransac: FpfhRansacConfig = FpfhRansacConfig(max_iterations=10000)  # global registration per mask/crop
     ransac_restarts: int = 2  # RANSAC runs (different seeds) per mask
     icp: IcpConfig = IcpConfig()  # refinement
     score: DepthScoreConfig = DepthScoreConfig()  # hypothesis scoring
@@ -473,6 +475,8 @@ class RegistrationConfig:
     top_hypotheses: int = 8  # coarse hypotheses refined by ICP (mask-free)
     refine_rounds: int = 2  # ICP rounds, each re-rendering the visible model points
     cloud: CloudConfig = CloudConfig()  # depth back-projection
+    render_max_faces: int | None = 6000  # CAD meshes decimated to this for scoring renders (None: exact)
+    refine_top: int = 3  # hypotheses (after a pre-score) refined by ICP in masked mode
 
 
 class RegistrationEstimator:
@@ -481,7 +485,7 @@ class RegistrationEstimator:
     def __init__(self, catalog, config: RegistrationConfig = RegistrationConfig()):
         self.catalog = catalog
         self.config = config
-        self.renderer = RaycastRenderer()
+        self.renderer = RaycastRenderer(max_faces=config.render_max_faces)
         self.scorer = DepthScorer(self.renderer, config.score)
         self.views = ViewSelector(self.renderer, config.views)
         self._models: dict = {}
@@ -503,20 +507,31 @@ class RegistrationEstimator:
         return self._models[obj_id]
 
     def visible_model_points(self, obj_id: int, pose: Pose, camera: Camera, voxel: float) -> PointSet | None:
-        """The model surface seen from the camera at ``pose`` (object frame), as in seed 004's rendered view."""
-        d, roi = self.renderer.render_depth_roi(obj_id, pose, camera)
-        if d is None or not np.any(d > 0):
-            return None
-        u0, v0, w, h = roi
-        pts, _ = backproject_depth(d, camera.cropped(u0, v0, w, h).K)
-        pts_obj = pose.inverse().apply(pts)
-        ps = make_point_set(pts_obj, None, FeatureConfig(voxel), fpfh=False, camera_normals=False)
-        # orient normals away from the object centre-ish: towards the camera in the object frame
+        """The model points (object frame, with normals) seen from the camera at ``pose``: front-facing and not
+        self-occluded in the rendered depth -- the rendered-view cloud of seed 004, Algorithm 1."""
         import open3d as o3d
 
-        ps.pcd.orient_normals_towards_camera_location(pose.inverse().t)
-        del o3d
-        return ps
+        _, _, ps, _ = self._model(obj_id)
+        st = 2
+        d, roi = self.renderer.render_depth_roi(obj_id, pose, camera, stride=st)
+        if d is None or not np.any(d > 0):
+            return None
+        P = ps.points
+        N = np.asarray(ps.pcd.normals)
+        pc = pose.apply(P)
+        front = np.einsum("ij,ij->i", N @ pose.R.T, pc) < 0
+        uv = pc[:, :2] / pc[:, 2:3] * np.array([camera.fx, camera.fy]) + np.array([camera.cx, camera.cy])
+        u0, v0, w, h = roi
+        iu = np.clip(np.round((uv[:, 0] - u0) / st).astype(int), 0, d.shape[1] - 1)
+        iv = np.clip(np.round((uv[:, 1] - v0) / st).astype(int), 0, d.shape[0] - 1)
+        rd = d[iv, iu]
+        vis = front & (rd > 0) & (pc[:, 2] <= rd + max(2 * voxel, 0.02 * self.catalog[obj_id].diameter))
+        idx = np.flatnonzero(vis)
+        if len(idx) < 6:
+            return None
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[idx]))
+        pcd.normals = o3d.utility.Vector3dVector(N[idx])
+        return PointSet(pcd)
 
     # ---- refinement + scoring ---------------------------------------------------------------------------
     def refine(self, obj_id: int, init: Pose, target: PointSet, frame: DepthFrame, voxel: float) -> Pose:
@@ -569,8 +584,9 @@ class RegistrationEstimator:
                 off = R @ vis.points.mean(axis=0) if vis is not None and len(vis) else np.zeros(3)
                 p0 = Pose(R, centre - off)
                 inits.append((p0, "view"))
+        pre = sorted(inits, key=lambda c: -self._score(obj_id, c[0], frame, m.diameter, mask).score)
         cands = []
-        for p, src in inits:
+        for p, src in pre[: self.config.refine_top]:
             p = self.refine(obj_id, p, target, frame, vox)
             cands.append((p, self._score(obj_id, p, frame, m.diameter, mask), src))
         best = max(cands, key=lambda c: c[1].score)
@@ -690,3 +706,52 @@ def _fps_spacing(P: np.ndarray, spacing: float, max_n: int) -> np.ndarray:
         out.append(P[j])
         d = np.minimum(d, np.linalg.norm(P - P[j], axis=1))
     return np.asarray(out)
+
+
+# =============================================================================================== CLI entry points
+def predict_dataset(dataset_dir, out_csv, split: str = "test", config: RegistrationConfig = RegistrationConfig(),
+                    log=print) -> int:
+    """``partpose predict --method registration --dataset DIR --out results.csv``: every target image that has a
+    depth file, mask-free (objects from the BOP targets), BOP results CSV written atomically. Returns rows."""
+    from partpose.data.bop import BopDataset
+    from partpose.data.catalog import Catalog
+    from partpose.data.results import write_results_csv
+
+    ds = BopDataset(dataset_dir, split)
+    est = RegistrationEstimator(Catalog.from_dir(ds.models_dir), config)
+    by_image: dict = {}
+    for t in ds.targets():
+        by_image.setdefault((t.scene_id, t.im_id), []).append(t.obj_id)
+    rows = []
+    for (sid, im), oids in sorted(by_image.items()):
+        if not ds.has_depth(sid, im):
+            continue
+        frame = DepthFrame(ds.depth(sid, im), ds.camera(sid, im))
+        res = est.estimate(frame, obj_ids=sorted(set(oids)))
+        rows += res.to_results(sid, im)
+        log(f"scene {sid} image {im}: {len(res)} poses in {res.time:.1f} s")
+    if not rows:
+        raise InputError(f"{dataset_dir}: no target image has a depth file")
+    write_results_csv(out_csv, rows)
+    return len(rows)
+
+
+def predict_frame(depth_path, camera_path, models_dir, obj_ids=None, rgb_path=None, mask_path=None,
+                  depth_scale: float | None = None, config: RegistrationConfig = RegistrationConfig()) -> PoseEstimates:
+    """``--image RGB --depth DEPTH --camera CAM.json`` for one frame; ``mask_path`` (optional): a label image
+    whose non-zero values are instances (one object id in ``obj_ids`` per label, in sorted label order)."""
+    from partpose.data.catalog import Catalog
+    from partpose.data.io import read_image
+
+    frame = DepthFrame.from_files(depth_path, camera_path, rgb_path, depth_scale)
+    est = RegistrationEstimator(Catalog.from_dir(models_dir), config)
+    if mask_path is None:
+        return est.estimate(frame, obj_ids=obj_ids)
+    lab = read_image(mask_path, "unchanged")
+    lab = lab[..., 0] if lab.ndim == 3 else lab
+    labels = [v for v in np.unique(lab) if v != 0]
+    if not labels:
+        raise InputError(f"{mask_path}: mask image is empty")
+    if obj_ids is None or len(obj_ids) != len(labels):
+        raise InputError(f"{mask_path}: {len(labels)} mask labels need as many obj_ids, got {obj_ids}")
+    return est.estimate(frame, masks=[lab == v for v in labels], mask_obj_ids=list(obj_ids))

@@ -14,8 +14,8 @@ from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
 
 
-def _rays(K: np.ndarray, u0: int, v0: int, w: int, h: int) -> np.ndarray:
-    u, v = np.meshgrid(np.arange(u0, u0 + w, dtype=np.float64), np.arange(v0, v0 + h, dtype=np.float64))
+def _rays(K: np.ndarray, u0: int, v0: int, w: int, h: int, stride: int = 1) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(u0, u0 + w, stride, dtype=np.float64), np.arange(v0, v0 + h, stride, dtype=np.float64))
     x = (u - K[0, 2]) / K[0, 0]
     y = (v - K[1, 2]) / K[1, 1]
     return np.stack([x, y, np.ones_like(x)], axis=-1)  # (h, w, 3), z = 1 so ray parameter = depth
@@ -24,7 +24,8 @@ def _rays(K: np.ndarray, u0: int, v0: int, w: int, h: int) -> np.ndarray:
 class RaycastRenderer:
     """Depth of one or several CAD models (mm, object frame) seen by a pinhole camera."""
 
-    def __init__(self):
+    def __init__(self, max_faces: int | None = None):
+        self.max_faces = max_faces  # decimate meshes above this (fast scoring); None = exact meshes
         self._meshes: dict = {}
         self._scenes: dict = {}
 
@@ -32,6 +33,8 @@ class RaycastRenderer:
         key = model.obj_id if key is None else key
         if key in self._meshes:
             return
+        if self.max_faces is not None and hasattr(model, "decimated") and len(model.faces) > self.max_faces:
+            model = model.decimated(self.max_faces)
         self._meshes[key] = (np.asarray(model.vertices, np.float32), np.asarray(model.faces, np.uint32))
 
     def _scene(self, key):
@@ -59,8 +62,9 @@ class RaycastRenderer:
             return None
         return int(u0), int(v0), int(u1 - u0 + 1), int(v1 - v0 + 1)
 
-    def render_depth_roi(self, key, pose: Pose, camera: Camera, roi=None):
-        """Depth (h, w) float32 of one model inside ``roi`` = (u0, v0, w, h) (default: its projected box).
+    def render_depth_roi(self, key, pose: Pose, camera: Camera, roi=None, stride: int = 1):
+        """Depth (h, w) float32 of one model inside ``roi`` = (u0, v0, w, h) (default: its projected box),
+        every ``stride``-th pixel (shape ``ceil(h / stride), ceil(w / stride)``).
         Returns (depth, roi); depth is None when the model is off-image."""
         import open3d as o3d
 
@@ -68,13 +72,15 @@ class RaycastRenderer:
         if roi is None:
             return None, None
         u0, v0, w, h = roi
-        d_cam = _rays(camera.K, u0, v0, w, h).reshape(-1, 3)
+        d_cam = _rays(camera.K, u0, v0, w, h, stride)
+        hh, ww = d_cam.shape[:2]
+        d_cam = d_cam.reshape(-1, 3)
         Rt = pose.R.T
         d_obj = d_cam @ Rt.T  # R^T d
         o_obj = -Rt @ pose.t
         rays = np.concatenate([np.broadcast_to(o_obj, d_obj.shape), d_obj], axis=1).astype(np.float32)
         hit = self._scene(key).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        depth = np.where(np.isfinite(hit), hit, 0.0).astype(np.float32).reshape(h, w)
+        depth = np.where(np.isfinite(hit), hit, 0.0).astype(np.float32).reshape(hh, ww)
         return depth, roi
 
     def render_depth(self, key, pose: Pose, camera: Camera) -> np.ndarray:

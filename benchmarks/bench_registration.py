@@ -1,0 +1,210 @@
+"""Benchmark of the depth-based registration estimator (seed 004).
+
+    .venv/bin/python benchmarks/bench_registration.py synth [--scenes 12]   # recall vs visibility, errors, time
+    .venv/bin/python benchmarks/bench_registration.py lmo                   # the real LM-O frame with depth
+
+``synth``: synthetic RGB-D table scenes (``registration_synth.make_scene``: LM-O CAD models, 1 mm @ 1 m
+Gaussian noise growing with z^2, 2 % random + 50 % edge dropouts), visible masks from the instance map (GT-derived,
+i.e. perfect instance segmentation). Runs our estimator and a plain Open3D baseline (full-model FPFH at
+0.02 d voxels, RANSAC 100k iterations / 0.999, point-to-plane ICP) on the same masks in the same run.
+``lmo``: test/000002 image 3 of ../shared/data/lmo: mask-free (honest default) and, labelled ORACLE, with masks
+derived from the GT poses (no mask folders exist in that dataset).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "src"))
+
+from partpose.data.catalog import Catalog  # noqa: E402
+from partpose.estimators.depth import DepthFrame, depth_to_cloud  # noqa: E402
+from partpose.estimators.registration import (  # noqa: E402
+    FeatureConfig,
+    FpfhRansac,
+    FpfhRansacConfig,
+    Icp,
+    IcpConfig,
+    RegistrationConfig,
+    RegistrationEstimator,
+    make_point_set,
+    model_surface_points,
+)
+from partpose.estimators.registration_render import RaycastRenderer  # noqa: E402
+from partpose.estimators.registration_synth import make_scene  # noqa: E402
+from partpose.geometry.rotations import rotation_angle_deg  # noqa: E402
+
+LMO = REPO.parent / "shared" / "data" / "lmo"
+
+
+def add_s(est, gt, model) -> float:
+    """ADD (ADD-S for symmetric models), mm."""
+    pts = np.asarray(model.vertices[:: max(1, len(model.vertices) // 3000)], np.float64)
+    pe, pg = est.apply(pts), gt.apply(pts)
+    if model.symmetric:
+        from scipy.spatial import cKDTree
+
+        return float(cKDTree(pe).query(pg)[0].mean())
+    return float(np.linalg.norm(pe - pg, axis=1).mean())
+
+
+def rot_err_sym(est, gt, model) -> float:
+    syms = model.symmetries if model.symmetric else [None]
+    errs = [rotation_angle_deg(est.R, gt.R if s is None else (gt @ s).R) for s in syms]
+    return float(min(errs))
+
+
+class PlainBaseline:
+    """Plain Open3D FPFH + RANSAC + point-to-plane ICP (the tutorial recipe), full model, voxel 0.02 d."""
+
+    def __init__(self, catalog):
+        self.catalog = catalog
+        self._m = {}
+
+    def run(self, frame, obj_id, mask):
+        m = self.catalog[obj_id]
+        vox = max(0.02 * m.diameter, 1.5)
+        if obj_id not in self._m:
+            self._m[obj_id] = make_point_set(*model_surface_points(m, 30000), FeatureConfig(vox))
+        t0 = time.perf_counter()
+        pts = np.asarray(depth_to_cloud(frame.depth, frame.camera, mask, normals=False).points)
+        tgt = make_point_set(pts, None, FeatureConfig(vox))
+        r = FpfhRansac(FpfhRansacConfig(max_iterations=100000, confidence=0.999)).run(self._m[obj_id], tgt, vox)
+        p = Icp(IcpConfig(distances_factor=(0.4,), iterations=(30,), tukey_factor=0)).run(
+            self._m[obj_id], tgt, r.transformation, vox).transformation
+        return p, time.perf_counter() - t0
+
+
+def bench_synth(n_scenes: int, per_scene: int, seed: int, baseline: bool) -> None:
+    cat = Catalog.from_dir(LMO / "models")
+    models = [cat[o] for o in cat]
+    est = RegistrationEstimator(cat, RegistrationConfig())
+    base = PlainBaseline(cat)
+    gt_renderer = RaycastRenderer()  # exact meshes for the synthetic ground truth
+    t0 = time.perf_counter()
+    for o in cat:  # one-off per model: surface sampling, FPFH, view templates
+        est._model(o)
+        if est.config.use_view_selection:
+            est.views.templates(o, cat[o].diameter)
+    print(f"one-off model preparation (FPFH + {est.config.views.n_views * est.config.views.n_inplane} view templates "
+          f"per model): {(time.perf_counter() - t0) / len(cat):.2f} s per model")
+    rng = np.random.default_rng(seed)
+    rows = []
+    for s in range(n_scenes):
+        sc = make_scene(models, rng, per_scene, renderer=gt_renderer)
+        frame = DepthFrame(sc.depth, sc.camera)
+        for oid, gt, mk, vis in zip(sc.obj_ids, sc.poses, sc.masks, sc.visib):
+            if np.count_nonzero(mk & (sc.depth > 0)) < 50:
+                continue
+            m = cat[oid]
+            e = est.estimate_masked(frame, oid, mk)
+            row = dict(scene=s, obj=oid, vis=vis, err=add_s(e.cam_from_obj, gt, m), d=m.diameter, t=e.time,
+                       te=float(np.linalg.norm(e.cam_from_obj.t - gt.t)), re=rot_err_sym(e.cam_from_obj, gt, m),
+                       score=e.score)
+            if baseline:
+                pb, tb = base.run(frame, oid, mk)
+                row.update(berr=add_s(pb, gt, m), bt=tb)
+            rows.append(row)
+            print(f"scene {s:2d} obj {oid:2d} visib {vis:.2f}  ADD(-S) {row['err']:7.2f} mm ({row['err'] / m.diameter:.3f} d)"
+                  f"  score {e.score:.2f}  {e.time:.2f} s" + (f"  | baseline {row['berr']:7.2f} mm {tb:.2f} s" if baseline else ""),
+                  flush=True)
+    ok = lambda r, k="err": r[k] < 0.1 * r["d"]  # noqa: E731
+    print("\nADD(-S) < 0.1 d recall against visibility (synthetic, GT visible masks):")
+    for lo, hi in ((0.0, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 1.01)):
+        sel = [r for r in rows if lo <= r["vis"] < hi]
+        if sel:
+            line = f"  visib [{lo:.1f}, {min(hi, 1):.1f}): n={len(sel):3d}  ours {np.mean([ok(r) for r in sel]):.3f}"
+            if baseline:
+                line += f"  baseline {np.mean([ok(r, 'berr') for r in sel]):.3f}"
+            print(line)
+    sel = [r for r in rows if r["vis"] > 0.7]
+    if sel:
+        print(f"visib > 0.7: recall {np.mean([ok(r) for r in sel]):.3f} (n={len(sel)}), median ADD(-S) "
+              f"{np.median([r['err'] for r in sel]):.2f} mm, median t err {np.median([r['te'] for r in sel]):.2f} mm, "
+              f"median R err {np.median([r['re'] for r in sel]):.2f} deg")
+    print(f"time per object: ours {np.mean([r['t'] for r in rows]):.3f} s (median {np.median([r['t'] for r in rows]):.3f})"
+          + (f", plain Open3D baseline {np.mean([r['bt'] for r in rows]):.3f} s (median {np.median([r['bt'] for r in rows]):.3f}),"
+             f" baseline recall all {np.mean([ok(r, 'berr') for r in rows]):.3f} vs ours {np.mean([ok(r) for r in rows]):.3f}"
+             if baseline else ""))
+
+
+def oracle_masks(est, frame, gts, cat):
+    """Visible masks derived from the GT poses (ORACLE): rendered silhouette where observed depth agrees."""
+    masks = []
+    full = None
+    depth, inst = None, None
+    items = [(g.obj_id, g.cam_from_obj) for g in gts]
+    for g in gts:
+        est.renderer.add_model(cat[g.obj_id], g.obj_id)
+    depth, inst = est.renderer.render_scene(items, frame.camera)
+    for i in range(len(gts)):
+        mk = (inst == i) & (np.abs(frame.depth - depth) < 20.0) & (frame.depth > 0)
+        masks.append(mk)
+    del full
+    return masks
+
+
+def bench_lmo(oracle: bool) -> None:
+    from partpose.data.bop import BopDataset
+
+    ds = BopDataset(LMO)
+    cat = Catalog.from_dir(ds.models_dir)
+    frame = DepthFrame(ds.depth(2, 3), ds.camera(2, 3))
+    gts = ds.gt(2, 3)
+    est = RegistrationEstimator(cat, RegistrationConfig())
+    t0 = time.perf_counter()
+    res = est.estimate(frame, obj_ids=[g.obj_id for g in gts])
+    print(f"LM-O test/000002 image 3, MASK-FREE (plane removal + crop search), {time.perf_counter() - t0:.1f} s total")
+    n_ok = 0
+    for g in gts:
+        m = cat[g.obj_id]
+        e = res.best(g.obj_id)
+        err = add_s(e.cam_from_obj, g.cam_from_obj, m)
+        n_ok += err < 0.1 * m.diameter
+        print(f"  obj {g.obj_id:2d} visib {g.info['visib_fract']:.2f}  ADD(-S) {err:7.1f} mm = {err / m.diameter:.3f} d  "
+              f"{'OK ' if err < 0.1 * m.diameter else 'bad'} score {e.score:.2f} (fit {e.fit:.2f}, cov {e.coverage:.2f})")
+    print(f"  -> {n_ok}/{len(gts)} within ADD(-S) 0.1 d (mask-free)")
+    if oracle:
+        masks = oracle_masks(est, frame, gts, cat)
+        n_ok = 0
+        print("LM-O image 3 with ORACLE masks (derived from GT poses; not a fair result):")
+        for g, mk in zip(gts, masks):
+            m = cat[g.obj_id]
+            if mk.sum() < 30:
+                print(f"  obj {g.obj_id:2d} oracle mask has no depth")
+                continue
+            e = est.estimate_masked(frame, g.obj_id, mk)
+            err = add_s(e.cam_from_obj, g.cam_from_obj, m)
+            n_ok += err < 0.1 * m.diameter
+            print(f"  obj {g.obj_id:2d} visib {g.info['visib_fract']:.2f}  ADD(-S) {err:7.1f} mm = {err / m.diameter:.3f} d "
+                  f" {'OK ' if err < 0.1 * m.diameter else 'bad'} score {e.score:.2f}  {e.time:.2f} s ({e.source})")
+        print(f"  -> {n_ok}/{len(gts)} within ADD(-S) 0.1 d (ORACLE masks)")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("what", choices=["synth", "lmo"])
+    ap.add_argument("--scenes", type=int, default=12)
+    ap.add_argument("--per-scene", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--no-oracle", action="store_true")
+    a = ap.parse_args()
+    if not (LMO / "models").is_dir():
+        print(f"{LMO} not found")
+        return 1
+    if a.what == "synth":
+        bench_synth(a.scenes, a.per_scene, a.seed, not a.no_baseline)
+    else:
+        bench_lmo(not a.no_oracle)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

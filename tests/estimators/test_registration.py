@@ -1,0 +1,114 @@
+import numpy as np
+import pytest
+import trimesh
+
+from partpose.data.catalog import ObjectModel, compute_model_info
+from partpose.errors import InputError
+from partpose.estimators.depth import DepthFrame
+from partpose.estimators.registration import (
+    RegistrationConfig,
+    RegistrationEstimator,
+    ViewSelectionConfig,
+    shape_nms,
+)
+from partpose.estimators.registration_synth import NoiseConfig, make_scene
+
+
+def _l_part(obj_id=1) -> ObjectModel:
+    """An asymmetric L-shaped bracket with a boss (~90 mm), so that its pose is unique."""
+    a = trimesh.creation.box((80, 30, 20))
+    b = trimesh.creation.box((20, 30, 60))
+    b.apply_translation((30, 0, 20))
+    c = trimesh.creation.cylinder(radius=8, height=20)
+    c.apply_translation((-25, 0, 18))
+    m = trimesh.util.concatenate([a, b, c])
+    v = np.asarray(m.vertices, np.float32)
+    return ObjectModel(obj_id, v, np.asarray(m.faces, np.int32), np.asarray(m.vertex_normals, np.float32),
+                       info=compute_model_info(v))
+
+
+class _Catalog(dict):
+    @property
+    def obj_ids(self):
+        return sorted(self)
+
+
+def _add(a, b, pts):
+    return float(np.linalg.norm(a.apply(pts) - b.apply(pts), axis=1).mean())
+
+
+@pytest.fixture(scope="module")
+def setup():
+    part = _l_part()
+    cat = _Catalog({1: part})
+    cfg = RegistrationConfig(views=ViewSelectionConfig(n_views=60, n_inplane=8), ransac_restarts=3, refine_top=5)
+    est = RegistrationEstimator(cat, cfg)
+    return part, cat, est
+
+
+def test_masked_registration_on_noisy_synthetic_rgbd(setup):
+    part, cat, est = setup
+    rng = np.random.default_rng(3)
+    ok, n = 0, 0
+    for _ in range(3):
+        sc = make_scene([part], rng, n_objects=2, distance_mm=600, spread_mm=80, noise=NoiseConfig(sigma_mm=1.0))
+        frame = DepthFrame(sc.depth, sc.camera)
+        res = est.estimate(frame, masks=sc.masks, mask_obj_ids=sc.obj_ids)
+        for e, gt, v in zip(res, sc.poses, sc.visib):
+            if v < 0.7:
+                continue
+            n += 1
+            err = _add(e.cam_from_obj, gt, part.vertices)
+            ok += err < 0.1 * part.diameter
+            if err < 0.1 * part.diameter:
+                assert e.score > 0.3
+    assert n >= 2 and ok / n >= 0.8
+
+
+def test_bad_pose_gets_a_low_score(setup):
+    part, cat, est = setup
+    rng = np.random.default_rng(5)
+    sc = make_scene([part], rng, n_objects=1, distance_mm=600)
+    frame = DepthFrame(sc.depth, sc.camera)
+    gt = sc.poses[0]
+    good = est.scorer.score(1, gt, frame.depth, frame.camera, part.diameter)
+    from partpose.geometry.pose import Pose
+    from partpose.geometry.rotations import axis_angle_to_rotmat
+
+    bad = Pose(axis_angle_to_rotmat([0, 0, np.pi / 2]) @ gt.R, gt.t + np.array([40.0, 0, 0]))
+    worse = est.scorer.score(1, bad, frame.depth, frame.camera, part.diameter)
+    assert good.score > 0.6 and worse.score < 0.5 * good.score
+
+
+def test_shape_nms_drops_duplicates():
+    a = np.zeros((20, 20), bool)
+    a[2:10, 2:10] = True
+    b = a.copy()
+    b[2:10, 10] = True  # near-duplicate of a
+    c = np.zeros((20, 20), bool)
+    c[12:18, 12:18] = True
+    assert shape_nms([a, b, c], [0.9, 0.95, 0.5], 0.5) == [1, 2]
+    with pytest.raises(InputError):
+        shape_nms([a], [0.1, 0.2])
+
+
+def test_bad_inputs_are_clear_errors(setup):
+    part, cat, est = setup
+    from partpose.geometry.camera import Camera
+
+    cam = Camera(np.array([[500.0, 0, 31.5], [0, 500.0, 23.5], [0, 0, 1]]), 64, 48)
+    with pytest.raises(InputError, match="all zero"):
+        DepthFrame(np.zeros((48, 64)), cam)
+    with pytest.raises(InputError, match="camera is 64x48"):
+        DepthFrame(np.ones((48, 60)), cam)
+    d = np.zeros((48, 64), np.float32)
+    d[:, :20] = 600
+    frame = DepthFrame(d, cam)
+    m = np.zeros((48, 64), bool)
+    m[:, 40:] = True
+    with pytest.raises(InputError, match="no depth under the mask"):
+        est.estimate(frame, masks=[m], mask_obj_ids=[1])
+    with pytest.raises(InputError, match="obj_id"):
+        est.estimate(frame, masks=[m], mask_obj_ids=[])
+    with pytest.raises(InputError, match="unknown obj_id"):
+        est.estimate(frame, obj_ids=[7])
