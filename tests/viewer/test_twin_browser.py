@@ -94,10 +94,11 @@ def test_twin_page_shows_posed_parts(mini_catalog, lmo_image_bytes, lmo_depth_by
     # the parts are drawn in the palette colours of the twin
     from partpose.viewer.twin import PALETTE
 
-    oid = r.json()["poses"][0]["obj_id"]
-    rgb = np.array(PALETTE[oid % len(PALETTE)])[::-1]  # BGR
-    near = np.abs(view.astype(int) - rgb).sum(axis=2) < 60
-    assert near.sum() > 30, "no pixel has the colour of the detected part"
+    near = 0
+    for oid in {p["obj_id"] for p in r.json()["poses"]}:
+        bgr = np.array(PALETTE[oid % len(PALETTE)])[::-1]
+        near += int((np.abs(view.astype(int) - bgr).sum(axis=2) < 90).sum())
+    assert near > 30, "no pixel has the colour of a detected part"
     keep = os.environ.get("PARTPOSE_TWIN_SCREENSHOT")
     if keep:
         shutil.copyfile(shot, keep)

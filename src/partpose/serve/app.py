@@ -362,7 +362,7 @@ def twin_html(url: str | None, estimator: str) -> str:
     if url is None:
         body = "<p style='padding:2em'>The digital twin is disabled (started with --no-twin).</p>"
     else:
-        body = f"<iframe id='twin' src='{url}' title='partpose digital twin'></iframe>"
+        body = f"<iframe id='twin' src='{html.escape(url, quote=True)}' title='partpose digital twin'></iframe>"
     return f"""<!doctype html>
 <html><head><meta charset="utf-8"><title>partpose digital twin</title>
 <style>html,body{{margin:0;height:100%;font-family:sans-serif;background:#222;color:#ddd}}
