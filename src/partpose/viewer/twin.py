@@ -91,7 +91,7 @@ class DigitalTwin:
         c = world_from_cam.t * MM
         side = np.array([c[0] - look[0], c[1] - look[1], 0.0])
         side = side / max(np.linalg.norm(side), 1e-9)
-        self.server.initial_camera.position = tuple(look + 0.45 * side + np.array([0.45 * side[1], -0.45 * side[0], 0.55]))
+        self.server.initial_camera.position = tuple(look + 0.6 * side + np.array([0.55 * side[1], -0.55 * side[0], 0.75]))
         self.server.initial_camera.look_at = tuple(look)
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
 
