@@ -7,7 +7,7 @@ from pathlib import Path
 
 from partpose.cli.config import arg
 
-HELP = "Render a BOP-format synthetic training set (flying / bin / table scenes, domain randomisation)."
+HELP = "Render a BOP-format synthetic training set (flying / bin / table / cut-and-paste scenes, domain randomisation)."
 
 
 @dataclass(frozen=True)
@@ -16,7 +16,8 @@ class Config:
     out: Path = arg(help="output dataset folder (created; an existing one is resumed)")
     images: int = arg(1000, help="number of images in total (a rerun makes only the missing ones)")
     seed: int = arg(0, help="random seed; the dataset is a function of the seed and the settings")
-    scene: str = arg("flying", help="scene kind", choices=["flying", "bin", "table"])
+    scene: str = arg("flying", help="scene kind (paste: crops pasted on backgrounds, exact poses)",
+                      choices=["flying", "bin", "table", "paste"])
     workers: int = arg(1, help="worker processes on this machine")
     camera: Path | None = arg(None, help="intrinsics JSON (BOP camera.json or cam_K/width/height); default LM-O")
     width: int = arg(0, help="image width (0: the camera's); the intrinsics are scaled")
@@ -30,7 +31,14 @@ class Config:
     depth_noise: bool = arg(False, help="also write depth_noisy/ with consumer RGB-D noise and dropouts")
     rgb_format: str = arg("jpg", help="rgb image format", choices=["jpg", "png"])
     backgrounds: Path | None = arg(None, help="folder of background photos (default: procedural backgrounds)")
-    ray: str | None = arg(None, help="Ray cluster address ('local' or host:port): run the units as Ray tasks")
+    paste_bank: int = arg(16, help="paste: rendered crops per part in the crop bank")
+    paste_scale: str = arg("0.8,1.25", help="paste: scale range MIN,MAX (limited to 0.5 px of label error)")
+    paste_blend: str = arg("none,gaussian,poisson", help="paste: blend modes, chosen per crop")
+    real_crops: Path | None = arg(None, help="paste: JSON list of real crops (rgb, mask, obj_id, cam_K, cam_R_m2c, "
+                                            "cam_t_m2c; see docs/synth.md)")
+    real_fraction: float = arg(0.5, help="paste: fraction of crops taken from --real-crops")
+    ray: str | None = arg(None, help="Ray address: 'local' (start one here), 'auto' (join this machine's cluster "
+                                     "or start one), host:port; --workers = number of Ray actors")
     sheet: bool = arg(True, help="write contact_sheet.png (first images with GT boxes) and print occlusion")
 
 
@@ -46,7 +54,21 @@ def settings_from(config: Config):
         parts_per_scene=config.parts_per_scene, distractors=(0, max(0, config.distractors)),
         render_faces=config.render_faces, stereo_baseline_mm=config.stereo_baseline, depth_noise=config.depth_noise,
         rgb_ext="." + config.rgb_format, backgrounds=str(config.backgrounds) if config.backgrounds else None,
+        paste_bank=config.paste_bank, paste_scale=_pair(config.paste_scale, "--paste-scale"),
+        paste_blends=tuple(b.strip() for b in config.paste_blend.split(",") if b.strip()),
+        real_crops=str(Path(config.real_crops).resolve()) if config.real_crops else None,
+        real_fraction=config.real_fraction,
     )
+
+
+def _pair(text: str, name: str) -> tuple[float, float]:
+    from partpose.errors import InputError
+
+    try:
+        a, b = (float(x) for x in text.split(","))
+    except ValueError:
+        raise InputError(f"{name} must be MIN,MAX, got {text!r}") from None
+    return a, b
 
 
 def main(config: Config) -> int:
@@ -57,12 +79,8 @@ def main(config: Config) -> int:
 
     console = Console()
     settings = settings_from(config)
-    if config.ray:
-        from partpose.errors import InputError
-
-        raise InputError("--ray is not implemented yet; use --workers on one machine (see docs/synth.md)")
-    else:
-        rep = generate(config.models, config.out, config.images, settings, workers=config.workers)
+    rep = generate(config.models, config.out, config.images, settings, workers=config.workers,
+                   ray_address=config.ray)
     console.print(f"made {rep.made} images ({rep.skipped} already there) in {rep.seconds:.1f} s: "
                   f"{rep.images_per_s:.2f} images/s ({rep.steady_images_per_s:.2f} after start-up); "
                   f"model preparation {rep.setup_seconds:.1f} s")

@@ -21,7 +21,9 @@ from partpose.geometry.pose import Pose
 
 #: LM-O / Linemod Kinect intrinsics (the default camera).
 LMO_CAMERA = {"fx": 572.4114, "fy": 573.57043, "cx": 325.2611, "cy": 242.04899, "width": 640, "height": 480}
-SCENES = ("flying", "bin", "table")
+SCENES = ("flying", "bin", "table", "paste")
+#: Settings that exist only for ``scene="paste"`` (left out of other scenes' synth_config.json).
+PASTE_FIELDS = ("paste_bank", "paste_scale", "paste_blends", "real_crops", "real_fraction")
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,13 @@ class SynthSettings:
     rgb_ext: str = ".jpg"
     backgrounds: str | None = None  # folder of photos; else procedural backgrounds
     split: str = "train_synth"
+    # scene "paste": crops per part rendered for the crop bank, scale range, blend modes, real crops (JSON list,
+    # see synth/paste.py load_crops) and the fraction of pastes taken from them
+    paste_bank: int = 16
+    paste_scale: tuple[float, float] = (0.8, 1.25)
+    paste_blends: tuple[str, ...] = ("none", "gaussian", "poisson")
+    real_crops: str | None = None
+    real_fraction: float = 0.5
 
     def validate(self) -> None:
         if self.scene not in SCENES:
@@ -54,6 +63,17 @@ class SynthSettings:
             raise InputError("rgb format must be .jpg or .png")
         if self.views_per_scene <= 0 or self.parts_per_scene <= 0:
             raise InputError("views and parts per scene must be positive")
+        if self.scene == "paste":
+            self.paste_config().validate()
+            if self.stereo_baseline_mm > 0:
+                raise InputError("--scene paste makes no stereo pairs (a pasted crop has no right view)")
+            if self.paste_bank <= 0:
+                raise InputError("--paste-bank must be positive")
+
+    def paste_config(self):
+        from partpose.synth.paste import PasteConfig
+
+        return PasteConfig(scale=tuple(self.paste_scale), blends=tuple(self.paste_blends))
 
     def camera_obj(self) -> Camera:
         cam = Camera.from_dict(self.camera)
@@ -64,12 +84,18 @@ class SynthSettings:
         return cam
 
     def unit_size(self) -> int:
-        return 1 if self.scene == "flying" else self.views_per_scene
+        return 1 if self.scene in ("flying", "paste") else self.views_per_scene
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
         d["distractors"] = list(self.distractors)
         d["distance_mm"] = list(self.distance_mm) if self.distance_mm else None
+        if self.scene != "paste":  # keeps configs of datasets made before paste existed resumable
+            for k in PASTE_FIELDS:
+                d.pop(k)
+        else:
+            d["paste_scale"] = list(self.paste_scale)
+            d["paste_blends"] = list(self.paste_blends)
         return d
 
 
@@ -100,11 +126,12 @@ class Worker:
         self.cam = s.camera_obj()
         self.layout = SplitLayout(spec.out, s.split, s.images_per_scene, rgb_ext=s.rgb_ext)
         self.renderer = Renderer(s.width, s.height)
+        self.sink = None  # dict: collect encoded files instead of writing them (Ray workers)
         self.models = {m.obj_id: m for m in spec.models}
         self.obj_ids = sorted(self.models)
         for m in spec.models:
             self.renderer.add_model(m)
-        for k, m in {**primitive_models(), **(floor_models() if s.scene != "flying" else {})}.items():
+        for k, m in {**primitive_models(), **(floor_models() if s.scene in ("bin", "table") else {})}.items():
             self.renderer.add_model(m, key=k)
         self.floor_keys = [k for k in self.renderer.keys if isinstance(k, str) and k.startswith("_floor")]
         self.diam = {o: float(m.info.get("diameter", 100.0)) for o, m in self.models.items()}
@@ -113,7 +140,16 @@ class Worker:
         self.noise = NoiseBank(s.width, s.height)
         self.rcfg = RandomizationConfig()
         self.physics = None
-        if s.scene != "flying":
+        self.bank: dict = {}
+        self.real: dict = {}
+        if s.scene == "paste":
+            self.paste_cfg = s.paste_config()
+            if s.real_crops:
+                from partpose.synth.paste import load_crops
+
+                for c in load_crops(s.real_crops, self.models):
+                    self.real.setdefault(c.obj_id, []).append(c)
+        if s.scene in ("bin", "table"):
             from partpose.synth.physics import PhysicsScenes
 
             self.physics = PhysicsScenes(spec.hulls)
@@ -217,6 +253,64 @@ class Worker:
         others.append((look["floor"], Cw @ Tf, None))
         return parts, others
 
+    # ---- cut and paste -----------------------------------------------------------------------------
+    def _bank_crop(self, obj_id: int, k: int):
+        """Crop ``k`` of part ``obj_id`` in the crop bank: the part alone at a random rotation and distance on the
+        optical axis, own random lighting (made on first use; a pure function of seed, part and k)."""
+        from partpose.synth.paste import crop_from_render, model_points
+        from partpose.synth.randomize import sample_lighting
+        from partpose.synth.sampling import STREAM_CROP, image_rng, random_rotation
+
+        key = (obj_id, k)
+        if key not in self.bank:
+            rng = image_rng(self.s.seed, obj_id * 1_000_003 + k, STREAM_CROP)
+            R = random_rotation(rng)
+            z = float(rng.uniform(*self.dist))
+            light = sample_lighting(rng, 1, self.rcfg)
+            pts, ctr = model_points(self.models[obj_id])
+            crop = None
+            for _ in range(6):  # too close to fit in the image: farther
+                t = np.array([0.0, 0.0, z]) - R @ ctr
+                out = self.renderer.render([(obj_id, Pose(R, t))], self.cam, rgb=True, depth=True, masks=True,
+                                           lights=light)
+                crop = crop_from_render(obj_id, out.rgb, out.masks_amodal[0], self.cam.K, Pose(R, t), out.depth,
+                                        pts, ctr)
+                if crop is not None:
+                    break
+                z *= 1.4
+            if crop is None:
+                raise InputError(f"part {obj_id} does not fit in a {self.s.width}x{self.s.height} image")
+            self.bank[key] = crop
+        return self.bank[key]
+
+    def paste_image(self, index: int, rng) -> dict:
+        from partpose.synth.backgrounds import background
+        from partpose.synth.paste import paste
+        from partpose.synth.randomize import sensor_depth, sensor_rgb
+
+        s, cam = self.s, self.cam
+        n = int(rng.integers(max(1, s.parts_per_scene // 2), s.parts_per_scene + 1))
+        crops = []
+        for o in rng.choice(self.obj_ids, size=n):
+            o = int(o)
+            real = self.real.get(o)
+            if real and rng.random() < s.real_fraction:
+                crops.append(real[int(rng.integers(len(real)))])
+            else:
+                crops.append(self._bank_crop(o, int(rng.integers(s.paste_bank))))
+        bg = self.photos.sample(rng, s.width, s.height) if self.photos is not None and rng.random() < 0.7 else \
+            background(rng, s.width, s.height)
+        res = paste(bg, crops, cam, rng, self.paste_cfg)
+        rgb = sensor_rgb(res.rgb, rng, self.noise, self.rcfg)
+        extras = {"depth_noisy": sensor_depth(res.depth, rng, self.noise)} if s.depth_noise else {}
+        sid, im = self.layout.ids(index)
+        self.layout.write_image(sid, im, rgb, res.depth, res.masks_amodal, res.masks_visib, extras, sink=self.sink)
+        return {
+            "index": index, "scene_id": sid, "im_id": im, "cam_K": cam.K.tolist(), "width": cam.width,
+            "height": cam.height, "camera_extra": {}, "gt_info": res.gt_info,
+            "instances": [(int(k), p.R.reshape(-1).tolist(), p.t.tolist()) for k, p in res.instances],
+        }
+
     # ---- one image ---------------------------------------------------------------------------------
     def _amodal_full(self, key, pose: Pose, mask: np.ndarray):
         """px_count_all and bbox_obj of a truncated object, from a render in an enlarged image."""
@@ -269,7 +363,7 @@ class Worker:
         if s.depth_noise:
             extras["depth_noisy"] = sensor_depth(out.depth, rng, self.noise)
         sid, im = self.layout.ids(index)
-        self.layout.write_image(sid, im, rgb, out.depth, amodal, visib, extras)
+        self.layout.write_image(sid, im, rgb, out.depth, amodal, visib, extras, sink=self.sink)
         return {
             "index": index, "scene_id": sid, "im_id": im, "cam_K": cam.K.tolist(), "width": cam.width,
             "height": cam.height, "camera_extra": cam_extra, "gt_info": infos,
@@ -281,6 +375,8 @@ class Worker:
         from partpose.synth.sampling import image_rng
 
         recs = []
+        if self.s.scene == "paste":
+            return [self.paste_image(index, image_rng(self.s.seed, index)) for index in todo]
         if self.s.scene == "flying":
             for index in todo:
                 rng = image_rng(self.s.seed, index)
@@ -293,6 +389,16 @@ class Worker:
             parts, others = self._view(rng, bodies, cont, look)
             recs.append(self.render_image(index, rng, parts, others))
         return recs
+
+    def make_unit_files(self, unit: int, todo: list[int]) -> tuple[list[dict], dict]:
+        """Like ``make_unit`` but returns the encoded files ``{path relative to the dataset root: bytes}`` instead
+        of writing them (workers without access to the output folder, e.g. Ray tasks on other machines)."""
+        self.sink = {}
+        try:
+            recs = self.make_unit(unit, todo)
+            return recs, self.sink
+        finally:
+            self.sink = None
 
 
 # ---- worker process plumbing -------------------------------------------------------------------------------
@@ -313,6 +419,82 @@ def _init_worker(spec: WorkerSpec) -> None:
 def _run_unit(job):
     unit, todo = job
     return _WORKER.make_unit(unit, todo)
+
+
+# ---- Ray (scaling past one machine) ----------------------------------------------------------------------------
+class _RayWorker:
+    """A Ray actor holding one Worker (GL context, models) for its lifetime; returns records + encoded files, so
+    the cluster's machines need no shared file system (the driver writes everything)."""
+
+    def __init__(self, spec: WorkerSpec):
+        self.w = Worker(spec)
+
+    def run(self, job):
+        return self.w.make_unit_files(*job)
+
+
+def ray_init(address: str, num_cpus: int):
+    """Connect to Ray: ``local`` starts a private local instance with ``num_cpus`` CPUs; ``auto`` joins the
+    cluster this machine belongs to (``ray start``) or else starts a local one; else ``host:port`` or
+    ``ray://host:port``. Returns True when this call started Ray (the caller shuts it down)."""
+    try:
+        import ray
+    except ImportError:
+        raise InputError("--ray needs Ray: pip install 'ray==2.60.0'") from None
+    if ray.is_initialized():
+        return False
+    kw = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
+    local = dict(num_cpus=max(1, int(num_cpus)), object_store_memory=256 * 1024**2, **kw)
+    if address == "local":
+        ray.init(**local)
+    elif address == "auto":
+        try:
+            ray.init(address="auto", **kw)
+        except ConnectionError:
+            ray.init(**local)
+    else:
+        try:
+            ray.init(address=address, **kw)
+        except (ConnectionError, ValueError) as e:
+            raise InputError(f"could not connect to Ray at {address!r} ({e})") from None
+    return True
+
+
+def _ray_results(spec: WorkerSpec, jobs, address: str, workers: int, out: Path):
+    """Run the units on ``workers`` Ray actors (1 CPU each), at most 2 units in flight per actor; write each
+    unit's files here and yield its records in completion order."""
+    from partpose.synth.writer import write_files
+
+    started = ray_init(address, workers)
+    import ray
+
+    actor_cls = ray.remote(num_cpus=1)(_RayWorker)
+    spec_ref = ray.put(spec)
+    actors = [actor_cls.remote(spec_ref) for _ in range(workers)]
+    todo = iter(jobs)
+    pending = {}
+
+    def submit(actor):
+        job = next(todo, None)
+        if job is not None:
+            pending[actor.run.remote(job)] = actor
+
+    try:
+        for a in actors:
+            submit(a)
+            submit(a)
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            actor = pending.pop(done[0])
+            recs, files = ray.get(done[0])
+            write_files(out, files)
+            submit(actor)
+            yield recs
+    finally:
+        for a in actors:
+            ray.kill(a)
+        if started:
+            ray.shutdown()
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -337,7 +519,7 @@ def prepare_models(models_dir, settings: SynthSettings, units: str = "mm"):
 
     cat = Catalog.from_dir(models_dir, units=units)
     models = [render_copy(cat[o], settings.render_faces) for o in cat.obj_ids]
-    hulls = {m.obj_id: convex_hull_m(m) for m in models} if settings.scene != "flying" else {}
+    hulls = {m.obj_id: convex_hull_m(m) for m in models} if settings.scene in ("bin", "table") else {}
     return models, hulls
 
 
@@ -354,9 +536,11 @@ def plan(settings: SynthSettings, n_images: int, records) -> list[tuple[int, lis
 
 def generate(models_dir, out, n_images: int, settings: SynthSettings = SynthSettings(), workers: int = 1,
              progress: bool = True, stop_after: int | None = None, flush_every: int = 50,
-             prepared=None) -> SynthReport:
+             prepared=None, ray_address: str | None = None) -> SynthReport:
     """Make (or complete) a dataset of ``n_images`` images in ``out``. ``stop_after``: stop after making that
-    many images (tests of interruption). Returns counts, time and the visible fractions of the new images."""
+    many images (tests of interruption). ``ray_address``: run the units on ``workers`` Ray actors instead of a
+    local process pool (see ``ray_init``); the dataset is the same byte for byte. Returns counts, time and the
+    visible fractions of the new images."""
     from partpose.synth.writer import (
         SceneRecords,
         SplitLayout,
@@ -393,7 +577,9 @@ def generate(models_dir, out, n_images: int, settings: SynthSettings = SynthSett
     spec = WorkerSpec(settings, str(out), models, hulls, str(models_dir))
     workers = max(1, min(int(workers), len(jobs)))
     pool = None
-    if workers == 1:
+    if ray_address:
+        results = _ray_results(spec, jobs, ray_address, workers, out)
+    elif workers == 1:
         _init_worker(spec)
         results = (_run_unit(j) for j in jobs)
     else:
@@ -429,6 +615,8 @@ def generate(models_dir, out, n_images: int, settings: SynthSettings = SynthSett
         if pool is not None:
             pool.terminate()
             pool.join()
+        if ray_address:
+            results.close()
     t_end = time.perf_counter()
     report.seconds = t_end - t_start
     if t0 is not None and report.made > first:

@@ -15,6 +15,7 @@ from partpose.geometry.rotations import look_at_rotmat
 #: Stream tags, so that e.g. the physics of a scene and the look of one of its views never share numbers.
 STREAM_IMAGE = 1
 STREAM_SCENE = 2
+STREAM_CROP = 3  # paste crop bank
 
 
 def image_rng(seed: int, index: int, stream: int = STREAM_IMAGE) -> np.random.Generator:

@@ -39,17 +39,32 @@ def _encode(path: Path, image: np.ndarray, jpeg_quality: int = 95) -> bytes:
     return enc
 
 
-def write_image_fast(path, image: np.ndarray, jpeg_quality: int = 95) -> None:
-    """Atomic image write; PNGs use fast compression (level 1, no filter), JPEGs ``jpeg_quality``."""
+def write_image_fast(path, image: np.ndarray, jpeg_quality: int = 95, sink: dict | None = None) -> None:
+    """Atomic image write; PNGs use fast compression (level 1, no filter), JPEGs ``jpeg_quality``. With ``sink``
+    (a dict) the encoded bytes are stored there under ``path`` instead."""
     path = Path(path)
     enc = _encode(path, image, jpeg_quality)
+    if sink is not None:
+        sink[str(path)] = enc.tobytes()
+        return
     with atomic_path(path) as tmp:
         enc.tofile(str(tmp))
 
 
-def write_depth_fast(path, depth_mm: np.ndarray, depth_scale: float = DEPTH_SCALE) -> None:
+def write_depth_fast(path, depth_mm: np.ndarray, depth_scale: float = DEPTH_SCALE, sink: dict | None = None) -> None:
     d = np.rint(np.asarray(depth_mm, dtype=np.float32) / np.float32(depth_scale))
-    write_image_fast(path, np.clip(d, 0, 65535).astype(np.uint16))
+    write_image_fast(path, np.clip(d, 0, 65535).astype(np.uint16), sink=sink)
+
+
+def write_files(root, files: dict) -> None:
+    """Write ``{path relative to root: bytes}`` (from a ``sink``) atomically, in order (rgb, the completion
+    marker, comes last)."""
+    root = Path(root)
+    for rel, data in files.items():
+        path = root / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(data)
 
 
 class SplitLayout:
@@ -83,22 +98,24 @@ class SplitLayout:
         return out
 
     def write_image(self, scene_id: int, im_id: int, rgb, depth, masks_amodal, masks_visib, extras=None,
-                    jpeg_quality: int = 95) -> None:
+                    jpeg_quality: int = 95, sink: dict | None = None) -> None:
         """Write one image's files atomically. ``extras``: ``{kind: array}`` e.g. ``rgb_right``, ``depth_noisy``
-        (depth-like kinds are stored with DEPTH_SCALE)."""
-        d = self.scene_dir(scene_id)
+        (depth-like kinds are stored with DEPTH_SCALE). ``sink``: collect ``{path relative to the root: bytes}``
+        instead of writing (see ``write_files``)."""
+        rel = Path(self.split) / f"{int(scene_id):06d}"
+        d = rel if sink is not None else self.scene_dir(scene_id)
         name = f"{int(im_id):06d}"
         for g, (ma, mv) in enumerate(zip(masks_amodal, masks_visib)):
-            write_image_fast(d / "mask" / f"{name}_{g:06d}.png", ma.view(np.uint8) * np.uint8(255))
-            write_image_fast(d / "mask_visib" / f"{name}_{g:06d}.png", mv.view(np.uint8) * np.uint8(255))
+            write_image_fast(d / "mask" / f"{name}_{g:06d}.png", ma.view(np.uint8) * np.uint8(255), sink=sink)
+            write_image_fast(d / "mask_visib" / f"{name}_{g:06d}.png", mv.view(np.uint8) * np.uint8(255), sink=sink)
         for kind, arr in (extras or {}).items():
             if kind.startswith("depth"):
-                write_depth_fast(d / kind / (name + ".png"), arr)
+                write_depth_fast(d / kind / (name + ".png"), arr, sink=sink)
             else:
                 write_image_fast(d / kind / (name + (self.rgb_ext if kind.startswith("rgb") else ".png")), arr,
-                                 jpeg_quality)
-        write_depth_fast(d / "depth" / (name + ".png"), depth)
-        write_image_fast(d / "rgb" / (name + self.rgb_ext), rgb, jpeg_quality)  # last: rgb marks completion
+                                 jpeg_quality, sink=sink)
+        write_depth_fast(d / "depth" / (name + ".png"), depth, sink=sink)
+        write_image_fast(d / "rgb" / (name + self.rgb_ext), rgb, jpeg_quality, sink=sink)  # last: marks completion
 
 
 def clean_temporaries(scene_dir: Path) -> int:
