@@ -459,7 +459,7 @@ class RegistrationConfig:
     voxel_max_mm: float = 8.0
     model_points: int = 20000  # surface samples of the CAD model before downsampling
     ransac: FpfhRansacConfig = FpfhRansacConfig(max_iterations=10000)  # global registration per mask/crop
-    ransac_restarts: int = 2  # RANSAC runs (different seeds) per mask
+    ransac_restarts: int = 1  # RANSAC runs (different seeds) per mask
     icp: IcpConfig = IcpConfig()  # refinement
     score: DepthScoreConfig = DepthScoreConfig()  # hypothesis scoring
     views: ViewSelectionConfig = ViewSelectionConfig()  # Algorithm 1 (masked mode)
