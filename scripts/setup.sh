@@ -5,6 +5,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 APT_PKGS="libusb-1.0-0 libegl1 libgl1 libegl-mesa0 libgles2 libgomp1"
+# --dev: headless Chromium + driver for the digital-twin browser test
+[ "${1:-}" = "--dev" ] && APT_PKGS="$APT_PKGS chromium chromium-driver"
 missing=""
 for p in $APT_PKGS; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done
 if [ -n "$missing" ]; then
