@@ -103,16 +103,16 @@ def bench_synth(n_scenes: int, per_scene: int, seed: int, baseline: bool) -> Non
             if np.count_nonzero(mk & (sc.depth > 0)) < 50:
                 continue
             m = cat[oid]
-            e = est.estimate_masked(frame, oid, mk)
-            row = dict(scene=s, obj=oid, vis=vis, err=add_s(e.cam_from_obj, gt, m), d=m.diameter, t=e.time,
-                       te=float(np.linalg.norm(e.cam_from_obj.t - gt.t)), re=rot_err_sym(e.cam_from_obj, gt, m),
-                       score=e.score)
+            r = est.estimate_masked(frame, oid, mk)
+            pose, score, t = r.poses[0], r.scores[0], r.extras[0]["time"]
+            row = dict(scene=s, obj=oid, vis=vis, err=add_s(pose, gt, m), d=m.diameter, t=t,
+                       te=float(np.linalg.norm(pose.t - gt.t)), re=rot_err_sym(pose, gt, m), score=score)
             if baseline:
                 pb, tb = base.run(frame, oid, mk)
                 row.update(berr=add_s(pb, gt, m), bt=tb)
             rows.append(row)
             print(f"scene {s:2d} obj {oid:2d} visib {vis:.2f}  ADD(-S) {row['err']:7.2f} mm ({row['err'] / m.diameter:.3f} d)"
-                  f"  score {e.score:.2f}  {e.time:.2f} s" + (f"  | baseline {row['berr']:7.2f} mm {tb:.2f} s" if baseline else ""),
+                  f"  score {score:.2f}  {t:.2f} s" + (f"  | baseline {row['berr']:7.2f} mm {tb:.2f} s" if baseline else ""),
                   flush=True)
     ok = lambda r, k="err": r[k] < 0.1 * r["d"]  # noqa: E731
     print("\nADD(-S) < 0.1 d recall against visibility (synthetic, GT visible masks):")
@@ -164,11 +164,13 @@ def bench_lmo(oracle: bool) -> None:
     n_ok = 0
     for g in gts:
         m = cat[g.obj_id]
-        e = res.best(g.obj_id)
-        err = add_s(e.cam_from_obj, g.cam_from_obj, m)
+        i = res.best_per_object()[g.obj_id]
+        ex = res.extras[i]
+        err = add_s(res.poses[i], g.cam_from_obj, m)
         n_ok += err < 0.1 * m.diameter
         print(f"  obj {g.obj_id:2d} visib {g.info['visib_fract']:.2f}  ADD(-S) {err:7.1f} mm = {err / m.diameter:.3f} d  "
-              f"{'OK ' if err < 0.1 * m.diameter else 'bad'} score {e.score:.2f} (fit {e.fit:.2f}, cov {e.coverage:.2f})")
+              f"{'OK ' if err < 0.1 * m.diameter else 'bad'} score {res.scores[i]:.2f} (fit {ex['fit']:.2f}, "
+              f"cov {ex['coverage']:.2f}) {ex['time']:.1f} s ({ex['source']})")
     print(f"  -> {n_ok}/{len(gts)} within ADD(-S) 0.1 d (mask-free)")
     if oracle:
         masks = oracle_masks(est, frame, gts, cat)
@@ -179,11 +181,12 @@ def bench_lmo(oracle: bool) -> None:
             if mk.sum() < 30:
                 print(f"  obj {g.obj_id:2d} oracle mask has no depth")
                 continue
-            e = est.estimate_masked(frame, g.obj_id, mk)
-            err = add_s(e.cam_from_obj, g.cam_from_obj, m)
+            r = est.estimate_masked(frame, g.obj_id, mk)
+            err = add_s(r.poses[0], g.cam_from_obj, m)
             n_ok += err < 0.1 * m.diameter
             print(f"  obj {g.obj_id:2d} visib {g.info['visib_fract']:.2f}  ADD(-S) {err:7.1f} mm = {err / m.diameter:.3f} d "
-                  f" {'OK ' if err < 0.1 * m.diameter else 'bad'} score {e.score:.2f}  {e.time:.2f} s ({e.source})")
+                  f" {'OK ' if err < 0.1 * m.diameter else 'bad'} score {r.scores[0]:.2f}  {r.extras[0]['time']:.2f} s "
+                  f"({r.extras[0]['source']})")
         print(f"  -> {n_ok}/{len(gts)} within ADD(-S) 0.1 d (ORACLE masks)")
 
 

@@ -4,6 +4,7 @@ import trimesh
 
 from partpose.data.catalog import ObjectModel, compute_model_info
 from partpose.errors import InputError
+from partpose.estimators.base import PoseEstimates
 from partpose.estimators.depth import DepthFrame
 from partpose.estimators.registration import (
     RegistrationConfig,
@@ -54,14 +55,16 @@ def test_masked_registration_on_noisy_synthetic_rgbd(setup):
         sc = make_scene([part], rng, n_objects=2, distance_mm=600, spread_mm=80, noise=NoiseConfig(sigma_mm=1.0))
         frame = DepthFrame(sc.depth, sc.camera)
         res = est.estimate(frame, masks=sc.masks, mask_obj_ids=sc.obj_ids)
-        for e, gt, v in zip(res, sc.poses, sc.visib):
+        assert isinstance(res, PoseEstimates) and len(res) == len(sc.masks)
+        for (oid, pose, score, extras), gt, v in zip(res, sc.poses, sc.visib):
+            assert oid == 1 and 0.0 <= score <= 1.0 and {"fit", "coverage", "time", "source"} <= set(extras)
             if v < 0.7:
                 continue
             n += 1
-            err = _add(e.cam_from_obj, gt, part.vertices)
+            err = _add(pose, gt, part.vertices)
             ok += err < 0.1 * part.diameter
             if err < 0.1 * part.diameter:
-                assert e.score > 0.3
+                assert score > 0.3
     assert n >= 2 and ok / n >= 0.8
 
 

@@ -20,18 +20,20 @@ Strategies are small objects with frozen dataclass configs (Open3D style): ``Fpf
 ``Icp(cfg).run(src, tgt, init)`` return ``RegistrationResult``. The estimator is
 ``RegistrationEstimator(catalog, config).estimate(frame, obj_ids=..., masks=...) -> PoseEstimates``.
 
-``PoseEstimate`` / ``PoseEstimates`` are defined here until the shared estimator types exist
-(``partpose.estimators.base``); they carry ``obj_id, cam_from_obj, score`` like ``data.results.PoseResult``.
+Results are the shared ``partpose.estimators.base.PoseEstimates`` (poses, obj_ids, scores in [0, 1], extras with
+``fit``, ``coverage``, ``time``, ``source`` per estimate); ``estimate`` takes a ``DepthFrame`` or a
+``base.Observation`` with depth.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from partpose.errors import InputError
+from partpose.estimators.base import Observation, PoseEstimates
 from partpose.estimators.depth import CloudConfig, DepthFrame, check_mask, depth_to_cloud
 from partpose.estimators.registration_render import RaycastRenderer
 from partpose.geometry.camera import Camera
@@ -48,42 +50,6 @@ class RegistrationResult:
     fitness: float = 0.0  # fraction of source points with a target point within the max distance
     inlier_rmse: float = float("inf")  # RMS distance (mm) of those inlier pairs
     n_correspondences: int = 0  # inlier correspondences (RANSAC) / pairs (ICP)
-
-
-@dataclass(frozen=True)
-class PoseEstimate:
-    """One estimated instance. ``score`` in [0, 1] is the depth agreement; ``fit``/``coverage`` its parts."""
-
-    obj_id: int
-    cam_from_obj: Pose
-    score: float
-    fit: float = 0.0  # inliers / (inliers + free-space violations) of the rendered model
-    coverage: float = 0.0  # inliers / rendered pixels
-    time: float = -1.0  # seconds spent on this object
-    source: str = ""  # which hypothesis generator won: "ransac", "view", "crop-ransac"
-
-
-@dataclass
-class PoseEstimates:
-    """The estimates for one image, best first per object (to be unified with ``partpose.estimators.base``)."""
-
-    items: list[PoseEstimate] = field(default_factory=list)
-    time: float = 0.0
-
-    def __iter__(self):
-        return iter(self.items)
-
-    def __len__(self):
-        return len(self.items)
-
-    def best(self, obj_id: int) -> PoseEstimate | None:
-        c = [e for e in self.items if e.obj_id == int(obj_id)]
-        return max(c, key=lambda e: e.score) if c else None
-
-    def to_results(self, scene_id: int, im_id: int):
-        from partpose.data.results import PoseResult
-
-        return [PoseResult(scene_id, im_id, e.obj_id, e.score, e.cam_from_obj, e.time) for e in self.items]
 
 
 # =============================================================================================== point sets
@@ -559,7 +525,7 @@ class RegistrationEstimator:
         return out
 
     # ---- masked mode -------------------------------------------------------------------------------------
-    def estimate_masked(self, frame: DepthFrame, obj_id: int, mask: np.ndarray) -> PoseEstimate:
+    def estimate_masked(self, frame: DepthFrame, obj_id: int, mask: np.ndarray) -> PoseEstimates:
         t0 = time.perf_counter()
         m, vox, model_ps, _ = self._model(obj_id)
         mask = check_mask(mask, frame.depth, name=f"mask of object {obj_id}")
@@ -590,8 +556,7 @@ class RegistrationEstimator:
             p = self.refine(obj_id, p, target, frame, vox)
             cands.append((p, self._score(obj_id, p, frame, m.diameter, mask), src))
         best = max(cands, key=lambda c: c[1].score)
-        return PoseEstimate(obj_id, best[0], best[1].score, best[1].fit, best[1].coverage,
-                            time.perf_counter() - t0, best[2])
+        return _one(obj_id, best[0], best[1], time.perf_counter() - t0, best[2])
 
     # ---- mask-free mode ----------------------------------------------------------------------------------
     def scene_points(self, frame: DepthFrame) -> np.ndarray:
@@ -611,7 +576,7 @@ class RegistrationEstimator:
         del o3d
         return pts
 
-    def estimate_maskfree(self, frame: DepthFrame, obj_id: int, scene_pts: np.ndarray, scene_cache: dict) -> PoseEstimate:
+    def estimate_maskfree(self, frame: DepthFrame, obj_id: int, scene_pts: np.ndarray, scene_cache: dict) -> PoseEstimates:
         t0 = time.perf_counter()
         m, vox, model_ps, _ = self._model(obj_id)
         if vox not in scene_cache:
@@ -619,7 +584,7 @@ class RegistrationEstimator:
         scene = scene_cache[vox]
         P = scene.points
         if len(P) < 10:
-            return PoseEstimate(obj_id, Pose.identity(), 0.0, time=time.perf_counter() - t0)
+            return _one(obj_id, Pose.identity(), None, time.perf_counter() - t0)
         from scipy.spatial import cKDTree
 
         tree = cKDTree(P)
@@ -637,7 +602,7 @@ class RegistrationEstimator:
             s = self._score(obj_id, r.transformation, frame, m.diameter)
             coarse.append((r.transformation, s, "crop-ransac"))
         if not coarse:
-            return PoseEstimate(obj_id, Pose.identity(), 0.0, time=time.perf_counter() - t0)
+            return _one(obj_id, Pose.identity(), None, time.perf_counter() - t0)
         coarse = self._dedupe(obj_id, coarse)[: self.config.top_hypotheses]
         cands = []
         for p, _, src in coarse:
@@ -647,13 +612,12 @@ class RegistrationEstimator:
             p = self.refine(obj_id, p, subset(scene, idx), frame, vox)
             cands.append((p, self._score(obj_id, p, frame, m.diameter), src))
         if not cands:
-            return PoseEstimate(obj_id, coarse[0][0], coarse[0][1].score, time=time.perf_counter() - t0)
+            return _one(obj_id, coarse[0][0], coarse[0][1], time.perf_counter() - t0, coarse[0][2])
         best = max(cands, key=lambda c: c[1].score)
-        return PoseEstimate(obj_id, best[0], best[1].score, best[1].fit, best[1].coverage,
-                            time.perf_counter() - t0, best[2])
+        return _one(obj_id, best[0], best[1], time.perf_counter() - t0, best[2])
 
     # ---- entry point -------------------------------------------------------------------------------------
-    def estimate(self, frame: DepthFrame, obj_ids=None, masks=None, mask_obj_ids=None, mask_scores=None) -> PoseEstimates:
+    def estimate(self, frame: DepthFrame | Observation, obj_ids=None, masks=None, mask_obj_ids=None, mask_scores=None) -> PoseEstimates:
         """Estimate poses in one frame.
 
         With ``masks`` (list of (H, W) bool), ``mask_obj_ids`` (one obj_id per mask) and optional ``mask_scores``:
@@ -661,6 +625,7 @@ class RegistrationEstimator:
         ``obj_ids`` (default: the whole catalog), one instance each.
         """
         t0 = time.perf_counter()
+        frame = as_depth_frame(frame)
         out = PoseEstimates()
         if masks is not None and len(masks):
             if mask_obj_ids is None or len(mask_obj_ids) != len(masks):
@@ -672,7 +637,7 @@ class RegistrationEstimator:
                 ii = [i for i, o in enumerate(mask_obj_ids) if int(o) == oid]
                 keep += [ii[k] for k in shape_nms([masks[i] for i in ii], scores[ii], self.config.nms_iou)]
             for i in sorted(keep):
-                out.items.append(self.estimate_masked(frame, int(mask_obj_ids[i]), masks[i]))
+                _extend(out, self.estimate_masked(frame, int(mask_obj_ids[i]), masks[i]))
         else:
             ids = list(self.catalog.obj_ids) if obj_ids is None else [int(o) for o in obj_ids]
             for oid in ids:
@@ -681,9 +646,34 @@ class RegistrationEstimator:
             scene = self.scene_points(frame)
             cache: dict = {}
             for oid in ids:
-                out.items.append(self.estimate_maskfree(frame, oid, scene, cache))
-        out.time = time.perf_counter() - t0
+                _extend(out, self.estimate_maskfree(frame, oid, scene, cache))
+        out.timings["total"] = time.perf_counter() - t0
         return out
+
+
+def as_depth_frame(obs) -> DepthFrame:
+    """A ``DepthFrame``, or a ``base.Observation`` with depth (mm) -> validated ``DepthFrame``."""
+    if isinstance(obs, DepthFrame):
+        return obs
+    if isinstance(obs, Observation):
+        if obs.depth is None:
+            raise InputError("the registration estimator needs depth: the observation has none")
+        return DepthFrame(obs.depth, obs.camera, obs.image)
+    raise InputError(f"expected a DepthFrame or an Observation with depth, got {type(obs).__name__}")
+
+
+def _one(obj_id: int, pose: Pose, ds, seconds: float, source: str = "") -> PoseEstimates:
+    """One estimate; ``ds`` a DepthScore (or None: score 0)."""
+    score, fit, cov = (0.0, 0.0, 0.0) if ds is None else (ds.score, ds.fit, ds.coverage)
+    return PoseEstimates([pose], [int(obj_id)], [float(score)],
+                         [dict(fit=float(fit), coverage=float(cov), time=float(seconds), source=source)])
+
+
+def _extend(out: PoseEstimates, more: PoseEstimates) -> None:
+    out.poses += more.poses
+    out.obj_ids += more.obj_ids
+    out.scores += more.scores
+    out.extras += more.extras
 
 
 def _remove_outliers(pts: np.ndarray, diameter: float) -> np.ndarray:
@@ -728,8 +718,8 @@ def predict_dataset(dataset_dir, out_csv, split: str = "test", config: Registrat
             continue
         frame = DepthFrame(ds.depth(sid, im), ds.camera(sid, im))
         res = est.estimate(frame, obj_ids=sorted(set(oids)))
-        rows += res.to_results(sid, im)
-        log(f"scene {sid} image {im}: {len(res)} poses in {res.time:.1f} s")
+        rows += res.to_results(sid, im, res.timings["total"])
+        log(f"scene {sid} image {im}: {len(res)} poses in {res.timings['total']:.1f} s")
     if not rows:
         raise InputError(f"{dataset_dir}: no target image has a depth file")
     write_results_csv(out_csv, rows)
