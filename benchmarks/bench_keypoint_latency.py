@@ -1,0 +1,71 @@
+"""CPU latency of the keypoint-voting estimator on one 640x480 LM-O image (all 8 objects):
+network, instance separation, RANSAC voting, PnP, total. Target: <= 300 ms on the 2-core dev machine.
+
+    .venv/bin/python benchmarks/bench_keypoint_latency.py [--weights W] [--threads 2] [--repeats 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+LMO = REPO.parent / "shared" / "data" / "lmo"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--weights", default="", help="weights file (default: the shipped model)")
+    ap.add_argument("--dataset", default=str(LMO))
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--images", type=int, default=3, help="distinct LM-O images to cycle through")
+    args = ap.parse_args()
+
+    import os
+
+    import numpy as np
+    import torch
+
+    from partpose.data.bop import BopDataset
+    from partpose.estimators.base import Observation
+    from partpose.estimators.keypoint import DEFAULT_WEIGHTS, KeypointPoseEstimator
+
+    torch.set_num_threads(args.threads)
+    est = KeypointPoseEstimator.from_weights(args.weights or DEFAULT_WEIGHTS)
+    ds = BopDataset(args.dataset, "test")
+    sid = ds.scene_ids()[0]
+    ims = ds.image_ids(sid)[: args.images]
+    obs = [Observation(ds.rgb(sid, i), ds.camera(sid, i)) for i in ims]
+    for o in obs:  # warm-up
+        est.estimate(o)
+    rec = {k: [] for k in ("network", "instances", "voting", "pnp", "total")}
+    n_est = []
+    for r in range(args.repeats):
+        o = obs[r % len(obs)]
+        t0 = time.perf_counter()
+        res = est.estimate(o)
+        wall = time.perf_counter() - t0
+        for k in rec:
+            rec[k].append(1000 * (res.timings[k] if k != "total" else wall))
+        n_est.append(len(res))
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    h, w = obs[0].image.shape[:2]
+    cfg = est.model.config
+    print(f"keypoint estimator latency, {w}x{h} image, network input {round(w * cfg.input_scale)}x"
+          f"{round(h * cfg.input_scale)} ({cfg.name}), {est.model.n_obj} objects, torch {torch.__version__}, "
+          f"{args.threads} threads, {platform.processor() or platform.machine()}, load avg {load:.1f}")
+    print(f"{'stage':<10} {'median ms':>10} {'p90 ms':>8}")
+    for k, v in rec.items():
+        print(f"{k:<10} {statistics.median(v):>10.1f} {np.percentile(v, 90):>8.1f}")
+    print(f"estimates per image: {statistics.mean(n_est):.1f} (repeats {args.repeats})")
+    total = statistics.median(rec["total"])
+    print(f"target <= 300 ms: {'PASS' if total <= 300 else 'FAIL'} ({total:.0f} ms)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,157 @@
+"""``partpose predict``: poses from RGB images with the keypoint-voting network.
+
+- ``partpose predict --dataset DIR --out results.csv``: BOP results CSV over the dataset's test targets.
+- ``partpose predict --image IMG --camera CAMERA.json --out OUT_DIR``: ``poses.json`` + ``overlay.png`` (the posed
+  models drawn on the image).
+
+``--weights`` defaults to the model shipped in the repository (8 LM-O objects, trained on renders only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from partpose.cli.config import arg
+
+HELP = "Estimate part poses from RGB with the keypoint network: a BOP dataset -> results CSV, or one image -> JSON + overlay."
+
+
+@dataclass(frozen=True)
+class Config:
+    out: Path = arg(help="results CSV (with --dataset) or an output folder (with --image)")
+    dataset: str = arg("", help="BOP dataset folder: predict every test target image")
+    image: str = arg("", help="one RGB image (PNG/JPEG)")
+    camera: str = arg("", help="camera JSON for --image ({cam_K, width, height} or BOP camera.json)")
+    weights: str = arg("", help="weights file (default: the shipped LM-O model)")
+    split: str = arg("test", help="dataset split folder")
+    models: str = arg("", help="models folder for the overlay (default: DATASET/models or the LM-O models)")
+    min_score: float = arg(0.0, help="drop estimates scoring below this")
+    threads: int = arg(2, help="torch CPU threads")
+    pnp: str = arg("epnp", help="PnP inside RANSAC", choices=["epnp", "sqpnp"])
+
+
+def _draw_overlay(image, est, camera, catalog, keypoints):
+    import cv2
+    import numpy as np
+
+    from partpose.geometry.camera import project_points
+
+    out = image.copy()
+    palette = [(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48), (145, 30, 180),
+               (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212)]
+    layer = out.copy()
+    order = np.argsort(np.asarray(est.scores))
+    for i in order:
+        oid, pose, score = est.obj_ids[i], est.poses[i], est.scores[i]
+        col = palette[oid % len(palette)]
+        if catalog is not None and oid in catalog:
+            m = catalog[oid]
+            v = m.vertices
+            f = m.faces
+            if len(f) > 4000:
+                f = f[np.random.default_rng(0).choice(len(f), 4000, replace=False)]
+            z = pose.apply(v)[:, 2]
+            if np.all(z > 1):
+                uv = project_points(v, pose, camera)
+                tri = np.round(uv[f] * 4).astype(np.int32)
+                for t in tri:
+                    cv2.fillConvexPoly(layer, t, col, lineType=cv2.LINE_AA, shift=2)
+        kp = project_points(keypoints[oid], pose, camera)
+        for p in kp:
+            if np.all(np.isfinite(p)):
+                cv2.circle(out, (int(round(p[0])), int(round(p[1]))), 3, col, -1, lineType=cv2.LINE_AA)
+        c = kp[-1]
+        if np.all(np.isfinite(c)):
+            cv2.putText(out, f"{oid}:{score:.2f}", (int(c[0]) + 5, int(c[1]) - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                        (255, 255, 255), 1, cv2.LINE_AA)
+    return cv2.addWeighted(layer, 0.45, out, 0.55, 0)
+
+
+def main(config: Config) -> int:
+    import json
+    import time
+
+    import numpy as np
+    import torch
+
+    from partpose.data.io import read_image, write_image_atomic, write_json_atomic
+    from partpose.errors import InputError
+    from partpose.estimators.keypoint import DEFAULT_WEIGHTS, KeypointPoseEstimator, VotingConfig
+
+    if bool(config.dataset) == bool(config.image):
+        raise InputError("give exactly one of --dataset DIR or --image IMG")
+    torch.set_num_threads(max(int(config.threads), 1))
+    weights = Path(config.weights) if config.weights else DEFAULT_WEIGHTS
+    est = KeypointPoseEstimator.from_weights(weights, VotingConfig(pnp=config.pnp))
+
+    if config.dataset:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        from partpose.data.results import write_results_csv
+        from partpose.train.deveval import predict_dataset
+
+        out = Path(config.out)
+        if out.suffix.lower() != ".csv":
+            raise InputError(f"{out}: with --dataset, --out must be a .csv file")
+        with Progress(TextColumn("predict"), BarColumn(), MofNCompleteColumn(), TextColumn("images"),
+                      TimeElapsedColumn(), transient=False) as bar:
+            task = bar.add_task("predict", total=None)
+            rows, times = predict_dataset(est, config.dataset, split=config.split,
+                                          progress=lambda d, t: bar.update(task, completed=d, total=t))
+        rows = [r for r in rows if r.score >= config.min_score]
+        write_results_csv(out, rows)
+        if times:
+            keys = ("network", "instances", "voting", "pnp", "total")
+            mean = {k: 1000 * float(np.mean([t[k] for t in times])) for k in keys}
+            print("mean ms per image: " + ", ".join(f"{k} {v:.0f}" for k, v in mean.items()))
+        print(f"wrote {len(rows)} estimates for {len(times)} images to {out}")
+        return 0
+
+    from partpose.data.catalog import Catalog
+    from partpose.estimators.base import Observation
+    from partpose.geometry.camera import Camera
+
+    if not config.camera:
+        raise InputError("--image needs --camera CAMERA.json")
+    image = read_image(config.image, "color")
+    camera = Camera.from_json(config.camera)
+    if (camera.width, camera.height) != (image.shape[1], image.shape[0]):
+        sx, sy = image.shape[1] / camera.width, image.shape[0] / camera.height
+        if abs(sx - sy) > 1e-3:
+            raise InputError(f"{config.image} is {image.shape[1]}x{image.shape[0]} but the camera is "
+                             f"{camera.width}x{camera.height} (different aspect)")
+        camera = camera.scaled(sx, sy)
+    t0 = time.perf_counter()
+    res = est.estimate(Observation(image, camera))
+    dt = time.perf_counter() - t0
+    keep = [i for i in range(len(res)) if res.scores[i] >= config.min_score]
+    for name in ("poses", "obj_ids", "scores", "extras"):
+        setattr(res, name, [getattr(res, name)[i] for i in keep])
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    catalog = None
+    models = Path(config.models) if config.models else None
+    if models is None:
+        for cand in (Path(config.image).resolve().parents[3] / "models" if len(Path(config.image).resolve().parents) > 3
+                     else None, Path(__file__).resolve().parents[4] / "shared" / "data" / "lmo" / "models"):
+            if cand is not None and cand.is_dir():
+                models = cand
+                break
+    if models is not None and models.is_dir():
+        try:
+            catalog = Catalog.from_dir(models)
+        except InputError:
+            catalog = None
+    doc = {"image": str(config.image), "camera": camera.to_dict(), "weights": str(weights), "time_s": dt,
+           "timings_s": res.timings,
+           "poses": [{"obj_id": int(o), "score": float(s), "cam_from_obj": p.to_list16(),
+                      "R": p.R.reshape(-1).tolist(), "t_mm": p.t.tolist(),
+                      "keypoints_2d": np.asarray(e["keypoints_2d"]).tolist()}
+                     for o, p, s, e in zip(res.obj_ids, res.poses, res.scores, res.extras)]}
+    write_json_atomic(out / "poses.json", doc)
+    write_image_atomic(out / "overlay.png", _draw_overlay(image, res, camera, catalog, est.keypoints))
+    print(json.dumps({"n_poses": len(res), "time_ms": round(1000 * dt, 1), "out": str(out)}))
+    for o, p, s in sorted(zip(res.obj_ids, res.poses, res.scores), key=lambda x: -x[2]):
+        print(f"  obj {o:3d}  score {s:.3f}  t_mm {np.round(p.t, 1).tolist()}")
+    return 0

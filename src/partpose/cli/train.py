@@ -1,0 +1,65 @@
+"""``partpose train --data SYNTH_DIR --out RUN_DIR [--config PRESET]``: train the keypoint-voting network on
+BOP-format synthetic renders (``partpose synth``). Resumes from RUN_DIR/last.pt when present."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from partpose.cli.config import arg
+
+HELP = "Train the PVNet-style keypoint network on synthetic BOP data (CPU default; AMP on GPU; torchrun for DDP)."
+
+
+@dataclass(frozen=True)
+class Config:
+    data: Path = arg(help="BOP dataset folder from `partpose synth` (with models/ and the train split)")
+    out: Path = arg(help="run folder: last.pt (resume), weights_*.pt, metrics.jsonl")
+    config: str = arg("lite0", help="model preset: lite0, lite0_cbam, lite0_gates, lite0_cbam_gates, resnet18, "
+                                   "resnet18_cbam")
+    models: str = arg("", help="models folder (default: DATA/models)")
+    split: str = arg("train_synth", help="training split folder inside DATA")
+    batch_size: int = arg(8, help="images per step (per process)")
+    max_images: int = arg(40000, help="training length in images seen (sets the cosine LR schedule)")
+    lr: float = arg(1e-3, help="peak learning rate (AdamW)")
+    workers: int = arg(1, help="data-loading worker processes")
+    threads: int = arg(1, help="torch CPU threads (1 is fastest on a busy shared CPU)")
+    ckpt_every_s: float = arg(300.0, help="seconds between checkpoints")
+    dev_data: str = arg("", help="BOP dataset whose test split gives the learning curve (never trained on)")
+    dev_every_images: int = arg(4000, help="images between dev evaluations (0: never)")
+    device: str = arg("auto", help="auto, cpu, cuda, cuda:1 ...")
+    crop: str = arg("", help="training crop W,H in pixels, multiples of 32 (default: the preset's, 160,128)")
+    input_scale: float = arg(0.0, help="image resize factor for the network (default: the preset's)")
+    seed: int = arg(0, help="random seed")
+    limit_images: int = arg(0, help="train on the first N images only, fixed list (equal-budget comparisons)")
+    progress: bool = arg(True, help="show a progress bar")
+
+
+def main(config: Config) -> int:
+    from partpose.errors import InputError
+    from partpose.models.pvnet import get_preset
+    from partpose.train.loop import TrainConfig, train
+
+    get_preset(config.config)
+    if not Path(config.data).is_dir():
+        raise InputError(f"{config.data}: data folder not found")
+    overrides = {}
+    if config.crop:
+        try:
+            crop = tuple(int(c) for c in config.crop.replace("x", ",").split(","))
+        except ValueError:
+            crop = ()
+        if len(crop) != 2 or any(c <= 0 or c % 32 for c in crop):
+            raise InputError(f"--crop needs W,H, each a positive multiple of 32; got {config.crop!r}")
+        overrides["crop_size"] = crop
+    if config.input_scale:
+        overrides["input_scale"] = float(config.input_scale)
+    res = train(TrainConfig(data=config.data, out=config.out, preset=config.config, models=Path(config.models) if config.models else None,
+                            split=config.split, batch_size=config.batch_size, max_images=config.max_images, lr=config.lr,
+                            num_workers=config.workers, threads=config.threads, ckpt_every_s=config.ckpt_every_s,
+                            dev_data=Path(config.dev_data) if config.dev_data else None, dev_every_images=config.dev_every_images, device=config.device,
+                            seed=config.seed, overrides=overrides, limit_items=config.limit_images, progress=config.progress))
+    print(f"done: {res['images_seen']} images, {res['step']} steps, last loss {res['last'].get('loss', float('nan')):.4f}"
+          + (f", dev ADD(-S) 0.1d {res['dev']['add01_mean']:.3f}" if res.get("dev") else ""))
+    print(f"weights: {Path(config.out) / 'weights_last.pt'}")
+    return 0

@@ -1,0 +1,145 @@
+"""PVNet-style monocular estimator: network -> per-class masks + vector fields -> instance separation by voted
+centres -> RANSAC voting (mean + covariance) -> EPnP/SQPnP RANSAC -> covariance-weighted refinement -> score."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from partpose.estimators.base import Observation, PoseEstimates
+from partpose.estimators.pnp import solve_pnp
+from partpose.estimators.voting import ransac_vote, separate_instances
+
+#: The model shipped in the repository (8 LM-O objects, trained on partpose renders only).
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "weights" / "keypointnet_lmo.pt"
+
+
+@dataclass(frozen=True)
+class VotingConfig:
+    n_hyp: int = 128
+    cos_thresh: float = 0.99
+    min_pixels: int = 10  # instance needs this many mask pixels (output resolution)
+    max_instances: int = 3  # per object and image
+    max_pixels: int = 800  # subsample an instance's pixels above this
+    min_prob: float = 0.0  # pixel belongs to a class when it is the argmax and its softmax prob >= this
+    pnp: str = "epnp"  # or "sqpnp"
+    pnp_reproj_px: float = 8.0
+    refine: bool = True
+    seed: int = 0
+
+
+def preprocess(image: np.ndarray, scale: float, multiple: int = 32) -> tuple[torch.Tensor, tuple[int, int]]:
+    """(H, W, 3) uint8 -> (1, 3, h', w') float tensor resized by ``scale`` and zero-padded; also (h, w) unpadded."""
+    import cv2
+
+    h, w = image.shape[:2]
+    nw, nh = round(w * scale), round(h * scale)
+    im = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA) if (nw, nh) != (w, h) else image
+    ph, pw = (-nh) % multiple, (-nw) % multiple
+    if ph or pw:
+        im = np.pad(im, ((0, ph), (0, pw), (0, 0)))
+    t = torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).unsqueeze(0).float()
+    return t, (nh, nw)
+
+
+class KeypointPoseEstimator:
+    """``estimate(observation, catalog=None) -> PoseEstimates`` for every object the network knows.
+
+    The network's keypoints (stored in the weights) define the object frame; ``catalog`` is accepted for the
+    common interface and used to restrict the objects reported (ids not in the catalog are skipped).
+    """
+
+    def __init__(self, model, keypoints: dict[int, np.ndarray], voting: VotingConfig | None = None,
+                 num_threads: int | None = None):
+        self.model = model.eval()
+        self.keypoints = {int(k): np.asarray(v, dtype=np.float64) for k, v in keypoints.items()}
+        self.voting = voting or VotingConfig()
+        if num_threads:
+            torch.set_num_threads(num_threads)
+
+    @classmethod
+    def from_weights(cls, path=None, voting: VotingConfig | None = None, device=None) -> KeypointPoseEstimator:
+        from partpose.models.pvnet import load_weights
+
+        model, payload = load_weights(path or DEFAULT_WEIGHTS)
+        if device is not None:
+            model = model.to(device)
+        model = model.to(memory_format=torch.channels_last)
+        return cls(model, {int(k): np.asarray(v) for k, v in payload["keypoints"].items()}, voting)
+
+    @property
+    def device(self):
+        return next(self.model.parameters()).device
+
+    @torch.no_grad()
+    def network(self, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, float]:
+        """-> softmax probs (1 + n_obj, h, w), vectors (n_obj, K, 2, h, w), input scale."""
+        scale = self.model.config.input_scale
+        x, _ = preprocess(image, scale)
+        x = x.to(self.device).contiguous(memory_format=torch.channels_last)
+        out = self.model(x)
+        return out["seg"][0].float().softmax(0), out["vec"][0].float(), scale
+
+    @torch.no_grad()
+    def estimate(self, observation: Observation, catalog=None) -> PoseEstimates:
+        t0 = time.perf_counter()
+        probs, vec, scale = self.network(observation.image)
+        t1 = time.perf_counter()
+        res = PoseEstimates()
+        vc = self.voting
+        gen = torch.Generator(device=probs.device).manual_seed(vc.seed)
+        stride = self.model.config.out_stride
+        conf, label = probs.max(0)
+        cam = observation.camera
+        H, W = cam.height, cam.width
+        found = []  # (obj_index, obj_id, pixel tensor (N,2) full-res, dirs (K,N,2), probs (N,))
+        for ci, oid in enumerate(self.model.obj_ids):
+            if catalog is not None and oid not in catalog:
+                continue
+            sel = (label == ci + 1) & (conf >= vc.min_prob)
+            ys, xs = sel.nonzero(as_tuple=True)
+            if ys.numel() < vc.min_pixels:
+                continue
+            # output pixel centre -> full-resolution pixel (pixel-centre convention)
+            u = ((xs.float() * stride + (stride - 1) / 2) + 0.5) / scale - 0.5
+            v = ((ys.float() * stride + (stride - 1) / 2) + 0.5) / scale - 0.5
+            inside = (u < W) & (v < H)
+            pix = torch.stack([u, v], 1)[inside]
+            d = vec[ci][:, :, ys, xs].permute(0, 2, 1)[:, inside]  # (K, N, 2)
+            p = conf[ys, xs][inside]
+            groups = separate_instances(pix, d[-1], max_instances=vc.max_instances, min_pixels=vc.min_pixels,
+                                        n_hyp=vc.n_hyp, cos_thresh=vc.cos_thresh, generator=gen)
+            for g in groups:
+                if g.numel() > vc.max_pixels:
+                    g = g[torch.randperm(g.numel(), generator=gen, device=g.device)[: vc.max_pixels]]
+                found.append((ci, oid, pix[g], d[:, g], p[g]))
+        t2 = time.perf_counter()
+        t_vote = t_pnp = 0.0
+        for _ci, oid, pix, d, p in found:
+            ta = time.perf_counter()
+            r = ransac_vote(pix, d, n_hyp=vc.n_hyp, cos_thresh=vc.cos_thresh, generator=gen)
+            mean, cov = r.mean.cpu().numpy().astype(np.float64), r.cov.cpu().numpy().astype(np.float64)
+            tb = time.perf_counter()
+            pose, info = solve_pnp(self.keypoints[oid], mean, cam.K, cov=cov, dist=cam.dist, method=vc.pnp,
+                                   reproj_px=vc.pnp_reproj_px, refine=vc.refine)
+            t_pnp += time.perf_counter() - tb
+            t_vote += tb - ta
+            if pose is None:
+                continue
+            inlier_ratio = float(r.inlier_ratio.mean())
+            mask_conf = float(p.mean())
+            n_inl = len(info["inliers"]) / len(mean)
+            score = mask_conf * inlier_ratio * n_inl
+            res.poses.append(pose)
+            res.obj_ids.append(int(oid))
+            res.scores.append(float(score))
+            res.extras.append({"keypoints_2d": mean, "keypoint_cov": cov, "inlier_ratio": r.inlier_ratio.cpu().numpy(),
+                               "mask_conf": mask_conf, "n_pixels": int(pix.shape[0]), "pnp_inliers": info["inliers"],
+                               "reproj_px": info["reproj_px"]})
+        res.timings = {"network": t1 - t0, "instances": t2 - t1, "voting": t_vote, "pnp": t_pnp,
+                       "total": time.perf_counter() - t0}
+        return res

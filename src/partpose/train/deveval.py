@@ -1,0 +1,88 @@
+"""Development evaluation used during training: ADD(-S) recall at 0.1 d on a BOP dataset (e.g. the 40 LM-O test
+images). Simple and self-contained (the official BOP scores come from ``partpose eval``). Never trains on it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from partpose.geometry.pose import Pose
+
+
+def add_error(pose_est: Pose, pose_gt: Pose, pts: np.ndarray) -> float:
+    return float(np.linalg.norm(pose_est.apply(pts) - pose_gt.apply(pts), axis=1).mean())
+
+
+def adi_error(pose_est: Pose, pose_gt: Pose, pts: np.ndarray) -> float:
+    from scipy.spatial import cKDTree
+
+    e = pose_est.apply(pts)
+    g = pose_gt.apply(pts)
+    d, _ = cKDTree(e).query(g, k=1)
+    return float(d.mean())
+
+
+def predict_dataset(estimator, root, split: str = "test", targets_only: bool = True, progress=None):
+    """Run ``estimator`` on every image with a target -> list of ``PoseResult`` (BOP CSV rows) and timings."""
+    import time
+
+    from partpose.data.bop import BopDataset
+    from partpose.data.results import PoseResult
+    from partpose.estimators.base import Observation
+
+    ds = BopDataset(root, split)
+    targets = ds.targets()
+    wanted: dict[tuple[int, int], dict[int, int]] = {}
+    for t in targets:
+        wanted.setdefault((t.scene_id, t.im_id), {})[t.obj_id] = t.inst_count
+    rows = []
+    times = []
+    for n, (sid, im) in enumerate(sorted(wanted)):
+        obs = Observation(ds.rgb(sid, im), ds.camera(sid, im))
+        t0 = time.perf_counter()
+        est = estimator.estimate(obs)
+        dt = time.perf_counter() - t0
+        times.append(est.timings)
+        order = np.argsort(-np.asarray(est.scores)) if len(est) else []
+        for i in order:
+            oid = est.obj_ids[i]
+            if targets_only and oid not in wanted[(sid, im)]:
+                continue
+            rows.append(PoseResult(sid, im, oid, float(est.scores[i]), est.poses[i], dt))
+        if progress is not None:
+            progress(n + 1, len(wanted))
+    return rows, times
+
+
+def add_recall(rows, root, split: str = "test", threshold: float = 0.1, n_points: int = 2000) -> dict:
+    """ADD(-S) recall per object at ``threshold`` * diameter (ADD-S for symmetric objects); the top
+    ``inst_count`` estimates per (image, object) are matched to the GT instances (min error)."""
+    from partpose.data.bop import BopDataset
+    from partpose.data.catalog import Catalog
+
+    ds = BopDataset(root, split)
+    cat = Catalog.from_dir(ds.models_eval_dir)
+    pts = {}
+    by_key: dict[tuple[int, int, int], list] = {}
+    for r in rows:
+        by_key.setdefault((r.scene_id, r.im_id, r.obj_id), []).append(r)
+    hits: dict[int, list[bool]] = {}
+    for t in ds.targets():
+        oid = t.obj_id
+        if oid not in pts:
+            v = np.asarray(cat[oid].vertices, dtype=np.float64)
+            rng = np.random.default_rng(0)
+            pts[oid] = v[rng.choice(len(v), min(n_points, len(v)), replace=False)]
+        info = cat.info(oid)
+        sym = bool(info.get("symmetries_discrete") or info.get("symmetries_continuous"))
+        diam = float(info["diameter"])
+        ests = sorted(by_key.get((t.scene_id, t.im_id, oid), []), key=lambda r: -r.score)[: t.inst_count]
+        gts = [g for g in ds.gt(t.scene_id, t.im_id) if g.obj_id == oid]
+        for g in gts[: t.inst_count]:
+            if not ests:
+                hits.setdefault(oid, []).append(False)
+                continue
+            err = min((adi_error if sym else add_error)(e.cam_from_obj, g.cam_from_obj, pts[oid]) for e in ests)
+            hits.setdefault(oid, []).append(err < threshold * diam)
+    per_obj = {int(o): float(np.mean(h)) for o, h in sorted(hits.items())}
+    return {"per_object": per_obj, "mean": float(np.mean(list(per_obj.values()))) if per_obj else 0.0,
+            "n_targets": int(sum(len(h) for h in hits.values()))}

@@ -1,0 +1,70 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from partpose.models import PRESETS
+from partpose.train.fixture import make_fixture
+
+
+@pytest.fixture(scope="module")
+def fixture_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fx")
+    make_fixture(root, n_images=3, split="train_synth")
+    return root
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_every_preset_trains_two_steps(preset, fixture_root, tmp_path):
+    from partpose.train.loop import TrainConfig, train
+
+    out = tmp_path / "run"
+    res = train(TrainConfig(data=fixture_root, out=out, preset=preset, batch_size=2, max_images=4, num_workers=0,
+                            dev_every_images=0, progress=False, warmup_images=1,
+                            overrides={"crop_size": (64, 64), "input_scale": 0.8}))
+    assert res["step"] == 2 and np.isfinite(res["last"]["loss"])
+    assert (out / "last.pt").exists() and (out / "weights_last.pt").exists()
+    recs = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in recs if r["kind"] == "train"] == [1, 2]
+
+
+def test_resume_continues(fixture_root, tmp_path):
+    from partpose.train.loop import TrainConfig, train
+
+    cfg = dict(data=fixture_root, out=tmp_path / "r", preset="lite0", batch_size=2, num_workers=0, dev_every_images=0,
+               progress=False, overrides={"crop_size": (64, 64)})
+    train(TrainConfig(max_images=2, **cfg))
+    res = train(TrainConfig(max_images=6, **cfg))
+    assert res["images_seen"] == 6 and res["step"] == 3
+
+
+def test_targets_point_at_projected_keypoints(fixture_root):
+    """Without augmentation, voting on the target vectors gives the keypoints projected with the GT pose."""
+    from partpose.data.bop import BopDataset
+    from partpose.data.catalog import Catalog
+    from partpose.estimators.voting import ransac_vote
+    from partpose.geometry.camera import project_points
+    from partpose.train.data import AugmentConfig, KeypointTrainSet
+
+    cat = Catalog.from_dir(fixture_root / "models")
+    kps = {o: cat[o].keypoints for o in cat.obj_ids}
+    ds = KeypointTrainSet(fixture_root, cat.obj_ids, kps, 1.0, (160, 128), out_stride=4,
+                          augment=AugmentConfig(enabled=False, object_centred=0.0))
+    ds.items = [(0, 0)]
+    s = ds[0]
+    bop = BopDataset(fixture_root, "train_synth")
+    cam = bop.camera(0, 0)
+    # crop centre is random without augmentation disabled for it: recover the map from the labels instead
+    for g in bop.gt(0, 0):
+        c = ds.cls_of[g.obj_id]
+        ys, xs = np.nonzero(s["labels"] == c)
+        assert len(xs) > 5
+        pix = torch.tensor(np.stack([xs, ys], 1), dtype=torch.float32)
+        d = torch.tensor(s["vectors"][:, :, ys, xs]).permute(0, 2, 1)
+        r = ransac_vote(pix, d)
+        uv = project_points(kps[g.obj_id], g.cam_from_obj, cam)
+        # output coords -> full-res (scale 1, stride 4), up to the unknown crop shift: compare differences
+        full = (r.mean.numpy() + 0.5) * 4 - 0.5
+        delta = full - uv
+        assert np.allclose(delta, delta.mean(0), atol=1.0)
