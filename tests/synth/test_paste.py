@@ -191,3 +191,25 @@ def test_paste_scene_dataset(two_parts_dir, tmp_path):
             ious.append(_iou(amodal, fm))
     assert ious and min(ious) >= 0.95, ious
     assert generate(two_parts_dir, tmp_path, 3, s, progress=False).made == 0
+
+
+def test_render_copy_cache(two_parts_dir, tmp_path):
+    """Cached decimated copies are bit-identical to fresh ones; a changed mesh file misses the cache."""
+    import shutil
+
+    from partpose.synth.meshes import cached_render_copies
+
+    fresh = cached_render_copies(two_parts_dir, 800, cache=tmp_path / "c")
+    assert len(list((tmp_path / "c").glob("*.npz"))) == 2
+    hit = cached_render_copies(two_parts_dir, 800, cache=tmp_path / "c")
+    for a, b in zip(fresh, hit):
+        assert a.obj_id == b.obj_id and a.info == b.info
+        for k in ("vertices", "faces", "normals", "colors"):
+            x, y = getattr(a, k), getattr(b, k)
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+    d = tmp_path / "m"
+    shutil.copytree(two_parts_dir, d)
+    with open(d / "obj_000001.ply", "ab") as f:
+        f.write(b"\n")
+    cached_render_copies(d, 800, cache=tmp_path / "c")
+    assert len(list((tmp_path / "c").glob("*.npz"))) == 3

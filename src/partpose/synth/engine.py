@@ -23,6 +23,7 @@ from partpose.geometry.pose import Pose
 LMO_CAMERA = {"fx": 572.4114, "fy": 573.57043, "cx": 325.2611, "cy": 242.04899, "width": 640, "height": 480}
 SCENES = ("flying", "bin", "table", "paste")
 #: Settings that exist only for ``scene="paste"`` (left out of other scenes' synth_config.json).
+BANK_SUPERSAMPLE = 2  # paste crop bank: render crops at this multiple of the image resolution
 PASTE_FIELDS = ("paste_bank", "paste_scale", "paste_blends", "real_crops", "real_fraction")
 
 
@@ -269,11 +270,14 @@ class Worker:
             light = sample_lighting(rng, 1, self.rcfg)
             pts, ctr = model_points(self.models[obj_id])
             crop = None
+            # rendered at BANK_SUPERSAMPLE x the resolution (another camera: still exact), so that the pasted
+            # mask, resampled once, is closer to the silhouette's pixel-centre coverage
+            cam2 = self.cam.scaled(BANK_SUPERSAMPLE)
             for _ in range(6):  # too close to fit in the image: farther
                 t = np.array([0.0, 0.0, z]) - R @ ctr
-                out = self.renderer.render([(obj_id, Pose(R, t))], self.cam, rgb=True, depth=True, masks=True,
+                out = self.renderer.render([(obj_id, Pose(R, t))], cam2, rgb=True, depth=True, masks=True,
                                            lights=light)
-                crop = crop_from_render(obj_id, out.rgb, out.masks_amodal[0], self.cam.K, Pose(R, t), out.depth,
+                crop = crop_from_render(obj_id, out.rgb, out.masks_amodal[0], cam2.K, Pose(R, t), out.depth,
                                         pts, ctr)
                 if crop is not None:
                     break
@@ -285,7 +289,7 @@ class Worker:
 
     def paste_image(self, index: int, rng) -> dict:
         from partpose.synth.backgrounds import background
-        from partpose.synth.paste import paste
+        from partpose.synth.paste import paste, sample_placement
         from partpose.synth.randomize import sensor_depth, sensor_rgb
 
         s, cam = self.s, self.cam
@@ -300,7 +304,16 @@ class Worker:
                 crops.append(self._bank_crop(o, int(rng.integers(s.paste_bank))))
         bg = self.photos.sample(rng, s.width, s.height) if self.photos is not None and rng.random() < 0.7 else \
             background(rng, s.width, s.height)
-        res = paste(bg, crops, cam, rng, self.paste_cfg)
+        # centres clustered (random centre and spread, as flying scenes) so that pastes occlude each other
+        m = self.paste_cfg.margin
+        cu, cv = rng.uniform(0.3, 0.7) * cam.width, rng.uniform(0.3, 0.7) * cam.height
+        spread = rng.uniform(0.06, 0.25)
+        pls = []
+        for c in crops:
+            uv = (float(np.clip(cu + rng.normal(0, spread * cam.width), m * cam.width, (1 - m) * cam.width)),
+                  float(np.clip(cv + rng.normal(0, spread * cam.height), m * cam.height, (1 - m) * cam.height)))
+            pls.append(sample_placement(c, cam, rng, self.paste_cfg, uv))
+        res = paste(bg, crops, cam, rng, self.paste_cfg, placements=pls)
         rgb = sensor_rgb(res.rgb, rng, self.noise, self.rcfg)
         extras = {"depth_noisy": sensor_depth(res.depth, rng, self.noise)} if s.depth_noise else {}
         sid, im = self.layout.ids(index)
@@ -512,13 +525,12 @@ class SynthReport:
         return self.made / self.seconds if self.seconds > 0 else 0.0
 
 
-def prepare_models(models_dir, settings: SynthSettings, units: str = "mm"):
-    """Load the catalog, make render copies and (bin/table) collision hulls."""
-    from partpose.data.catalog import Catalog
-    from partpose.synth.meshes import convex_hull_m, render_copy
+def prepare_models(models_dir, settings: SynthSettings, units: str = "mm", cache=None):
+    """Render copies (decimated, cached on disk: ``synth.meshes.cached_render_copies``) and (bin/table) collision
+    hulls."""
+    from partpose.synth.meshes import cached_render_copies, convex_hull_m
 
-    cat = Catalog.from_dir(models_dir, units=units)
-    models = [render_copy(cat[o], settings.render_faces) for o in cat.obj_ids]
+    models = cached_render_copies(models_dir, settings.render_faces, units=units, cache=cache)
     hulls = {m.obj_id: convex_hull_m(m) for m in models} if settings.scene in ("bin", "table") else {}
     return models, hulls
 

@@ -3,6 +3,11 @@ for distractors / bins / floors, convex collision hulls for pybullet."""
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+from pathlib import Path
+
 import numpy as np
 
 from partpose.data.catalog import ObjectModel
@@ -27,6 +32,64 @@ def render_copy(model: ObjectModel, max_faces: int) -> ObjectModel:
         _, idx = cKDTree(model.vertices).query(d.vertices, k=1)
         colors = model.colors[idx]
     return ObjectModel(model.obj_id, d.vertices, d.faces, d.normals, colors, info=dict(model.info), path=model.path)
+
+
+#: Bump when render_copy's output changes (invalidates the on-disk cache).
+CACHE_VERSION = 1
+
+
+def cache_dir() -> Path:
+    """Where decimated render copies are cached: ``$PARTPOSE_CACHE/meshes`` or ``~/.cache/partpose/meshes``."""
+    root = os.environ.get("PARTPOSE_CACHE")
+    return (Path(root) if root else Path.home() / ".cache" / "partpose") / "meshes"
+
+
+def _cache_key(mesh_path: Path, info_path: Path | None, obj_id: int, units: str, max_faces: int) -> str:
+    h = hashlib.sha256()
+    h.update(f"v{CACHE_VERSION}|{obj_id}|{units}|{int(max_faces)}|".encode())
+    h.update(Path(mesh_path).read_bytes())
+    if info_path is not None and Path(info_path).exists():
+        h.update(Path(info_path).read_bytes())
+    return h.hexdigest()[:32]
+
+
+def cached_render_copies(models_dir, max_faces: int, units: str = "mm", cache: Path | None = None,
+                         ) -> list[ObjectModel]:
+    """``render_copy`` of every model in ``models_dir``, cached on disk keyed by the mesh file's bytes, the
+    models_info.json bytes, units and ``max_faces`` (a hit skips loading and decimation: ~1 s instead of 10-25 s
+    for LM-O). Textured models are not cached. Cached copies are bit-identical to fresh ones."""
+    from partpose.data.catalog import Catalog
+
+    cat = Catalog.from_dir(models_dir, units=units)
+    cache = cache_dir() if cache is None else Path(cache)
+    info_path = Path(models_dir) / "models_info.json"
+    out = []
+    for o in cat.obj_ids:
+        mesh_path = cat._paths[o]  # noqa: SLF001 - the file whose bytes key the cache
+        key = _cache_key(mesh_path, info_path, o, units, max_faces)
+        f = cache / f"{key}.npz"
+        if f.exists():
+            try:
+                with np.load(f, allow_pickle=False) as z:
+                    colors = z["colors"] if z["colors"].size else None
+                    out.append(ObjectModel(o, z["vertices"], z["faces"], z["normals"], colors,
+                                           info=json.loads(str(z["info"])), path=mesh_path))
+                continue
+            except (OSError, ValueError, KeyError):
+                pass  # unreadable entry: rebuild it
+        m = render_copy(cat[o], max_faces)
+        out.append(m)
+        if m.texture is not None or m.uv is not None:
+            continue
+        try:
+            cache.mkdir(parents=True, exist_ok=True)
+            tmp = cache / f".{key}.{os.getpid()}.tmp.npz"
+            np.savez(tmp, vertices=m.vertices, faces=m.faces, normals=m.normals,
+                     colors=m.colors if m.colors is not None else np.zeros(0, np.uint8), info=json.dumps(m.info))
+            os.replace(tmp, f)
+        except (OSError, TypeError):
+            pass  # a read-only cache (or info that is not JSON) only costs time
+    return out
 
 
 def _model(key_id: int, mesh, colors=None, uv=None, texture=None) -> ObjectModel:

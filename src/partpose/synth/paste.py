@@ -148,10 +148,14 @@ def scale_error_px(crop: Crop, K_t, pl: Placement) -> float:
     return float(np.abs(a - b).max())
 
 
-def sample_placement(crop: Crop, camera: Camera, rng: np.random.Generator, cfg: PasteConfig) -> Placement:
+def sample_placement(crop: Crop, camera: Camera, rng: np.random.Generator, cfg: PasteConfig,
+                     uv=None) -> Placement:
+    """Random placement: centre at ``uv`` (default uniform within the margins), spin, scale (limited to
+    ``cfg.max_scale_error_px`` of label error)."""
     W, H = camera.width, camera.height
     m = cfg.margin
-    uv = (rng.uniform(m, 1 - m) * (W - 1), rng.uniform(m, 1 - m) * (H - 1))
+    if uv is None:
+        uv = (rng.uniform(m, 1 - m) * (W - 1), rng.uniform(m, 1 - m) * (H - 1))
     ang = np.radians(rng.uniform(-cfg.inplane_deg, cfg.inplane_deg))
     log_s = rng.uniform(np.log(cfg.scale[0]), np.log(cfg.scale[1])) if crop.points is not None else 0.0
     for _ in range(8):

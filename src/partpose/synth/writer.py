@@ -30,9 +30,14 @@ def _encode(path: Path, image: np.ndarray, jpeg_quality: int = 95) -> bytes:
     if im.ndim == 3 and im.shape[2] == 3:
         im = cv2.cvtColor(im, cv2.COLOR_RGB2BGR)
     ext = path.suffix.lower()
-    # PNG: fast deflate without row filters (OpenCV's default adaptive filtering is 5x slower for masks)
-    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if ext in (".jpg", ".jpeg") else \
-        [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+    # PNG: fast deflate without row filters (OpenCV's default adaptive filtering is 5x slower for masks); masks
+    # and depth (one channel) with the run-length strategy: as fast, masks 2.7x smaller
+    if ext in (".jpg", ".jpeg"):
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+    else:
+        params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+        if im.ndim == 2:
+            params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
     ok, enc = cv2.imencode(ext, im, params)
     if not ok:
         raise InputError(f"{path}: could not encode image")
