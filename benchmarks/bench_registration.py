@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_registration.py synth [--scenes 12]   # recall vs visibility, errors, time
     .venv/bin/python benchmarks/bench_registration.py lmo                   # the real LM-O frame with depth
+    .venv/bin/python benchmarks/bench_registration.py bin --root /tmp/binreg   # partpose synth --scene bin data
 
 ``synth``: synthetic RGB-D table scenes (``registration_synth.make_scene``: LM-O CAD models, 1 mm @ 1 m
 Gaussian noise growing with z^2, 2 % random + 50 % edge dropouts), visible masks from the instance map (GT-derived,
@@ -81,6 +82,51 @@ class PlainBaseline:
         return p, time.perf_counter() - t0
 
 
+def run_one(est, base, cat, frame, s, oid, gt, mk, vis):
+    """Our estimator (and the plain baseline) on one visible mask; prints one line, returns the row."""
+    if np.count_nonzero(mk & (frame.depth > 0)) < 50:
+        return None
+    m = cat[oid]
+    r = est.estimate_masked(frame, oid, mk)
+    pose, score, t = r.poses[0], r.scores[0], r.extras[0]["time"]
+    row = dict(scene=s, obj=oid, vis=vis, err=add_s(pose, gt, m), d=m.diameter, t=t,
+               te=float(np.linalg.norm(pose.t - gt.t)), re=rot_err_sym(pose, gt, m), score=score)
+    if base is not None:
+        pb, tb = base.run(frame, oid, mk)
+        row.update(berr=add_s(pb, gt, m), bt=tb)
+    print(f"scene {s:2d} obj {oid:2d} visib {vis:.2f}  ADD(-S) {row['err']:7.2f} mm ({row['err'] / m.diameter:.3f} d)"
+          f"  score {score:.2f} fit {r.extras[0]['fit']:.2f}  {t:.2f} s ({r.extras[0]['source']}, stage {r.extras[0].get('stage')})"
+          + (f"  | baseline {row['berr']:7.2f} mm {row['bt']:.2f} s" if base is not None else ""), flush=True)
+    return row
+
+
+def bench_bin(root: Path, baseline: bool, max_images: int) -> None:
+    """``partpose synth --scene bin --depth-noise`` data: depth_noisy/ + mask_visib/ (GT visible masks)."""
+    from partpose.data.bop import BopDataset
+    from partpose.data.io import read_depth, read_image
+
+    ds = BopDataset(root, "train_synth")
+    cat = Catalog.from_dir(LMO / "models")
+    est = RegistrationEstimator(cat, RegistrationConfig())
+    base = PlainBaseline(cat) if baseline else None
+    rows = []
+    n = 0
+    for sid in ds.scene_ids():
+        for im in ds.image_ids(sid):
+            if n >= max_images:
+                break
+            n += 1
+            p = ds.image_path(sid, im, "depth_noisy")
+            depth = read_depth(p, ds.depth_scale(sid, im))
+            frame = DepthFrame(depth, ds.camera(sid, im))
+            for g in ds.gt(sid, im):
+                mk = read_image(ds.mask_path(sid, im, g.index), "unchanged") > 0
+                row = run_one(est, base, cat, frame, im, g.obj_id, g.cam_from_obj, mk, float(g.info["visib_fract"]))
+                if row is not None:
+                    rows.append(row)
+    report(rows, baseline, f"{root}: bin scenes, depth_noisy, GT mask_visib")
+
+
 def bench_synth(n_scenes: int, per_scene: int, seed: int, baseline: bool) -> None:
     cat = Catalog.from_dir(LMO / "models")
     models = [cat[o] for o in cat]
@@ -100,22 +146,15 @@ def bench_synth(n_scenes: int, per_scene: int, seed: int, baseline: bool) -> Non
         sc = make_scene(models, rng, per_scene, renderer=gt_renderer)
         frame = DepthFrame(sc.depth, sc.camera)
         for oid, gt, mk, vis in zip(sc.obj_ids, sc.poses, sc.masks, sc.visib):
-            if np.count_nonzero(mk & (sc.depth > 0)) < 50:
-                continue
-            m = cat[oid]
-            r = est.estimate_masked(frame, oid, mk)
-            pose, score, t = r.poses[0], r.scores[0], r.extras[0]["time"]
-            row = dict(scene=s, obj=oid, vis=vis, err=add_s(pose, gt, m), d=m.diameter, t=t,
-                       te=float(np.linalg.norm(pose.t - gt.t)), re=rot_err_sym(pose, gt, m), score=score)
-            if baseline:
-                pb, tb = base.run(frame, oid, mk)
-                row.update(berr=add_s(pb, gt, m), bt=tb)
-            rows.append(row)
-            print(f"scene {s:2d} obj {oid:2d} visib {vis:.2f}  ADD(-S) {row['err']:7.2f} mm ({row['err'] / m.diameter:.3f} d)"
-                  f"  score {score:.2f}  {t:.2f} s" + (f"  | baseline {row['berr']:7.2f} mm {tb:.2f} s" if baseline else ""),
-                  flush=True)
+            row = run_one(est, base if baseline else None, cat, frame, s, oid, gt, mk, vis)
+            if row is not None:
+                rows.append(row)
+    report(rows, baseline, "synthetic, GT visible masks")
+
+
+def report(rows, baseline: bool, label: str) -> None:
     ok = lambda r, k="err": r[k] < 0.1 * r["d"]  # noqa: E731
-    print("\nADD(-S) < 0.1 d recall against visibility (synthetic, GT visible masks):")
+    print(f"\nADD(-S) < 0.1 d recall against visibility ({label}):")
     for lo, hi in ((0.0, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 1.01)):
         sel = [r for r in rows if lo <= r["vis"] < hi]
         if sel:
@@ -192,7 +231,9 @@ def bench_lmo(oracle: bool) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["synth", "lmo"])
+    ap.add_argument("what", choices=["synth", "lmo", "bin"])
+    ap.add_argument("--root", type=Path, default=Path("/tmp/binreg"), help="bin: dataset made by partpose synth")
+    ap.add_argument("--images", type=int, default=10, help="bin: images used at most")
     ap.add_argument("--scenes", type=int, default=12)
     ap.add_argument("--per-scene", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
@@ -204,6 +245,8 @@ def main() -> int:
         return 1
     if a.what == "synth":
         bench_synth(a.scenes, a.per_scene, a.seed, not a.no_baseline)
+    elif a.what == "bin":
+        bench_bin(a.root, not a.no_baseline, a.images)
     else:
         bench_lmo(not a.no_oracle)
     return 0

@@ -35,6 +35,7 @@ import numpy as np
 from partpose.errors import InputError
 from partpose.estimators.base import Observation, PoseEstimates
 from partpose.estimators.depth import CloudConfig, DepthFrame, check_mask, depth_to_cloud
+from partpose.estimators.registration_ppf import PpfConfig, PpfModel, cluster_poses
 from partpose.estimators.registration_render import RaycastRenderer
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
@@ -206,6 +207,7 @@ class DepthScoreConfig:
     min_pixels: int = 30  # fewer rendered pixels: score 0
     stride: int = 2  # render every stride-th pixel (speed)
     edge_px: int = 1  # free-space violations are not counted this close to the rendered silhouette (px)
+    normal_deg: float = 35.0  # with observed normals: an inlier's rendered and observed normals agree this well
 
 
 @dataclass(frozen=True)
@@ -223,7 +225,10 @@ class DepthScorer:
         self.renderer = renderer
         self.config = config
 
-    def score(self, key, pose: Pose, depth: np.ndarray, camera: Camera, diameter: float, mask=None) -> DepthScore:
+    def score(self, key, pose: Pose, depth: np.ndarray, camera: Camera, diameter: float, mask=None,
+              normals: np.ndarray | None = None) -> DepthScore:
+        """``normals``: observed normal map (H, W, 3) of ``depth`` (``observed_normals``); when given, an inlier
+        pixel also needs the rendered surface normal within ``normal_deg`` of the observed one."""
         st = self.config.stride
         rd, roi = self.renderer.render_depth_roi(key, pose, camera, stride=st)
         if rd is None:
@@ -238,6 +243,14 @@ class DepthScorer:
         valid = ren & (obs > 0)
         diff = obs - rd
         inl = valid & (np.abs(diff) < tau)
+        if normals is not None:
+            Ks = camera.K.copy()
+            Ks[:2] /= st
+            nr = normal_map(rd, Ks, u0 / st, v0 / st)
+            no = normals[v0 : v0 + h : st, u0 : u0 + w : st]
+            dot = np.einsum("ijk,ijk->ij", nr, no)
+            defined = (np.abs(nr).sum(-1) > 0) & (np.abs(no).sum(-1) > 0)
+            inl &= ~defined | (dot > np.cos(np.radians(self.config.normal_deg)))
         inner = ren
         if self.config.edge_px > 0:  # silhouette pixels mix depths (and RGB-D misregistration): no violations
             import cv2
@@ -384,7 +397,9 @@ class ViewSelector:
         self._templates[key] = out
         return out
 
-    def select(self, key, diameter: float, depth: np.ndarray, mask: np.ndarray, camera: Camera) -> list[np.ndarray]:
+    def select(self, key, diameter: float, depth: np.ndarray, mask: np.ndarray, camera: Camera,
+               ranks: tuple[int, int] | None = None) -> list[np.ndarray]:
+        """Initial rotations of the viewpoints ranked ``ranks[0]:ranks[1]`` (default ``0:top_k``)."""
         v, u = np.nonzero(mask & (depth > 0))
         if len(v) == 0:
             return []
@@ -409,7 +424,8 @@ class ViewSelector:
         np.maximum.at(best_sim, views, sim)
         order = np.lexsort((-best_sim, -votes))
         out = []
-        for vi in order[: self.config.top_k]:
+        a, b = ranks if ranks is not None else (0, self.config.top_k)
+        for vi in order[a:b]:
             j = np.flatnonzero(views == vi)
             out.append(Rs[j[np.argmax(sim[j])]])
         return out
@@ -434,15 +450,23 @@ class RegistrationConfig:
     # mask-free mode
     plane_distance_mm: float = 8.0  # RANSAC plane inlier distance for the table
     plane_min_fraction: float = 0.2  # remove the plane only when it holds this fraction of points
-    crop_radius: float = 0.75  # crop ball radius = factor * diameter
-    crop_spacing: float = 0.35  # crop centres at least factor * diameter apart (FPS)
-    crop_ransac_iterations: int = 20000  # RANSAC iterations per crop
-    max_crops: int = 60  # crops per object at most
-    top_hypotheses: int = 8  # coarse hypotheses refined by ICP (mask-free)
+    plane_height: float = 1.2  # mask-free: search points up to this x the largest diameter above the plane ...
+    plane_margin_mm: float = 30.0  # ... and over the plane's footprint (this close to a plane point)
+    ppf: PpfConfig = PpfConfig(dist_step=0.07, model_voxel=0.07)  # point-pair-feature voting (mask-free)
+    ppf_refs: int = 1500  # scene reference points (random subset) voted with per object
+    ppf_clusters: int = 12  # heaviest pose clusters refined by ICP and scored (mask-free)
+    top_hypotheses: int = 12  # (kept for configs) refined hypotheses at most
     refine_rounds: int = 2  # ICP rounds, each re-rendering the visible model points
     cloud: CloudConfig = CloudConfig()  # depth back-projection
     render_max_faces: int | None = 6000  # CAD meshes decimated to this for scoring renders (None: exact)
     refine_top: int = 3  # hypotheses (after a pre-score) refined by ICP in masked mode
+    retry_fit: float = 0.95  # masked mode: a best fit below this (or a score below retry_score) is "poor" ...
+    retry_score: float = 0.0
+    retry_ransac: int = 2  # ... and triggers a second round: this many more RANSAC seeds (of
+    retry_ransac_iterations: int = 100000  # this many iterations each),
+    retry_views: int = 14  # the next view-selection ranks,
+    retry_refine: int = 8  # and 180-degree flips of the best pose; the best this many are refined
+    retry_icp: IcpConfig = IcpConfig(distances_factor=(6.0, 2.5, 1.0), iterations=(20, 20, 20))  # wider basin
 
 
 class RegistrationEstimator:
@@ -455,6 +479,7 @@ class RegistrationEstimator:
         self.scorer = DepthScorer(self.renderer, config.score)
         self.views = ViewSelector(self.renderer, config.views)
         self._models: dict = {}
+        self._ppf: dict = {}
 
     # ---- per-model data ----------------------------------------------------------------------------------
     def voxel(self, diameter: float) -> float:
@@ -500,8 +525,9 @@ class RegistrationEstimator:
         return PointSet(pcd)
 
     # ---- refinement + scoring ---------------------------------------------------------------------------
-    def refine(self, obj_id: int, init: Pose, target: PointSet, frame: DepthFrame, voxel: float) -> Pose:
-        icp = Icp(self.config.icp)
+    def refine(self, obj_id: int, init: Pose, target: PointSet, frame: DepthFrame, voxel: float,
+               icp_config: IcpConfig | None = None) -> Pose:
+        icp = Icp(icp_config or self.config.icp)
         pose = init
         for _ in range(self.config.refine_rounds):
             src = self.visible_model_points(obj_id, pose, frame.camera, voxel)
@@ -510,8 +536,8 @@ class RegistrationEstimator:
             pose = icp.run(src, target, pose, voxel).transformation
         return pose
 
-    def _score(self, obj_id, pose, frame, diameter, mask=None) -> DepthScore:
-        return self.scorer.score(obj_id, pose, frame.depth, frame.camera, diameter, mask)
+    def _score(self, obj_id, pose, frame, diameter, mask=None, normals=None) -> DepthScore:
+        return self.scorer.score(obj_id, pose, frame.depth, frame.camera, diameter, mask, normals)
 
     def _dedupe(self, obj_id, cands):
         """Pose NMS, symmetry-aware: drop hypotheses within 0.05 d (ADD-S-like) of a better one."""
@@ -536,32 +562,64 @@ class RegistrationEstimator:
         target = make_point_set(pts, None, FeatureConfig(vox))
         if len(target) < 6:
             raise InputError(f"mask of object {obj_id}: too few depth points ({len(target)}) to register")
-        inits: list[tuple[Pose, str]] = []
-        for k in range(self.config.ransac_restarts):
-            cfg = replace(self.config.ransac, seed=(self.config.ransac.seed or 0) + k)
-            inits.append((FpfhRansac(cfg).run(model_ps, target, vox).transformation, "ransac"))
-        if self.config.use_view_selection:
-            centre = pts.mean(axis=0)
-            for R in self.views.select(obj_id, m.diameter, frame.depth, mask, frame.camera):
-                # translation: put the visible-surface centroid of the template on the observed centroid
-                p0 = Pose(R, centre + R @ np.zeros(3))
-                vis = self.visible_model_points(obj_id, Pose(R, centre + np.array([0, 0, 0.3 * m.diameter])),
-                                                frame.camera, vox)
-                off = R @ vis.points.mean(axis=0) if vis is not None and len(vis) else np.zeros(3)
-                p0 = Pose(R, centre - off)
-                inits.append((p0, "view"))
-        pre = sorted(inits, key=lambda c: -self._score(obj_id, c[0], frame, m.diameter, mask).score)
-        cands = []
-        for p, src in pre[: self.config.refine_top]:
-            p = self.refine(obj_id, p, target, frame, vox)
-            cands.append((p, self._score(obj_id, p, frame, m.diameter, mask), src))
-        best = max(cands, key=lambda c: c[1].score)
-        return _one(obj_id, best[0], best[1], time.perf_counter() - t0, best[2])
+        c = self.config
+        centre = pts.mean(axis=0)
+        inits = self._ransac_inits(model_ps, target, vox, range(c.ransac_restarts))
+        if c.use_view_selection:
+            inits += self._view_inits(obj_id, m, frame, mask, centre, vox, (0, c.views.top_k))
+        cands = self._refine_ranked(obj_id, inits, target, frame, m, vox, mask, c.refine_top)
+        best = max(cands, key=lambda q: self._select_key(q))
+        stage = 1
+        if best[1].fit < c.retry_fit or best[1].score < c.retry_score:
+            # poor first fit: a second, wider round -- more RANSAC seeds, lower-ranked views, flips of the best
+            stage = 2
+            more = self._ransac_inits(model_ps, target, vox, range(c.ransac_restarts, c.ransac_restarts + c.retry_ransac),
+                                      c.retry_ransac_iterations)
+            if c.use_view_selection:
+                more += self._view_inits(obj_id, m, frame, mask, centre, vox, (c.views.top_k, c.views.top_k + c.retry_views))
+            more += [(p, "flip") for p in _flips(best[0], m)]
+            cands += self._refine_ranked(obj_id, more, target, frame, m, vox, mask, c.retry_refine, c.retry_icp)
+            best = max(cands, key=lambda q: self._select_key(q))
+        out = _one(obj_id, best[0], best[1], time.perf_counter() - t0, best[2])
+        out.extras[0]["stage"] = stage
+        return out
+
+    def _ransac_inits(self, model_ps, target, vox, seeds, iterations: int | None = None) -> list:
+        cfg = self.config.ransac
+        cfg = cfg if iterations is None else replace(cfg, max_iterations=iterations)
+        base = cfg.seed or 0
+        return [(FpfhRansac(replace(cfg, seed=base + k)).run(model_ps, target, vox).transformation, "ransac")
+                for k in seeds]
+
+    def _view_inits(self, obj_id, m, frame, mask, centre, vox, ranks) -> list:
+        """View-selection rotations; translation puts the template's visible-surface centroid on the observed one."""
+        out = []
+        for R in self.views.select(obj_id, m.diameter, frame.depth, mask, frame.camera, ranks):
+            vis = self.visible_model_points(obj_id, Pose(R, centre + np.array([0, 0, 0.3 * m.diameter])),
+                                            frame.camera, vox)
+            off = R @ vis.points.mean(axis=0) if vis is not None and len(vis) else np.zeros(3)
+            out.append((Pose(R, centre - off), "view"))
+        return out
+
+    def _refine_ranked(self, obj_id, inits, target, frame, m, vox, mask, top: int, icp: IcpConfig | None = None) -> list:
+        """Pre-score ``inits`` by rendered depth, ICP-refine the best ``top``, score them again."""
+        pre = sorted(inits, key=lambda q: -self._score(obj_id, q[0], frame, m.diameter, mask).score)
+        out = []
+        for p, src in pre[:top]:
+            p = self.refine(obj_id, p, target, frame, vox, icp)
+            out.append((p, self._score(obj_id, p, frame, m.diameter, mask), src))
+        return out
+
+    @staticmethod
+    def _select_key(cand) -> float:
+        return cand[1].score
 
     # ---- mask-free mode ----------------------------------------------------------------------------------
-    def scene_points(self, frame: DepthFrame) -> np.ndarray:
-        """Scene cloud (mm) without the dominant plane (the table), points on the camera side of it only."""
-        import open3d as o3d
+    def scene_points(self, frame: DepthFrame, max_height: float | None = None) -> np.ndarray:
+        """Scene cloud (mm) without the dominant plane (the table): points on the camera side of it only and, with
+        ``max_height`` (mm), at most that far above it and over the plane's footprint (within ``plane_margin``
+        of a plane point) -- parts rest on the table; walls and clutter beyond it are not searched."""
+        from scipy.spatial import cKDTree
 
         pcd = depth_to_cloud(frame.depth, frame.camera, None, self.config.cloud, normals=False)
         pcd = pcd.voxel_down_sample(2.0)
@@ -572,48 +630,80 @@ class RegistrationEstimator:
             if d < 0:  # signed distance positive on the camera side (camera at origin: n.0 + d = d)
                 n, d = -n, -d
             s = pts @ n + d
-            pts = pts[s > self.config.plane_distance_mm]
-        del o3d
+            keep = s > self.config.plane_distance_mm
+            if max_height is not None:
+                keep &= s < max_height
+                onplane = pts[np.asarray(inl)][:: 4]
+                foot = pts[keep] - s[keep, None] * n  # projections onto the plane
+                near = cKDTree(onplane).query(foot, distance_upper_bound=self.config.plane_margin_mm)[0]
+                sel = np.flatnonzero(keep)
+                keep[sel[~np.isfinite(near)]] = False
+            pts = pts[keep]
         return pts
 
+    def _ppf_model(self, obj_id: int) -> PpfModel:
+        if obj_id not in self._ppf:
+            import open3d as o3d
+
+            m = self.catalog[obj_id]
+            pts, nrm = model_surface_points(m, self.config.model_points)
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+            pcd.normals = o3d.utility.Vector3dVector(nrm)
+            pcd = pcd.voxel_down_sample(self.config.ppf.model_voxel * m.diameter)
+            pcd.normalize_normals()
+            self._ppf[obj_id] = PpfModel(np.asarray(pcd.points), np.asarray(pcd.normals), m.diameter, self.config.ppf)
+        return self._ppf[obj_id]
+
+    def _scene_cache(self, frame: DepthFrame, scene_pts: np.ndarray, cache: dict, key):
+        """Per-frame data shared by the objects: scene cloud with normals, its voxel versions, observed normals."""
+        import open3d as o3d
+
+        if "pcd" not in cache:
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene_pts))
+            pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(10.0, 30))
+            pcd.orient_normals_towards_camera_location(np.zeros(3))
+            cache["pcd"] = pcd
+            cache["normals"] = observed_normals(frame.depth, frame.camera)
+        if key not in cache:
+            ds = cache["pcd"].voxel_down_sample(key)
+            ds.normalize_normals()
+            cache[key] = PointSet(ds)
+        return cache[key]
+
     def estimate_maskfree(self, frame: DepthFrame, obj_id: int, scene_pts: np.ndarray, scene_cache: dict) -> PoseEstimates:
+        """PPF voting over the scene (table removed) -> pose clusters -> ICP on the heaviest -> depth + normal
+        agreement score (free space violations included); the best-scoring pose is returned with its score."""
         t0 = time.perf_counter()
-        m, vox, model_ps, _ = self._model(obj_id)
-        if vox not in scene_cache:
-            scene_cache[vox] = make_point_set(scene_pts, None, FeatureConfig(vox))
-        scene = scene_cache[vox]
-        P = scene.points
-        if len(P) < 10:
+        c = self.config
+        m, vox, _, _ = self._model(obj_id)
+        if len(scene_pts) < 10:
+            return _one(obj_id, Pose.identity(), None, time.perf_counter() - t0)
+        pm = self._ppf_model(obj_id)
+        vs = round(float(c.ppf.model_voxel * m.diameter), 1)
+        scene_v = self._scene_cache(frame, scene_pts, scene_cache, vs)
+        scene_icp = self._scene_cache(frame, scene_pts, scene_cache, round(vox, 1))
+        nrm = scene_cache["normals"]
+        hyps = pm.match(scene_v.points, np.asarray(scene_v.pcd.normals), c.ppf_refs,
+                        np.random.default_rng(obj_id))
+        hyps = [h for h in hyps if h[0].t[2] > c.cloud.min_depth_mm]
+        clusters = cluster_poses(hyps, m.diameter, max_clusters=c.ppf_clusters)
+        if not clusters:
             return _one(obj_id, Pose.identity(), None, time.perf_counter() - t0)
         from scipy.spatial import cKDTree
 
+        P = scene_icp.points
         tree = cKDTree(P)
-        centres = _fps_spacing(P, self.config.crop_spacing * m.diameter, self.config.max_crops)
-        cfg = replace(self.config.ransac, max_iterations=self.config.crop_ransac_iterations)
-        coarse = []
-        for ci, c in enumerate(centres):
-            idx = tree.query_ball_point(c, self.config.crop_radius * m.diameter)
-            if len(idx) < 20:
-                continue
-            tgt = subset(scene, idx)
-            r = FpfhRansac(replace(cfg, seed=ci)).run(model_ps, tgt, vox)
-            if r.n_correspondences < 6:
-                continue
-            s = self._score(obj_id, r.transformation, frame, m.diameter)
-            coarse.append((r.transformation, s, "crop-ransac"))
-        if not coarse:
-            return _one(obj_id, Pose.identity(), None, time.perf_counter() - t0)
-        coarse = self._dedupe(obj_id, coarse)[: self.config.top_hypotheses]
         cands = []
-        for p, _, src in coarse:
+        for p, _w in clusters:
             idx = tree.query_ball_point(p.t, 0.8 * m.diameter)
             if len(idx) < 10:
                 continue
-            p = self.refine(obj_id, p, subset(scene, idx), frame, vox)
-            cands.append((p, self._score(obj_id, p, frame, m.diameter), src))
+            p = self.refine(obj_id, p, subset(scene_icp, idx), frame, vox)
+            cands.append((p, self._score(obj_id, p, frame, m.diameter, normals=nrm), "ppf"))
         if not cands:
-            return _one(obj_id, coarse[0][0], coarse[0][1], time.perf_counter() - t0, coarse[0][2])
-        best = max(cands, key=lambda c: c[1].score)
+            p = clusters[0][0]
+            return _one(obj_id, p, self._score(obj_id, p, frame, m.diameter, normals=nrm), time.perf_counter() - t0, "ppf")
+        best = max(cands, key=lambda q: q[1].score)
         return _one(obj_id, best[0], best[1], time.perf_counter() - t0, best[2])
 
     # ---- entry point -------------------------------------------------------------------------------------
@@ -643,12 +733,38 @@ class RegistrationEstimator:
             for oid in ids:
                 if oid not in self.catalog:
                     raise InputError(f"unknown obj_id {oid}; the catalog has {self.catalog.obj_ids}")
-            scene = self.scene_points(frame)
+            scene = self.scene_points(frame, self.config.plane_height * max(self.catalog[o].diameter for o in ids))
             cache: dict = {}
             for oid in ids:
                 _extend(out, self.estimate_maskfree(frame, oid, scene, cache))
         out.timings["total"] = time.perf_counter() - t0
         return out
+
+
+def observed_normals(depth: np.ndarray, camera: Camera, box: int = 5) -> np.ndarray:
+    """Camera-frame normals (H, W, 3) of a (noisy) depth image: depth box-filtered over valid pixels (``box`` px)
+    first; 0 where undefined."""
+    import cv2
+
+    d = depth.astype(np.float32)
+    valid = (d > 0).astype(np.float32)
+    num = cv2.boxFilter(d * valid, -1, (box, box), normalize=False)
+    den = cv2.boxFilter(valid, -1, (box, box), normalize=False)
+    sm = np.where((den > 0.5 * box * box) & (d > 0), num / np.maximum(den, 1), 0.0)
+    sm = np.where(np.abs(sm - d) < 20.0, sm, 0.0)  # no smoothing across depth jumps
+    return normal_map(sm, camera.K).astype(np.float32)
+
+
+def _flips(pose: Pose, model) -> list[Pose]:
+    """``pose`` turned by 180 degrees about each object axis through the model's bounding-box centre (the
+    usual wrong ICP basins of elongated or flat parts)."""
+    v = np.asarray(model.vertices, np.float64)
+    c = (v.min(axis=0) + v.max(axis=0)) / 2
+    out = []
+    for F in (np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])):
+        R = pose.R @ F
+        out.append(Pose(R, pose.t + pose.R @ c - R @ c))
+    return out
 
 
 def as_depth_frame(obs) -> DepthFrame:
