@@ -22,7 +22,7 @@ class Config:
     out: Path = arg(help="results CSV (with --dataset) or an output folder (with --image)")
     dataset: str = arg("", help="BOP dataset folder: predict every test target image")
     image: str = arg("", help="one RGB image (PNG/JPEG)")
-    camera: str = arg("", help="camera JSON for --image ({cam_K, width, height} or BOP camera.json)")
+    camera: str = arg("", help="camera JSON for --image ({cam_K, width, height} or BOP camera.json); default: the BOP scene_camera.json next to the image")
     weights: str = arg("", help="weights file (default: the shipped LM-O model)")
     split: str = arg("test", help="dataset split folder")
     models: str = arg("", help="models folder for the overlay (default: DATASET/models or the LM-O models)")
@@ -66,6 +66,21 @@ def _draw_overlay(image, est, camera, catalog, keypoints):
             cv2.putText(out, f"{oid}:{score:.2f}", (int(c[0]) + 5, int(c[1]) - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                         (255, 255, 255), 1, cv2.LINE_AA)
     return cv2.addWeighted(layer, 0.45, out, 0.55, 0)
+
+
+def _bop_camera(image_path: Path, image):
+    import json
+
+    from partpose.geometry.camera import Camera
+
+    p = image_path.resolve()
+    sc = p.parent.parent / "scene_camera.json"
+    if not sc.exists() or not p.stem.isdigit():
+        return None
+    entry = json.loads(sc.read_text()).get(str(int(p.stem)))
+    if entry is None:
+        return None
+    return Camera(entry["cam_K"], image.shape[1], image.shape[0])
 
 
 def main(config: Config) -> int:
@@ -112,10 +127,13 @@ def main(config: Config) -> int:
     from partpose.estimators.base import Observation
     from partpose.geometry.camera import Camera
 
-    if not config.camera:
-        raise InputError("--image needs --camera CAMERA.json")
     image = read_image(config.image, "color")
-    camera = Camera.from_json(config.camera)
+    if config.camera:
+        camera = Camera.from_json(config.camera)
+    else:  # an image inside a BOP scene folder: its scene_camera.json entry
+        camera = _bop_camera(Path(config.image), image)
+        if camera is None:
+            raise InputError("--image needs --camera CAMERA.json (or an image inside a BOP scene folder)")
     if (camera.width, camera.height) != (image.shape[1], image.shape[0]):
         sx, sy = image.shape[1] / camera.width, image.shape[0] / camera.height
         if abs(sx - sy) > 1e-3:

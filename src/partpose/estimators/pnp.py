@@ -18,13 +18,15 @@ def _project(rt: np.ndarray, pts: np.ndarray, K: np.ndarray) -> np.ndarray:
     return uv @ K[:2, :2].T + K[:2, 2]
 
 
-def whitening(cov: np.ndarray, min_var: float = 1.0) -> np.ndarray:
-    """(N, 2, 2) covariances -> (N, 2, 2) matrices W with W^T W = (cov + min_var I)^-1."""
-    c = np.asarray(cov, dtype=np.float64) + min_var * np.eye(2)
-    inv = np.linalg.inv(c)
-    inv = 0.5 * (inv + np.swapaxes(inv, 1, 2))
-    L = np.linalg.cholesky(inv)  # inv = L L^T  -> W = L^T
-    return np.swapaxes(L, 1, 2)
+def whitening(cov: np.ndarray, min_var: float = 1.0, max_var: float = 1e8) -> np.ndarray:
+    """(N, 2, 2) covariances -> (N, 2, 2) matrices W with W^T W = (cov + min_var I)^-1 (eigenvalues clamped to
+    [min_var, max_var]; non-finite covariances count as max_var)."""
+    c = np.asarray(cov, dtype=np.float64)
+    c = np.where(np.isfinite(c), c, 0.0)
+    c = 0.5 * (c + np.swapaxes(c, 1, 2))
+    ev, V = np.linalg.eigh(c)
+    ev = np.clip(ev + min_var, min_var, max_var)
+    return np.swapaxes(V, 1, 2) / np.sqrt(ev)[..., None]
 
 
 def solve_pnp(kp3d, kp2d, K, cov=None, dist=None, method: str = "epnp", reproj_px: float = 8.0,

@@ -1,0 +1,84 @@
+"""Learning curve from a run's ``metrics.jsonl``: dev ADD(-S) 0.1 d recall (and train loss) against images seen.
+
+    python -m partpose.train.curve RUN_DIR [--png OUT.png] [--json OUT.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def read_curve(run_dir) -> dict:
+    """-> {"dev": [{images_seen, add01_mean, add01_per_object}], "train": [{images_seen, loss, seg, vec, img_s}]}.
+    A resumed run may log an images_seen twice; the later record wins."""
+    dev: dict[int, dict] = {}
+    tr: dict[int, dict] = {}
+    for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines():
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if r.get("kind") == "dev":
+            dev[int(r["images_seen"])] = {k: r[k] for k in ("images_seen", "add01_mean", "add01_per_object")}
+        elif r.get("kind") == "train":
+            tr[int(r["images_seen"])] = {k: r.get(k) for k in ("images_seen", "loss", "seg", "vec", "img_s", "lr")}
+    return {"dev": [dev[k] for k in sorted(dev)], "train": [tr[k] for k in sorted(tr)]}
+
+
+def smooth_train(train: list[dict], every: int = 2000) -> list[dict]:
+    """Mean train loss in windows of ``every`` images."""
+    out, buf, edge = [], [], every
+    for r in train:
+        if r["images_seen"] > edge and buf:
+            out.append({"images_seen": edge, **{k: sum(b[k] for b in buf) / len(buf) for k in ("loss", "seg", "vec")},
+                        "img_s": sum(b["img_s"] or 0 for b in buf) / len(buf)})
+            buf, edge = [], edge + every * ((r["images_seen"] - edge) // every + 1)
+        buf.append(r)
+    return out
+
+
+def plot(curve: dict, path, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    d = curve["dev"]
+    ax[0].plot([r["images_seen"] for r in d], [r["add01_mean"] for r in d], "o-")
+    ax[0].set_xlabel("training images seen (crops)")
+    ax[0].set_ylabel("dev ADD(-S) 0.1d recall (LM-O, 40 real images)")
+    ax[0].grid(alpha=0.3)
+    t = smooth_train(curve["train"], 1000)
+    ax[1].plot([r["images_seen"] for r in t], [r["seg"] for r in t], label="seg CE")
+    ax[1].plot([r["images_seen"] for r in t], [r["vec"] for r in t], label="vector loss")
+    ax[1].set_xlabel("training images seen (crops)")
+    ax[1].legend()
+    ax[1].grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("run")
+    ap.add_argument("--png", default="")
+    ap.add_argument("--json", default="")
+    a = ap.parse_args(argv)
+    c = read_curve(a.run)
+    print(f"{'images':>8} {'ADD(-S)0.1d':>12}  per object")
+    for r in c["dev"]:
+        per = " ".join(f"{k}:{v:.2f}" for k, v in r["add01_per_object"].items())
+        print(f"{r['images_seen']:>8} {r['add01_mean']:>12.3f}  {per}")
+    if a.json:
+        Path(a.json).write_text(json.dumps({"dev": c["dev"], "train_smoothed": smooth_train(c["train"], 2000)}, indent=1))
+    if a.png:
+        plot(c, a.png, title=str(a.run))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,63 @@
+"""Copy a run's inference weights into the package (``assets/weights``) with its recipe and learning curve.
+
+    python -m partpose.train.ship RUN_DIR [--weights weights_last.pt]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+ASSETS = Path(__file__).resolve().parents[1] / "assets" / "weights"
+
+RECIPE = {
+    "data": [
+        "partpose synth --models ../shared/data/lmo/models --out data_synth/lmo_flying --scene flying --seed 0 "
+        "(first 699 images; written by the synth developer, LM-O camera, 640x480, jpg, 0-3 distractors)",
+        "partpose synth --models ../shared/data/lmo/models --out data_synth/lmo_kp --images 2500 --seed 7 "
+        "--scene flying --workers 1",
+        "data_synth/lmo_union/train_synth/00000{0..3}: symlinks to lmo_flying/000000 and lmo_kp/00000{0,1,2}; "
+        "models -> lmo_kp/models (copies of ../shared/data/lmo/models)",
+    ],
+    "train": "partpose train --data data_synth/lmo_union --out runs/lmo_lite0 --config lite0 --max-images 36000 "
+             "--batch-size 8 --workers 1 --threads 1 --ckpt-every-s 240 --dev-data ../shared/data/lmo "
+             "--dev-every-images 4000",
+    "notes": "renders only (no real images); the 40 LM-O test images are used for the dev curve only. The run "
+             "started on lmo_flying (images 0-4000, while it was being written) and resumed on lmo_union; the "
+             "schedule length was changed from 80000 to 36000 images at 7280 images (LR is a function of images "
+             "seen, so resuming is seamless).",
+}
+
+
+def ship(run, weights_name: str = "weights_last.pt", name: str = "keypointnet_lmo") -> Path:
+    import torch
+
+    from partpose.train.curve import read_curve, smooth_train
+
+    run = Path(run)
+    ASSETS.mkdir(parents=True, exist_ok=True)
+    dst = ASSETS / f"{name}.pt"
+    shutil.copyfile(run / weights_name, dst)
+    payload = torch.load(dst, map_location="cpu", weights_only=False)
+    curve = read_curve(run)
+    meta = {"weights": dst.name, "source": str(run / weights_name), "preset": payload["config"]["name"],
+            "obj_ids": payload["obj_ids"], "images_seen": payload["extra"].get("images_seen"),
+            "size_bytes": dst.stat().st_size, "recipe": RECIPE, "learning_curve_dev_add01": curve["dev"],
+            "train_loss_smoothed": smooth_train(curve["train"], 2000)}
+    (ASSETS / f"{name}.json").write_text(json.dumps(meta, indent=1))
+    return dst
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("run")
+    ap.add_argument("--weights", default="weights_last.pt")
+    a = ap.parse_args(argv)
+    print(ship(a.run, a.weights))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
