@@ -194,12 +194,12 @@ def bench_lmo(oracle: bool) -> None:
 
     ds = BopDataset(LMO)
     cat = Catalog.from_dir(ds.models_dir)
-    frame = DepthFrame(ds.depth(2, 3), ds.camera(2, 3))
+    frame = DepthFrame(ds.depth(2, 3), ds.camera(2, 3), ds.rgb(2, 3))
     gts = ds.gt(2, 3)
     est = RegistrationEstimator(cat, RegistrationConfig())
     t0 = time.perf_counter()
     res = est.estimate(frame, obj_ids=[g.obj_id for g in gts])
-    print(f"LM-O test/000002 image 3, MASK-FREE (plane removal + crop search), {time.perf_counter() - t0:.1f} s total")
+    print(f"LM-O test/000002 image 3, MASK-FREE (table footprint, PPF + ICP, depth/normal/outline/colour score), {time.perf_counter() - t0:.1f} s total")
     n_ok = 0
     for g in gts:
         m = cat[g.obj_id]
@@ -209,7 +209,7 @@ def bench_lmo(oracle: bool) -> None:
         n_ok += err < 0.1 * m.diameter
         print(f"  obj {g.obj_id:2d} visib {g.info['visib_fract']:.2f}  ADD(-S) {err:7.1f} mm = {err / m.diameter:.3f} d  "
               f"{'OK ' if err < 0.1 * m.diameter else 'bad'} score {res.scores[i]:.2f} (fit {ex['fit']:.2f}, "
-              f"cov {ex['coverage']:.2f}) {ex['time']:.1f} s ({ex['source']})")
+              f"cov {ex['coverage']:.2f}, colour {ex.get('colour', -1):.2f}) {ex['time']:.1f} s ({ex['source']})")
     print(f"  -> {n_ok}/{len(gts)} within ADD(-S) 0.1 d (mask-free)")
     if oracle:
         masks = oracle_masks(est, frame, gts, cat)

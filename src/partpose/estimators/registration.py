@@ -208,6 +208,8 @@ class DepthScoreConfig:
     stride: int = 2  # render every stride-th pixel (speed)
     edge_px: int = 1  # free-space violations are not counted this close to the rendered silhouette (px)
     normal_deg: float = 35.0  # with observed normals: an inlier's rendered and observed normals agree this well
+    boundary_px: int = 0  # > 0: ring this wide (strided px) outside the silhouette; the fraction of it where the
+    # observed surface continues at the model's depth (no depth edge at the outline) scales the score by (1 - it)
 
 
 @dataclass(frozen=True)
@@ -216,6 +218,8 @@ class DepthScore:
     fit: float
     coverage: float
     n_rendered: int
+    continuation: float = 0.0  # fraction of the outline ring where the observed surface continues (boundary_px)
+    colour: float | None = None  # colour agreement (mask-free with RGB), already multiplied into score
 
 
 class DepthScorer:
@@ -266,7 +270,36 @@ class DepthScorer:
         ni, nv = int(inl.sum()), int(viol.sum())
         fit = ni / max(ni + nv + n_mask_out, 1)
         cov = ni / n
-        return DepthScore(float(fit * cov), float(fit), float(cov), n)
+        cont = 0.0
+        if self.config.boundary_px > 0:
+            cont = self._continuation(rd, ren, depth, roi, st, tau)
+        return DepthScore(float(fit * cov * (1.0 - cont)), float(fit), float(cov), n, float(cont))
+
+    def _continuation(self, rd, ren, depth, roi, st, tau) -> float:
+        """Fraction of the ring just outside the rendered silhouette whose observed depth is within ``tau`` of the
+        model's depth at the outline: a real part ends at a depth edge (or an occluder), a pose pasted onto a
+        larger surface does not."""
+        import cv2
+
+        b = self.config.boundary_px
+        u0, v0, w, h = roi
+        H, W = depth.shape
+        # pad so that the ring outside the ROI box is seen too
+        ua, va = max(u0 - b * st, 0), max(v0 - b * st, 0)
+        ub, vb = min(u0 + w + b * st, W), min(v0 + h + b * st, H)
+        obs = depth[va:vb:st, ua:ub:st]
+        big = np.zeros(obs.shape, np.float32)
+        oy, ox = (v0 - va) // st, (u0 - ua) // st
+        hh, ww = min(rd.shape[0], big.shape[0] - oy), min(rd.shape[1], big.shape[1] - ox)
+        big[oy : oy + hh, ox : ox + ww] = rd[:hh, :ww]
+        k = np.ones((2 * b + 1, 2 * b + 1), np.uint8)
+        sil = big > 0
+        ring = cv2.dilate(sil.astype(np.uint8), k).astype(bool) & ~sil & (obs > 0)
+        if not ring.any():
+            return 0.0
+        near = cv2.dilate(big, k)  # the (farthest) model depth next to each ring pixel
+        cont = ring & (np.abs(obs - near) < tau)
+        return float(cont.sum()) / float(ring.sum())
 
 
 # =============================================================================================== Shape-NMS
@@ -450,11 +483,14 @@ class RegistrationConfig:
     # mask-free mode
     plane_distance_mm: float = 8.0  # RANSAC plane inlier distance for the table
     plane_min_fraction: float = 0.2  # remove the plane only when it holds this fraction of points
+    colour_tol: float = 0.08  # chromaticity distance (L1 of r, g) for a colour match
+    use_colour: bool = True  # mask-free: multiply the score by the colour agreement when RGB and model colours exist
+    maskfree_boundary_px: int = 2  # mask-free: outline-continuation ring (DepthScoreConfig.boundary_px)
     plane_height: float = 1.2  # mask-free: search points up to this x the largest diameter above the plane ...
     plane_margin_mm: float = 30.0  # ... and over the plane's footprint (this close to a plane point)
     ppf: PpfConfig = PpfConfig(dist_step=0.07, model_voxel=0.07)  # point-pair-feature voting (mask-free)
     ppf_refs: int = 1500  # scene reference points (random subset) voted with per object
-    ppf_clusters: int = 12  # heaviest pose clusters refined by ICP and scored (mask-free)
+    ppf_clusters: int = 16  # heaviest pose clusters refined by ICP and scored (mask-free)
     top_hypotheses: int = 12  # (kept for configs) refined hypotheses at most
     refine_rounds: int = 2  # ICP rounds, each re-rendering the visible model points
     cloud: CloudConfig = CloudConfig()  # depth back-projection
@@ -477,6 +513,7 @@ class RegistrationEstimator:
         self.config = config
         self.renderer = RaycastRenderer(max_faces=config.render_max_faces)
         self.scorer = DepthScorer(self.renderer, config.score)
+        self.maskfree_scorer = DepthScorer(self.renderer, replace(config.score, boundary_px=config.maskfree_boundary_px))
         self.views = ViewSelector(self.renderer, config.views)
         self._models: dict = {}
         self._ppf: dict = {}
@@ -535,6 +572,42 @@ class RegistrationEstimator:
                 break
             pose = icp.run(src, target, pose, voxel).transformation
         return pose
+
+    def colour_agreement(self, obj_id: int, pose: Pose, frame: DepthFrame, n_points: int = 2000) -> float | None:
+        """Fraction of the CAD model's visible, depth-confirmed vertices whose colour (chromaticity r, g over
+        r + g + b, with brightness > 40) matches the observed RGB within ``colour_tol``; None without RGB or
+        model colours, or with fewer than 20 comparable points."""
+        m = self.catalog[obj_id]
+        if frame.rgb is None or getattr(m, "colors", None) is None:
+            return None
+        st = self.config.score.stride
+        rd, roi = self.renderer.render_depth_roi(obj_id, pose, frame.camera, stride=st)
+        if rd is None:
+            return None
+        k = max(1, len(m.vertices) // n_points)
+        V = np.asarray(m.vertices[::k], np.float64)
+        C = np.asarray(m.colors[::k, :3], np.float64)
+        pc = pose.apply(V)
+        cam = frame.camera
+        ok = pc[:, 2] > 1e-3
+        uv = pc[:, :2] / np.where(ok, pc[:, 2], 1.0)[:, None] * np.array([cam.fx, cam.fy]) + np.array([cam.cx, cam.cy])
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        ok &= (u >= 0) & (v >= 0) & (u < cam.width) & (v < cam.height)
+        u0, v0, w, h = roi
+        iu, iv = np.clip((u - u0) // st, 0, rd.shape[1] - 1), np.clip((v - v0) // st, 0, rd.shape[0] - 1)
+        tol = max(self.config.score.tau_mm, self.config.score.tau_diameter * m.diameter)
+        z_obs = frame.depth[np.clip(v, 0, cam.height - 1), np.clip(u, 0, cam.width - 1)]
+        ok &= (rd[iv, iu] > 0) & (pc[:, 2] < rd[iv, iu] + 0.02 * m.diameter) & (np.abs(z_obs - pc[:, 2]) < tol)
+        if ok.sum() < 20:
+            return None
+        Ob = frame.rgb[v[ok], u[ok]].astype(np.float64)
+        Cm = C[ok]
+        bright = (Ob.sum(1) > 40) & (Cm.sum(1) > 40)
+        if bright.sum() < 20:
+            return None
+        co = Ob[bright, :2] / Ob[bright].sum(1, keepdims=True)
+        cm = Cm[bright, :2] / Cm[bright].sum(1, keepdims=True)
+        return float(np.mean(np.abs(co - cm).sum(1) < self.config.colour_tol))
 
     def _score(self, obj_id, pose, frame, diameter, mask=None, normals=None) -> DepthScore:
         return self.scorer.score(obj_id, pose, frame.depth, frame.camera, diameter, mask, normals)
@@ -619,11 +692,13 @@ class RegistrationEstimator:
         """Scene cloud (mm) without the dominant plane (the table): points on the camera side of it only and, with
         ``max_height`` (mm), at most that far above it and over the plane's footprint (within ``plane_margin``
         of a plane point) -- parts rest on the table; walls and clutter beyond it are not searched."""
+        import open3d as o3d
         from scipy.spatial import cKDTree
 
         pcd = depth_to_cloud(frame.depth, frame.camera, None, self.config.cloud, normals=False)
         pcd = pcd.voxel_down_sample(2.0)
         pts = np.asarray(pcd.points)
+        o3d.utility.random.seed(0)  # deterministic plane
         plane, inl = pcd.segment_plane(self.config.plane_distance_mm, 3, 500)
         if len(inl) >= self.config.plane_min_fraction * len(pts):
             n, d = np.asarray(plane[:3]), float(plane[3])
@@ -670,6 +745,15 @@ class RegistrationEstimator:
             cache[key] = PointSet(ds)
         return cache[key]
 
+    def _maskfree_score(self, obj_id, pose, frame, diameter, normals) -> DepthScore:
+        """Depth + normal agreement x (1 - outline continuation) x colour agreement (when RGB is given): a pose
+        pasted onto some other surface of the scene scores low."""
+        ds = self.maskfree_scorer.score(obj_id, pose, frame.depth, frame.camera, diameter, None, normals)
+        col = self.colour_agreement(obj_id, pose, frame) if self.config.use_colour else None
+        if col is None:
+            return ds
+        return replace(ds, score=ds.score * col, colour=col)
+
     def estimate_maskfree(self, frame: DepthFrame, obj_id: int, scene_pts: np.ndarray, scene_cache: dict) -> PoseEstimates:
         """PPF voting over the scene (table removed) -> pose clusters -> ICP on the heaviest -> depth + normal
         agreement score (free space violations included); the best-scoring pose is returned with its score."""
@@ -699,10 +783,11 @@ class RegistrationEstimator:
             if len(idx) < 10:
                 continue
             p = self.refine(obj_id, p, subset(scene_icp, idx), frame, vox)
-            cands.append((p, self._score(obj_id, p, frame, m.diameter, normals=nrm), "ppf"))
+            cands.append((p, self._maskfree_score(obj_id, p, frame, m.diameter, nrm), "ppf"))
         if not cands:
             p = clusters[0][0]
-            return _one(obj_id, p, self._score(obj_id, p, frame, m.diameter, normals=nrm), time.perf_counter() - t0, "ppf")
+            return _one(obj_id, p, self._maskfree_score(obj_id, p, frame, m.diameter, nrm), time.perf_counter() - t0,
+                        "ppf")
         best = max(cands, key=lambda q: q[1].score)
         return _one(obj_id, best[0], best[1], time.perf_counter() - t0, best[2])
 
@@ -781,8 +866,12 @@ def as_depth_frame(obs) -> DepthFrame:
 def _one(obj_id: int, pose: Pose, ds, seconds: float, source: str = "") -> PoseEstimates:
     """One estimate; ``ds`` a DepthScore (or None: score 0)."""
     score, fit, cov = (0.0, 0.0, 0.0) if ds is None else (ds.score, ds.fit, ds.coverage)
-    return PoseEstimates([pose], [int(obj_id)], [float(score)],
-                         [dict(fit=float(fit), coverage=float(cov), time=float(seconds), source=source)])
+    ex = dict(fit=float(fit), coverage=float(cov), time=float(seconds), source=source)
+    if ds is not None and ds.colour is not None:
+        ex["colour"] = float(ds.colour)
+    if ds is not None and ds.continuation:
+        ex["continuation"] = float(ds.continuation)
+    return PoseEstimates([pose], [int(obj_id)], [float(score)], [ex])
 
 
 def _extend(out: PoseEstimates, more: PoseEstimates) -> None:
@@ -801,17 +890,6 @@ def _remove_outliers(pts: np.ndarray, diameter: float) -> np.ndarray:
     return pts[keep] if keep.sum() >= 10 else pts
 
 
-def _fps_spacing(P: np.ndarray, spacing: float, max_n: int) -> np.ndarray:
-    """Farthest-point centres until the largest gap is below ``spacing`` (or ``max_n`` centres)."""
-    d = np.linalg.norm(P - P.mean(axis=0), axis=1)
-    out = []
-    for _ in range(max_n):
-        j = int(np.argmax(d))
-        if out and d[j] < spacing:
-            break
-        out.append(P[j])
-        d = np.minimum(d, np.linalg.norm(P - P[j], axis=1))
-    return np.asarray(out)
 
 
 # =============================================================================================== CLI entry points
@@ -832,7 +910,8 @@ def predict_dataset(dataset_dir, out_csv, split: str = "test", config: Registrat
     for (sid, im), oids in sorted(by_image.items()):
         if not ds.has_depth(sid, im):
             continue
-        frame = DepthFrame(ds.depth(sid, im), ds.camera(sid, im))
+        rgb = ds.rgb(sid, im) if ds.image_path(sid, im, "rgb").exists() else None
+        frame = DepthFrame(ds.depth(sid, im), ds.camera(sid, im), rgb)
         res = est.estimate(frame, obj_ids=sorted(set(oids)))
         rows += res.to_results(sid, im, res.timings["total"])
         log(f"scene {sid} image {im}: {len(res)} poses in {res.timings['total']:.1f} s")
