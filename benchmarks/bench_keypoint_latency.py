@@ -43,12 +43,14 @@ def main() -> int:
     for o in obs:  # warm-up
         est.estimate(o)
     rec = {k: [] for k in ("network", "instances", "voting", "pnp", "total")}
-    n_est = []
+    n_est, cpu = [], []
     for r in range(args.repeats):
         o = obs[r % len(obs)]
         t0 = time.perf_counter()
+        c0 = time.process_time()
         res = est.estimate(o)
         wall = time.perf_counter() - t0
+        cpu.append(1000 * (time.process_time() - c0))
         for k in rec:
             rec[k].append(1000 * (res.timings[k] if k != "total" else wall))
         n_est.append(len(res))
@@ -61,6 +63,8 @@ def main() -> int:
     print(f"{'stage':<10} {'median ms':>10} {'p90 ms':>8}")
     for k, v in rec.items():
         print(f"{k:<10} {statistics.median(v):>10.1f} {np.percentile(v, 90):>8.1f}")
+    print(f"process CPU time per image: median {statistics.median(cpu):.1f} ms (all threads; on an idle machine the "
+          f"1-thread wall time is about this)")
     print(f"estimates per image: {statistics.mean(n_est):.1f} (repeats {args.repeats})")
     total = statistics.median(rec["total"])
     print(f"target <= 300 ms: {'PASS' if total <= 300 else 'FAIL'} ({total:.0f} ms)")

@@ -100,7 +100,7 @@ def run_one(est, base, cat, frame, s, oid, gt, mk, vis):
     return row
 
 
-def bench_bin(root: Path, baseline: bool, max_images: int) -> None:
+def bench_bin(root: Path, baseline: int, max_images: int) -> None:
     """``partpose synth --scene bin --depth-noise`` data: depth_noisy/ + mask_visib/ (GT visible masks)."""
     from partpose.data.bop import BopDataset
     from partpose.data.io import read_depth, read_image
@@ -121,13 +121,14 @@ def bench_bin(root: Path, baseline: bool, max_images: int) -> None:
             frame = DepthFrame(depth, ds.camera(sid, im))
             for g in ds.gt(sid, im):
                 mk = read_image(ds.mask_path(sid, im, g.index), "unchanged") > 0
-                row = run_one(est, base, cat, frame, im, g.obj_id, g.cam_from_obj, mk, float(g.info["visib_fract"]))
+                b = base if baseline and len(rows) % baseline == 0 else None
+                row = run_one(est, b, cat, frame, im, g.obj_id, g.cam_from_obj, mk, float(g.info["visib_fract"]))
                 if row is not None:
                     rows.append(row)
     report(rows, baseline, f"{root}: bin scenes, depth_noisy, GT mask_visib")
 
 
-def bench_synth(n_scenes: int, per_scene: int, seed: int, baseline: bool) -> None:
+def bench_synth(n_scenes: int, per_scene: int, seed: int, baseline: int) -> None:
     cat = Catalog.from_dir(LMO / "models")
     models = [cat[o] for o in cat]
     est = RegistrationEstimator(cat, RegistrationConfig())
@@ -146,31 +147,32 @@ def bench_synth(n_scenes: int, per_scene: int, seed: int, baseline: bool) -> Non
         sc = make_scene(models, rng, per_scene, renderer=gt_renderer)
         frame = DepthFrame(sc.depth, sc.camera)
         for oid, gt, mk, vis in zip(sc.obj_ids, sc.poses, sc.masks, sc.visib):
-            row = run_one(est, base if baseline else None, cat, frame, s, oid, gt, mk, vis)
+            b = base if baseline and len(rows) % baseline == 0 else None
+            row = run_one(est, b, cat, frame, s, oid, gt, mk, vis)
             if row is not None:
                 rows.append(row)
     report(rows, baseline, "synthetic, GT visible masks")
 
 
-def report(rows, baseline: bool, label: str) -> None:
+def report(rows, baseline, label: str) -> None:
     ok = lambda r, k="err": r[k] < 0.1 * r["d"]  # noqa: E731
     print(f"\nADD(-S) < 0.1 d recall against visibility ({label}):")
     for lo, hi in ((0.0, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 1.01)):
         sel = [r for r in rows if lo <= r["vis"] < hi]
         if sel:
-            line = f"  visib [{lo:.1f}, {min(hi, 1):.1f}): n={len(sel):3d}  ours {np.mean([ok(r) for r in sel]):.3f}"
-            if baseline:
-                line += f"  baseline {np.mean([ok(r, 'berr') for r in sel]):.3f}"
-            print(line)
+            print(f"  visib [{lo:.1f}, {min(hi, 1):.1f}): n={len(sel):3d}  ours {np.mean([ok(r) for r in sel]):.3f}")
     sel = [r for r in rows if r["vis"] > 0.7]
     if sel:
         print(f"visib > 0.7: recall {np.mean([ok(r) for r in sel]):.3f} (n={len(sel)}), median ADD(-S) "
               f"{np.median([r['err'] for r in sel]):.2f} mm, median t err {np.median([r['te'] for r in sel]):.2f} mm, "
               f"median R err {np.median([r['re'] for r in sel]):.2f} deg")
-    print(f"time per object: ours {np.mean([r['t'] for r in rows]):.3f} s (median {np.median([r['t'] for r in rows]):.3f})"
-          + (f", plain Open3D baseline {np.mean([r['bt'] for r in rows]):.3f} s (median {np.median([r['bt'] for r in rows]):.3f}),"
-             f" baseline recall all {np.mean([ok(r, 'berr') for r in rows]):.3f} vs ours {np.mean([ok(r) for r in rows]):.3f}"
-             if baseline else ""))
+    print(f"time per object: ours {np.mean([r['t'] for r in rows]):.3f} s (median {np.median([r['t'] for r in rows]):.3f},"
+          f" n={len(rows)})")
+    both = [r for r in rows if "berr" in r]
+    if both:
+        print(f"same objects, same run (n={len(both)}): ours {np.mean([r['t'] for r in both]):.3f} s/object, recall "
+              f"{np.mean([ok(r) for r in both]):.3f} | plain Open3D FPFH+RANSAC(100k)+ICP baseline "
+              f"{np.mean([r['bt'] for r in both]):.3f} s/object, recall {np.mean([ok(r, 'berr') for r in both]):.3f}")
 
 
 def oracle_masks(est, frame, gts, cat):
@@ -238,15 +240,16 @@ def main() -> int:
     ap.add_argument("--per-scene", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--baseline-every", type=int, default=1, help="run the baseline on every n-th object (time)")
     ap.add_argument("--no-oracle", action="store_true")
     a = ap.parse_args()
     if not (LMO / "models").is_dir():
         print(f"{LMO} not found")
         return 1
     if a.what == "synth":
-        bench_synth(a.scenes, a.per_scene, a.seed, not a.no_baseline)
+        bench_synth(a.scenes, a.per_scene, a.seed, 0 if a.no_baseline else a.baseline_every)
     elif a.what == "bin":
-        bench_bin(a.root, not a.no_baseline, a.images)
+        bench_bin(a.root, 0 if a.no_baseline else a.baseline_every, a.images)
     else:
         bench_lmo(not a.no_oracle)
     return 0

@@ -68,3 +68,24 @@ def test_targets_point_at_projected_keypoints(fixture_root):
         full = (r.mean.numpy() + 0.5) * 4 - 0.5
         delta = full - uv
         assert np.allclose(delta, delta.mean(0), atol=1.0)
+
+
+@pytest.mark.slow
+def test_ddp_two_cpu_processes(fixture_root, tmp_path):
+    """torchrun --nproc_per_node 2 (gloo on CPU): both ranks step together, rank 0 writes the run."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    torchrun = Path(sys.executable).parent / "torchrun"
+    if not torchrun.exists():
+        pytest.skip("torchrun not installed")
+    out = tmp_path / "ddp"
+    r = subprocess.run([str(torchrun), "--nproc_per_node", "2", "-m", "partpose.cli.main", "train", "--data",
+                        str(fixture_root), "--out", str(out), "--max-images", "8", "--batch-size", "2", "--crop",
+                        "64,64", "--workers", "0", "--dev-every-images", "0", "--no-progress"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    recs = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [x["images_seen"] for x in recs if x["kind"] == "train"] == [4, 8]
+    assert torch.load(out / "last.pt", weights_only=False)["images_seen"] == 8

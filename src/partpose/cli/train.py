@@ -59,6 +59,10 @@ def main(config: Config) -> int:
                             num_workers=config.workers, threads=config.threads, ckpt_every_s=config.ckpt_every_s,
                             dev_data=Path(config.dev_data) if config.dev_data else None, dev_every_images=config.dev_every_images, device=config.device,
                             seed=config.seed, overrides=overrides, limit_items=config.limit_images, progress=config.progress))
+    import os
+
+    if int(os.environ.get("RANK", "0")) != 0:
+        return 0
     print(f"done: {res['images_seen']} images, {res['step']} steps, last loss {res['last'].get('loss', float('nan')):.4f}"
           + (f", dev ADD(-S) 0.1d {res['dev']['add01_mean']:.3f}" if res.get("dev") else ""))
     print(f"weights: {Path(config.out) / 'weights_last.pt'}")

@@ -24,7 +24,7 @@ class VotingConfig:
     cos_thresh: float = 0.99
     min_pixels: int = 10  # instance needs this many mask pixels (output resolution)
     max_instances: int = 3  # per object and image
-    max_pixels: int = 800  # subsample an instance's pixels above this
+    max_pixels: int = 400  # subsample an instance's pixels above this
     min_prob: float = 0.0  # pixel belongs to a class when it is the argmax and its softmax prob >= this
     pnp: str = "epnp"  # or "sqpnp"
     pnp_reproj_px: float = 8.0

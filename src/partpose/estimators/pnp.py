@@ -8,14 +8,65 @@ import numpy as np
 from partpose.geometry.pose import Pose
 
 
-def _project(rt: np.ndarray, pts: np.ndarray, K: np.ndarray) -> np.ndarray:
-    from partpose.geometry.rotations import axis_angle_to_rotmat
+def _rodrigues(r: np.ndarray) -> np.ndarray:
+    """(M, 3) rotation vectors -> (M, 3, 3)."""
+    th = np.linalg.norm(r, axis=1)
+    k = r / np.maximum(th, 1e-12)[:, None]
+    Kx = np.zeros((len(r), 3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    Kx = Kx - np.swapaxes(Kx, 1, 2)
+    s, c = np.sin(th)[:, None, None], (1 - np.cos(th))[:, None, None]
+    return np.eye(3) + s * Kx + c * (Kx @ Kx)
 
-    R = axis_angle_to_rotmat(rt[:3])
-    pc = pts @ R.T + rt[3:]
-    z = np.maximum(pc[:, 2:3], 1e-3)
-    uv = pc[:, :2] / z
+
+def _project_batch(x: np.ndarray, pts: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """x (M, 6) = (rvec, tvec) -> pixels (M, N, 2)."""
+    R = _rodrigues(x[:, :3])
+    pc = np.einsum("mij,nj->mni", R, pts) + x[:, None, 3:]
+    uv = pc[..., :2] / np.maximum(pc[..., 2:3], 1e-3)
     return uv @ K[:2, :2].T + K[:2, 2]
+
+
+def _project(rt: np.ndarray, pts: np.ndarray, K: np.ndarray) -> np.ndarray:
+    return _project_batch(np.asarray(rt, dtype=np.float64)[None], pts, K)[0]
+
+
+def refine_weighted(rt: np.ndarray, pts: np.ndarray, uv: np.ndarray, K: np.ndarray, W: np.ndarray,
+                    iters: int = 15) -> np.ndarray:
+    """Levenberg-Marquardt on whitened reprojection residuals ``W_i (proj_i(x) - uv_i)``; forward-difference
+    Jacobian evaluated for all 6 parameters in one vectorised projection."""
+    x = np.asarray(rt, dtype=np.float64).copy()
+    eps = np.array([1e-6, 1e-6, 1e-6, 1e-3, 1e-3, 1e-3])
+
+    def res(X):
+        r = _project_batch(X, pts, K) - uv  # (M, N, 2)
+        return np.einsum("nij,mnj->mni", W, r).reshape(len(X), -1)
+
+    lam = 1e-3
+    r0 = res(x[None])[0]
+    cost = float(r0 @ r0)
+    for _ in range(iters):
+        X = np.repeat(x[None], 6, axis=0) + np.diag(eps)
+        J = ((res(X) - r0[None]) / eps[:, None]).T  # (2N, 6)
+        A = J.T @ J
+        g = J.T @ r0
+        improved = False
+        for _ in range(6):
+            try:
+                dx = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-9), g)
+            except np.linalg.LinAlgError:
+                break
+            xn = x + dx
+            rn = res(xn[None])[0]
+            cn = float(rn @ rn)
+            if np.isfinite(cn) and cn < cost:
+                x, r0, cost, lam = xn, rn, cn, max(lam / 10, 1e-7)
+                improved = True
+                break
+            lam *= 10
+        if not improved or np.abs(dx).max() < 1e-8:
+            break
+    return x
 
 
 def whitening(cov: np.ndarray, min_var: float = 1.0, max_var: float = 1e8) -> np.ndarray:
@@ -45,7 +96,7 @@ def solve_pnp(kp3d, kp2d, K, cov=None, dist=None, method: str = "epnp", reproj_p
         kp2d = cv2.undistortPoints(kp2d.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
     flag = {"epnp": cv2.SOLVEPNP_EPNP, "sqpnp": cv2.SOLVEPNP_SQPNP}[method]
     ok, rvec, tvec, inl = cv2.solvePnPRansac(kp3d, kp2d, K, None, flags=flag, reprojectionError=reproj_px,
-                                             iterationsCount=100, confidence=0.999)
+                                             iterationsCount=60, confidence=0.999)
     if not ok or inl is None or len(inl) < 4:
         ok, rvec, tvec = cv2.solvePnP(kp3d, kp2d, K, None, flags=cv2.SOLVEPNP_SQPNP)
         inl = np.arange(len(kp3d)).reshape(-1, 1)
@@ -58,21 +109,10 @@ def solve_pnp(kp3d, kp2d, K, cov=None, dist=None, method: str = "epnp", reproj_p
         rt = np.concatenate([rvec.reshape(3), tvec.reshape(3)])
         inl = np.arange(len(kp3d))
     if refine and len(inl) >= 4:
-        from scipy.optimize import least_squares
-
         W = whitening(cov[inl], min_var) if cov is not None else np.broadcast_to(np.eye(2), (len(inl), 2, 2))
-        P, U = kp3d[inl], kp2d[inl]
-
-        def resid(x):
-            r = _project(x, P, K) - U
-            return np.einsum("nij,nj->ni", W, r).reshape(-1)
-
-        try:
-            sol = least_squares(resid, rt, method="lm" if 2 * len(inl) >= 6 else "trf", max_nfev=200)
-            if np.all(np.isfinite(sol.x)) and sol.x[5] > 0:
-                rt = sol.x
-        except (ValueError, np.linalg.LinAlgError):
-            pass
+        sol = refine_weighted(rt, kp3d[inl], kp2d[inl], K, W)
+        if np.all(np.isfinite(sol)) and sol[5] > 0:
+            rt = sol
     err = np.linalg.norm(_project(rt, kp3d, K) - kp2d, axis=1)
     pose = Pose.from_rvec_tvec(rt[:3], rt[3:])
     return pose, {"inliers": inl, "reproj_px": float(err[inl].mean()), "reproj_all_px": err}

@@ -208,6 +208,8 @@ class DepthScoreConfig:
     stride: int = 2  # render every stride-th pixel (speed)
     edge_px: int = 1  # free-space violations are not counted this close to the rendered silhouette (px)
     normal_deg: float = 35.0  # with observed normals: an inlier's rendered and observed normals agree this well
+    occlusion_aware: bool = False  # coverage over the rendered pixels not hidden by a nearer observed surface
+    # (at least 30 % of them), so that occluded parts are not penalised for what they cannot show
     boundary_px: int = 0  # > 0: ring this wide (strided px) outside the silhouette; the fraction of it where the
     # observed surface continues at the model's depth (no depth edge at the outline) scales the score by (1 - it)
 
@@ -270,6 +272,9 @@ class DepthScorer:
         ni, nv = int(inl.sum()), int(viol.sum())
         fit = ni / max(ni + nv + n_mask_out, 1)
         cov = ni / n
+        if self.config.occlusion_aware:
+            n_occ = int((valid & (diff <= -tau)).sum())
+            cov = ni / max(n - n_occ, 0.3 * n)
         cont = 0.0
         if self.config.boundary_px > 0:
             cont = self._continuation(rd, ren, depth, roi, st, tau)
@@ -486,6 +491,7 @@ class RegistrationConfig:
     colour_tol: float = 0.08  # chromaticity distance (L1 of r, g) for a colour match
     use_colour: bool = True  # mask-free: multiply the score by the colour agreement when RGB and model colours exist
     maskfree_boundary_px: int = 2  # mask-free: outline-continuation ring (DepthScoreConfig.boundary_px)
+    maskfree_occlusion_aware: bool = False  # mask-free: DepthScoreConfig.occlusion_aware
     plane_height: float = 1.2  # mask-free: search points up to this x the largest diameter above the plane ...
     plane_margin_mm: float = 30.0  # ... and over the plane's footprint (this close to a plane point)
     ppf: PpfConfig = PpfConfig(dist_step=0.07, model_voxel=0.07)  # point-pair-feature voting (mask-free)
@@ -513,10 +519,12 @@ class RegistrationEstimator:
         self.config = config
         self.renderer = RaycastRenderer(max_faces=config.render_max_faces)
         self.scorer = DepthScorer(self.renderer, config.score)
-        self.maskfree_scorer = DepthScorer(self.renderer, replace(config.score, boundary_px=config.maskfree_boundary_px))
+        self.maskfree_scorer = DepthScorer(self.renderer, replace(config.score, boundary_px=config.maskfree_boundary_px,
+                                                                  occlusion_aware=config.maskfree_occlusion_aware))
         self.views = ViewSelector(self.renderer, config.views)
         self._models: dict = {}
         self._ppf: dict = {}
+        self._colour_pts: dict = {}
 
     # ---- per-model data ----------------------------------------------------------------------------------
     def voxel(self, diameter: float) -> float:
@@ -575,7 +583,7 @@ class RegistrationEstimator:
 
     def colour_agreement(self, obj_id: int, pose: Pose, frame: DepthFrame, n_points: int = 2000) -> float | None:
         """Fraction of the CAD model's visible, depth-confirmed vertices whose colour (chromaticity r, g over
-        r + g + b, with brightness > 40) matches the observed RGB within ``colour_tol``; None without RGB or
+        r + g + b, with brightness > 40; surface samples carry their face's mean vertex colour) matches the observed RGB within ``colour_tol``; None without RGB or
         model colours, or with fewer than 20 comparable points."""
         m = self.catalog[obj_id]
         if frame.rgb is None or getattr(m, "colors", None) is None:
@@ -584,9 +592,14 @@ class RegistrationEstimator:
         rd, roi = self.renderer.render_depth_roi(obj_id, pose, frame.camera, stride=st)
         if rd is None:
             return None
-        k = max(1, len(m.vertices) // n_points)
-        V = np.asarray(m.vertices[::k], np.float64)
-        C = np.asarray(m.colors[::k, :3], np.float64)
+        if obj_id not in self._colour_pts:  # surface samples with their face's mean vertex colour
+            import trimesh
+
+            mesh = trimesh.Trimesh(np.asarray(m.vertices, np.float64), np.asarray(m.faces), process=False)
+            pts, fi = trimesh.sample.sample_surface(mesh, n_points, seed=1)
+            cols = np.asarray(m.colors, np.float64)[:, :3][np.asarray(m.faces)[fi]].mean(axis=1)
+            self._colour_pts[obj_id] = (np.asarray(pts), cols)
+        V, C = self._colour_pts[obj_id]
         pc = pose.apply(V)
         cam = frame.camera
         ok = pc[:, 2] > 1e-3

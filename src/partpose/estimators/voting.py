@@ -33,11 +33,12 @@ def _line_intersections(p1, d1, p2, d2):
 
 
 def _inliers(hyp, pix, dirs, cos_thresh):
-    """hyp (K, H, 2), pix (N, 2), dirs (K, N, 2) -> (K, H, N) bool: pixel's vector points at the hypothesis."""
-    v = hyp.unsqueeze(2) - pix.view(1, 1, -1, 2)  # (K, H, N, 2)
-    dot = (v * dirs.unsqueeze(1)).sum(-1)
-    nv = v.norm(dim=-1).clamp(min=1e-6)
-    return dot > cos_thresh * nv
+    """hyp (K, H, 2), pix (N, 2), dirs (K, N, 2) unit -> (K, H, N) bool: the pixel's vector points at the hypothesis
+    (cosine > ``cos_thresh``). Written as batched matmuls so no (K, H, N, 2) tensor is formed."""
+    pd = (pix.unsqueeze(0) * dirs).sum(-1)  # (K, N)
+    dot = hyp @ dirs.transpose(1, 2) - pd.unsqueeze(1)  # (v . d) with v = hyp - pix
+    v2 = (hyp * hyp).sum(-1, keepdim=True) - 2.0 * (hyp @ pix.T) + (pix * pix).sum(-1)
+    return (dot > 0) & (dot * dot > (cos_thresh * cos_thresh) * v2)
 
 
 def ransac_vote(pix: torch.Tensor, dirs: torch.Tensor, n_hyp: int = 128, cos_thresh: float = 0.99,
@@ -48,7 +49,8 @@ def ransac_vote(pix: torch.Tensor, dirs: torch.Tensor, n_hyp: int = 128, cos_thr
     """
     n = pix.shape[0]
     k = dirs.shape[0]
-    pix = pix.float()
+    origin = pix.float().mean(0)
+    pix = pix.float() - origin  # centred coordinates keep the float32 matmuls in _inliers precise
     dirs = dirs.float()
     dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp(min=1e-6)
     dev = pix.device
@@ -79,7 +81,7 @@ def ransac_vote(pix: torch.Tensor, dirs: torch.Tensor, n_hyp: int = 128, cos_thr
     wsum = wts.sum(1).clamp(min=1e-6)
     diff = hyp - mean.unsqueeze(1)
     cov = (wts.view(k, -1, 1, 1) * diff.unsqueeze(-1) * diff.unsqueeze(-2)).sum(1) / wsum.view(k, 1, 1)
-    return VoteResult(mean, cov, best_inl.float().mean(1), best_inl)
+    return VoteResult(mean + origin, cov, best_inl.float().mean(1), best_inl)
 
 
 def separate_instances(pix: torch.Tensor, center_dirs: torch.Tensor, max_instances: int = 3, min_pixels: int = 12,
