@@ -504,10 +504,10 @@ class RegistrationConfig:
     refine_top: int = 3  # hypotheses (after a pre-score) refined by ICP in masked mode
     retry_fit: float = 0.95  # masked mode: a best fit below this (or a score below retry_score) is "poor" ...
     retry_score: float = 0.0
-    retry_ransac: int = 2  # ... and triggers a second round: this many more RANSAC seeds (of
-    retry_ransac_iterations: int = 100000  # this many iterations each),
-    retry_views: int = 14  # the next view-selection ranks,
-    retry_refine: int = 8  # and 180-degree flips of the best pose; the best this many are refined
+    retry_views: int = 14  # ... and triggers stage 2: the next view-selection ranks and 180-degree flips of the
+    retry_refine: int = 5  # best pose, the best this many refined; still poor -> stage 3:
+    retry_ransac: int = 2  # this many more RANSAC seeds
+    retry_ransac_iterations: int = 100000  # of this many iterations each
     retry_icp: IcpConfig = IcpConfig(distances_factor=(6.0, 2.5, 1.0), iterations=(20, 20, 20))  # wider basin
 
 
@@ -656,15 +656,23 @@ class RegistrationEstimator:
         cands = self._refine_ranked(obj_id, inits, target, frame, m, vox, mask, c.refine_top)
         best = max(cands, key=lambda q: self._select_key(q))
         stage = 1
-        if best[1].fit < c.retry_fit or best[1].score < c.retry_score:
-            # poor first fit: a second, wider round -- more RANSAC seeds, lower-ranked views, flips of the best
+        def poor(b):
+            return b[1].fit < c.retry_fit or b[1].score < c.retry_score
+
+        if poor(best):
+            # poor first fit, stage 2 (cheap): lower-ranked views and 180-degree flips of the best, wider ICP
             stage = 2
-            more = self._ransac_inits(model_ps, target, vox, range(c.ransac_restarts, c.ransac_restarts + c.retry_ransac),
-                                      c.retry_ransac_iterations)
+            more = [(p, "flip") for p in _flips(best[0], m)]
             if c.use_view_selection:
                 more += self._view_inits(obj_id, m, frame, mask, centre, vox, (c.views.top_k, c.views.top_k + c.retry_views))
-            more += [(p, "flip") for p in _flips(best[0], m)]
             cands += self._refine_ranked(obj_id, more, target, frame, m, vox, mask, c.retry_refine, c.retry_icp)
+            best = max(cands, key=lambda q: self._select_key(q))
+        if poor(best) and c.retry_ransac > 0:
+            # stage 3 (expensive): more RANSAC seeds with many more iterations
+            stage = 3
+            seeds = range(c.ransac_restarts, c.ransac_restarts + c.retry_ransac)
+            more = self._ransac_inits(model_ps, target, vox, seeds, c.retry_ransac_iterations)
+            cands += self._refine_ranked(obj_id, more, target, frame, m, vox, mask, len(more), c.retry_icp)
             best = max(cands, key=lambda q: self._select_key(q))
         out = _one(obj_id, best[0], best[1], time.perf_counter() - t0, best[2])
         out.extras[0]["stage"] = stage
