@@ -120,7 +120,7 @@ def bench_bin(root: Path, baseline: int, max_images: int) -> None:
             depth = read_depth(p, ds.depth_scale(sid, im))
             frame = DepthFrame(depth, ds.camera(sid, im))
             for g in ds.gt(sid, im):
-                mk = read_image(ds.mask_path(sid, im, g.index), "unchanged") > 0
+                mk = read_image(ds.mask_path(sid, im, g.gt_index), "unchanged") > 0
                 b = base if baseline and len(rows) % baseline == 0 else None
                 row = run_one(est, b, cat, frame, im, g.obj_id, g.cam_from_obj, mk, float(g.info["visib_fract"]))
                 if row is not None:
