@@ -495,7 +495,9 @@ class RegistrationConfig:
     plane_height: float = 1.2  # mask-free: search points up to this x the largest diameter above the plane ...
     plane_margin_mm: float = 30.0  # ... and over the plane's footprint (this close to a plane point)
     ppf: PpfConfig = PpfConfig(dist_step=0.07, model_voxel=0.07)  # point-pair-feature voting (mask-free)
+    scene_normal_radius_mm: float = 10.0  # mask-free: scene normals for PPF from this neighbourhood
     ppf_refs: int = 1500  # scene reference points (random subset) voted with per object
+    ppf_prescore: int = 0  # > ppf_clusters: this many clusters pre-scored; half the refined ones chosen by score
     ppf_clusters: int = 16  # heaviest pose clusters refined by ICP and scored (mask-free)
     top_hypotheses: int = 12  # (kept for configs) refined hypotheses at most
     refine_rounds: int = 2  # ICP rounds, each re-rendering the visible model points
@@ -756,7 +758,7 @@ class RegistrationEstimator:
 
         if "pcd" not in cache:
             pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene_pts))
-            pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(10.0, 30))
+            pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(self.config.scene_normal_radius_mm, 30))
             pcd.orient_normals_towards_camera_location(np.zeros(3))
             cache["pcd"] = pcd
             cache["normals"] = observed_normals(frame.depth, frame.camera)
@@ -791,7 +793,12 @@ class RegistrationEstimator:
         hyps = pm.match(scene_v.points, np.asarray(scene_v.pcd.normals), c.ppf_refs,
                         np.random.default_rng(obj_id))
         hyps = [h for h in hyps if h[0].t[2] > c.cloud.min_depth_mm]
-        clusters = cluster_poses(hyps, m.diameter, max_clusters=c.ppf_clusters)
+        clusters = cluster_poses(hyps, m.diameter, max_clusters=max(c.ppf_clusters, c.ppf_prescore))
+        if c.ppf_prescore > c.ppf_clusters:
+            # the heaviest half by votes, the rest by the (pre-ICP) score among the next ones: thin parts get few votes
+            k = c.ppf_clusters // 2
+            rest = sorted(clusters[k:], key=lambda q: -self._maskfree_score(obj_id, q[0], frame, m.diameter, nrm).score)
+            clusters = clusters[:k] + rest[: c.ppf_clusters - k]
         if not clusters:
             return _one(obj_id, Pose.identity(), None, time.perf_counter() - t0)
         from scipy.spatial import cKDTree
