@@ -8,7 +8,6 @@ Poses ``cam_R_m2c`` / ``cam_t_m2c`` (mm) are read as ``cam_from_obj`` Poses.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +65,7 @@ class BopDataset:
         self.split_dir = self.root / split
         if not self.split_dir.is_dir():
             raise InputError(f"{self.root}: has no '{split}' split folder")
+        self._json_cache: dict[tuple[int, str], dict] = {}
 
     # ---- layout ---------------------------------------------------------------------------
     @property
@@ -96,8 +96,13 @@ class BopDataset:
         return self.scene_dir(scene_id) / kind / f"{int(im_id):06d}_{int(gt_index):06d}.png"
 
     # ---- annotations ----------------------------------------------------------------------
-    @lru_cache(maxsize=64)
     def _scene_json(self, scene_id: int, name: str) -> dict:
+        key = (int(scene_id), name)
+        if key not in self._json_cache:
+            self._json_cache[key] = self._load_scene_json(*key)
+        return self._json_cache[key]
+
+    def _load_scene_json(self, scene_id: int, name: str) -> dict:
         path = self.scene_dir(scene_id) / name
         raw = read_json(path)
         if not isinstance(raw, dict):

@@ -63,8 +63,6 @@ def read_json(path):
 def read_image(path, flags: str = "color") -> np.ndarray:
     """Read an image. ``flags``: ``"color"`` -> (H, W, 3) uint8 RGB; ``"unchanged"`` -> as stored (16-bit kept);
     ``"gray"`` -> (H, W) uint8. Raises InputError naming the file when it is missing or not an image."""
-    import cv2
-
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: image not found")
