@@ -29,6 +29,30 @@ class Config:
     min_score: float = arg(0.0, help="drop estimates scoring below this")
     threads: int = arg(2, help="torch CPU threads")
     pnp: str = arg("epnp", help="PnP inside RANSAC", choices=["epnp", "sqpnp"])
+    method: str = arg("keypoint", help="keypoint (RGB network) or registration (depth, mask-free CAD registration)",
+                      choices=["keypoint", "registration"])
+    depth: str = arg("", help="--method registration --image: depth PNG (scaled by the camera JSON's depth_scale)")
+
+
+def _registration(config: Config) -> int:
+    """``--method registration``: see ``partpose.estimators.registration.predict_dataset`` / ``predict_frame``."""
+    from partpose.data.io import write_json_atomic
+    from partpose.errors import InputError
+    from partpose.estimators import registration as reg
+
+    if config.dataset:
+        n = reg.predict_dataset(config.dataset, config.out, split=config.split)
+        print(f"wrote {n} estimates to {config.out}")
+        return 0
+    if not (config.depth and config.camera and config.models):
+        raise InputError("--method registration --image needs --depth, --camera and --models")
+    res = reg.predict_frame(config.depth, config.camera, config.models, rgb_path=config.image)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "poses.json", {"poses": [{"obj_id": o, "score": s, "cam_from_obj": p.to_list16()}
+                                                     for o, p, s, _ in res]})
+    print(f"wrote {len(res)} poses to {out / 'poses.json'}")
+    return 0
 
 
 def _draw_overlay(image, est, camera, catalog, keypoints):
@@ -96,6 +120,8 @@ def main(config: Config) -> int:
 
     if bool(config.dataset) == bool(config.image):
         raise InputError("give exactly one of --dataset DIR or --image IMG")
+    if config.method == "registration":
+        return _registration(config)
     torch.set_num_threads(max(int(config.threads), 1))
     weights = Path(config.weights) if config.weights else DEFAULT_WEIGHTS
     est = KeypointPoseEstimator.from_weights(weights, VotingConfig(pnp=config.pnp))
