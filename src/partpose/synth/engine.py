@@ -10,12 +10,14 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from partpose.errors import InputError
+from partpose.errors import InputError, PartposeError
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
 
@@ -434,6 +436,28 @@ def _run_unit(job):
     return _WORKER.make_unit(unit, todo)
 
 
+def _as_completed_results(futures):
+    """Yield worker results as they finish; a dead worker becomes a clear error (finished images are kept)."""
+    try:
+        for f in as_completed(futures):
+            yield f.result()
+    except BrokenProcessPool:
+        raise PartposeError("a synth worker process died (out of memory or a crash in the GL driver?); "
+                            "the images finished so far are kept; rerun the same command to resume") from None
+
+
+def _terminate_pool(pool) -> None:
+    """Stop now: cancel queued units and kill running workers (their half-made images are never visible, since
+    every file is written atomically and JSON records only list finished images)."""
+    procs = list(getattr(pool, "_processes", {}).values())  # no public API to kill running workers
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    for p in procs:
+        p.join(timeout=5)
+
+
 # ---- Ray (scaling past one machine) ----------------------------------------------------------------------------
 class _RayWorker:
     """A Ray actor holding one Worker (GL context, models) for its lifetime; returns records + encoded files, so
@@ -595,8 +619,11 @@ def generate(models_dir, out, n_images: int, settings: SynthSettings = SynthSett
         _init_worker(spec)
         results = (_run_unit(j) for j in jobs)
     else:
-        pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(spec,))
-        results = pool.imap_unordered(_run_unit, jobs, chunksize=1)
+        # ProcessPoolExecutor rather than mp.Pool: a worker that dies (OOM, segfault in GL) raises
+        # BrokenProcessPool here instead of hanging the run forever.
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                   initargs=(spec,))
+        results = _as_completed_results([pool.submit(_run_unit, j) for j in jobs])
     t_start = time.perf_counter()
     report.setup_seconds = t_start - t_setup
     bar = _Progress(todo_n, skipped) if progress else None
@@ -625,8 +652,7 @@ def generate(models_dir, out, n_images: int, settings: SynthSettings = SynthSett
         if bar:
             bar.close()
         if pool is not None:
-            pool.terminate()
-            pool.join()
+            _terminate_pool(pool)
         if ray_address:
             results.close()
     t_end = time.perf_counter()
