@@ -20,7 +20,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--weights", default="", help="weights file (default: the shipped model)")
     ap.add_argument("--dataset", default=str(LMO))
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on the shared 2-core box)")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--images", type=int, default=3, help="distinct LM-O images to cycle through")
     args = ap.parse_args()

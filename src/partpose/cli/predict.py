@@ -27,7 +27,7 @@ class Config:
     split: str = arg("test", help="dataset split folder")
     models: str = arg("", help="models folder for the overlay (default: DATASET/models or the LM-O models)")
     min_score: float = arg(0.0, help="drop estimates scoring below this")
-    threads: int = arg(2, help="torch CPU threads")
+    threads: int = arg(1, help="torch CPU threads (1 is fastest on a busy 2-core machine)")
     pnp: str = arg("epnp", help="PnP inside RANSAC", choices=["epnp", "sqpnp"])
     method: str = arg("keypoint", help="keypoint (RGB network) or registration (depth, mask-free CAD registration)",
                       choices=["keypoint", "registration"])

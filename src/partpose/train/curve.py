@@ -15,13 +15,21 @@ def read_curve(run_dir) -> dict:
     A resumed run may log an images_seen twice; the later record wins."""
     dev: dict[int, dict] = {}
     tr: dict[int, dict] = {}
-    for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines():
+    lines = (Path(run_dir) / "metrics.jsonl").read_text().splitlines()
+    posthoc = Path(run_dir) / "posthoc_dev.jsonl"  # dev metrics computed afterwards on saved weights
+    if posthoc.exists():
+        lines = posthoc.read_text().splitlines() + lines
+    for line in lines:
         try:
             r = json.loads(line)
         except json.JSONDecodeError:
             continue
         if r.get("kind") == "dev":
-            dev[int(r["images_seen"])] = {k: r[k] for k in ("images_seen", "add01_mean", "add01_per_object")}
+            if int(r["images_seen"]) in dev and "proj2d_20px" in dev[int(r["images_seen"])] and "proj2d_20px" not in r:
+                continue
+            dev[int(r["images_seen"])] = {k: r[k] for k in ("images_seen", "add01_mean", "add01_per_object", "add_0.3d",
+                                                              "add_0.5d", "proj2d_5px", "proj2d_20px", "proj2d_50px",
+                                                              "detected") if k in r}
         elif r.get("kind") == "train":
             tr[int(r["images_seen"])] = {k: r.get(k) for k in ("images_seen", "loss", "seg", "vec", "img_s", "lr")}
     return {"dev": [dev[k] for k in sorted(dev)], "train": [tr[k] for k in sorted(tr)]}
@@ -47,9 +55,14 @@ def plot(curve: dict, path, title: str = "") -> None:
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
     d = curve["dev"]
-    ax[0].plot([r["images_seen"] for r in d], [r["add01_mean"] for r in d], "o-")
+    ax[0].plot([r["images_seen"] for r in d], [r["add01_mean"] for r in d], "o-", label="ADD(-S) 0.1d")
+    for k in ("add_0.3d", "proj2d_20px", "proj2d_50px"):
+        pts = [(r["images_seen"], r[k]) for r in d if k in r]
+        if pts:
+            ax[0].plot(*zip(*pts), ".--", label=k)
+    ax[0].legend(fontsize=7)
     ax[0].set_xlabel("training images seen (crops)")
-    ax[0].set_ylabel("dev ADD(-S) 0.1d recall (LM-O, 40 real images)")
+    ax[0].set_ylabel("dev recall (LM-O, 40 real images)")
     ax[0].grid(alpha=0.3)
     t = smooth_train(curve["train"], 1000)
     ax[1].plot([r["images_seen"] for r in t], [r["seg"] for r in t], label="seg CE")
@@ -69,10 +82,12 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default="")
     a = ap.parse_args(argv)
     c = read_curve(a.run)
-    print(f"{'images':>8} {'ADD(-S)0.1d':>12}  per object")
+    extra = ("add_0.3d", "proj2d_20px", "proj2d_50px", "detected")
+    print(f"{'images':>8} {'ADD(-S)0.1d':>12} " + " ".join(f"{k:>11}" for k in extra) + "  per object ADD(-S) 0.1d")
     for r in c["dev"]:
         per = " ".join(f"{k}:{v:.2f}" for k, v in r["add01_per_object"].items())
-        print(f"{r['images_seen']:>8} {r['add01_mean']:>12.3f}  {per}")
+        ex = " ".join(f"{r[k]:>11.3f}" if k in r else f"{'-':>11}" for k in extra)
+        print(f"{r['images_seen']:>8} {r['add01_mean']:>12.3f} {ex}  {per}")
     if a.json:
         Path(a.json).write_text(json.dumps({"dev": c["dev"], "train_smoothed": smooth_train(c["train"], 2000)}, indent=1))
     if a.png:

@@ -66,6 +66,8 @@ def add_recall(rows, root, split: str = "test", threshold: float = 0.1, n_points
     for r in rows:
         by_key.setdefault((r.scene_id, r.im_id, r.obj_id), []).append(r)
     hits: dict[int, list[bool]] = {}
+    proj: dict[int, list[float]] = {}
+    adds: dict[int, list[float]] = {}
     for t in ds.targets():
         oid = t.obj_id
         if oid not in pts:
@@ -77,12 +79,38 @@ def add_recall(rows, root, split: str = "test", threshold: float = 0.1, n_points
         diam = float(info["diameter"])
         ests = sorted(by_key.get((t.scene_id, t.im_id, oid), []), key=lambda r: -r.score)[: t.inst_count]
         gts = [g for g in ds.gt(t.scene_id, t.im_id) if g.obj_id == oid]
+        cam = ds.camera(t.scene_id, t.im_id)
         for g in gts[: t.inst_count]:
             if not ests:
                 hits.setdefault(oid, []).append(False)
+                proj.setdefault(oid, []).append(float("inf"))
+                adds.setdefault(oid, []).append(float("inf"))
                 continue
             err = min((adi_error if sym else add_error)(e.cam_from_obj, g.cam_from_obj, pts[oid]) for e in ests)
             hits.setdefault(oid, []).append(err < threshold * diam)
+            adds.setdefault(oid, []).append(err / diam)
+            proj.setdefault(oid, []).append(min(proj2d_error(e.cam_from_obj, g.cam_from_obj, pts[oid][:300], cam)
+                                                for e in ests))
     per_obj = {int(o): float(np.mean(h)) for o, h in sorted(hits.items())}
+
+    def mean_over_objects(d, f):
+        return float(np.mean([np.mean(f(np.asarray(v))) for v in d.values()])) if d else 0.0
+
     return {"per_object": per_obj, "mean": float(np.mean(list(per_obj.values()))) if per_obj else 0.0,
-            "n_targets": int(sum(len(h) for h in hits.values()))}
+            "n_targets": int(sum(len(h) for h in hits.values())),
+            # more sensitive figures for the learning curve while the 0.1 d recall is still ~0
+            "add_0.3d": mean_over_objects(adds, lambda a: a < 0.3), "add_0.5d": mean_over_objects(adds, lambda a: a < 0.5),
+            "proj2d_5px": mean_over_objects(proj, lambda a: a < 5), "proj2d_20px": mean_over_objects(proj, lambda a: a < 20),
+            "proj2d_50px": mean_over_objects(proj, lambda a: a < 50),
+            "detected": mean_over_objects(proj, np.isfinite)}
+
+
+def proj2d_error(pose_est: Pose, pose_gt: Pose, pts: np.ndarray, camera) -> float:
+    """Mean 2D distance (px) between the model points projected with both poses (Brachmann's 2D projection)."""
+    from partpose.geometry.camera import project
+
+    ze = pose_est.apply(pts)[:, 2]
+    if np.any(ze <= 1e-3):
+        return float("inf")
+    return float(np.linalg.norm(project(pose_est.apply(pts), camera.K) - project(pose_gt.apply(pts), camera.K),
+                                axis=1).mean())

@@ -200,8 +200,10 @@ def train(cfg: TrainConfig) -> dict:
         rec = add_recall(rows, cfg.dev_data)
         model.train()
         entry = {"kind": "dev", "images_seen": images_seen, "add01_mean": rec["mean"],
-                 "add01_per_object": rec["per_object"], "n_targets": rec["n_targets"], "eval_s": time.time() - t0,
-                 "time": time.time()}
+                 "add01_per_object": rec["per_object"], "n_targets": rec["n_targets"],
+                 **{k: rec[k] for k in ("add_0.3d", "add_0.5d", "proj2d_5px", "proj2d_20px", "proj2d_50px", "detected")},
+                 "eval_s": time.time() - t0, "time": time.time()}
+        export(out / f"weights_{images_seen:07d}.pt", {"dev_add01": rec["mean"]})  # snapshot per dev point
         log(entry)
         if rec["mean"] > best_dev:
             best_dev = rec["mean"]

@@ -21,13 +21,20 @@ RECIPE = {
         "data_synth/lmo_union/train_synth/00000{0..3}: symlinks to lmo_flying/000000 and lmo_kp/00000{0,1,2}; "
         "models -> lmo_kp/models (copies of ../shared/data/lmo/models)",
     ],
-    "train": "partpose train --data data_synth/lmo_union --out runs/lmo_lite0 --config lite0 --max-images 36000 "
+    "train": "partpose train --data data_synth/lmo_union --out runs/lmo_lite0 --config lite0 --max-images 64000 "
              "--batch-size 8 --workers 1 --threads 1 --ckpt-every-s 240 --dev-data ../shared/data/lmo "
              "--dev-every-images 4000",
-    "notes": "renders only (no real images); the 40 LM-O test images are used for the dev curve only. The run "
-             "started on lmo_flying (images 0-4000, while it was being written) and resumed on lmo_union; the "
-             "schedule length was changed from 80000 to 36000 images at 7280 images (LR is a function of images "
-             "seen, so resuming is seamless).",
+    "schedule_history": [
+        "0-4000 images: --data data_synth/lmo_flying (699 images, synth stopped), --max-images 80000",
+        "4000-7280: --data data_synth/lmo_union (lmo_kp being written, rescanned every epoch), --max-images 80000",
+        "7280-11600: --max-images 36000 (CPU shared with 5 developers: ~2-20 img/s)",
+        "11600-16800: --max-images 22000",
+        "16800-24960: --max-images 48000 (machine got quieter)",
+        "24960-end: --max-images 64000",
+    ],
+    "notes": "renders only (no real images); the 40 LM-O test images are used for the dev curve only. Each change "
+             "of --max-images is a kill (SIGTERM checkpoints) + resume from runs/lmo_lite0/last.pt; the learning "
+             "rate is a function of (images seen, --max-images), so the exact LR at every step is in metrics.jsonl.",
 }
 
 
