@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import types
 import typing
 from pathlib import Path
 
@@ -24,9 +25,9 @@ def arg(default=dataclasses.MISSING, help: str = "", positional: bool = False, f
 
 def _base_type(tp):
     origin = typing.get_origin(tp)
-    if origin is typing.Union or str(origin) == "types.UnionType":
+    if origin is typing.Union or origin is types.UnionType:  # Optional[X] and X | None
         args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _base_type(args[0]), True
+        return _base_type(args[0])[0], True
     return tp, False
 
 
