@@ -26,16 +26,6 @@ def ape_cat(lmo_root):
     return cat, r
 
 
-@pytest.fixture(scope="module")
-def two_parts_dir(lmo_root, tmp_path_factory):
-    import shutil
-
-    d = tmp_path_factory.mktemp("models")
-    for o in (1, 6):
-        shutil.copy(lmo_root / "models" / f"obj_{o:06d}.ply", d)
-    info = json.loads((lmo_root / "models" / "models_info.json").read_text())
-    (d / "models_info.json").write_text(json.dumps({k: info[k] for k in ("1", "6")}))
-    return d
 
 
 def _rot(rx, ry, rz):
@@ -161,7 +151,7 @@ def test_real_crops_from_files(ape_cat, tmp_path):
     assert not res.depth.any()  # real crops carry no depth
 
 
-def test_paste_scene_dataset(two_parts_dir, tmp_path):
+def test_paste_scene_dataset(two_parts, tmp_path):
     """``--scene paste``: stored masks vs fresh renders of the stored GT poses; visib consistent; resumable."""
     from partpose.data.bop import BopDataset
     from partpose.data.catalog import Catalog
@@ -171,9 +161,9 @@ def test_paste_scene_dataset(two_parts_dir, tmp_path):
 
     s = SynthSettings(scene="paste", width=W, height=H, images_per_scene=4, parts_per_scene=4, paste_bank=3,
                       render_faces=0, distance_mm=(450.0, 900.0))
-    assert generate(two_parts_dir, tmp_path, 3, s, progress=False).made == 3
+    assert generate(two_parts, tmp_path, 3, s, progress=False).made == 3
     ds = BopDataset(tmp_path, "train_synth")
-    cat = Catalog.from_dir(two_parts_dir)
+    cat = Catalog.from_dir(two_parts)
     r = Renderer(W, H)
     for o in cat.obj_ids:
         r.add_model(cat[o])
@@ -190,25 +180,25 @@ def test_paste_scene_dataset(two_parts_dir, tmp_path):
             fm = r.render_depth([(g.obj_id, g.cam_from_obj)], cam) > 0
             ious.append(_iou(amodal, fm))
     assert ious and min(ious) >= 0.95, ious
-    assert generate(two_parts_dir, tmp_path, 3, s, progress=False).made == 0
+    assert generate(two_parts, tmp_path, 3, s, progress=False).made == 0
 
 
-def test_render_copy_cache(two_parts_dir, tmp_path):
+def test_render_copy_cache(two_parts, tmp_path):
     """Cached decimated copies are bit-identical to fresh ones; a changed mesh file misses the cache."""
     import shutil
 
     from partpose.synth.meshes import cached_render_copies
 
-    fresh = cached_render_copies(two_parts_dir, 800, cache=tmp_path / "c")
+    fresh = cached_render_copies(two_parts, 800, cache=tmp_path / "c")
     assert len(list((tmp_path / "c").glob("*.npz"))) == 2
-    hit = cached_render_copies(two_parts_dir, 800, cache=tmp_path / "c")
+    hit = cached_render_copies(two_parts, 800, cache=tmp_path / "c")
     for a, b in zip(fresh, hit):
         assert a.obj_id == b.obj_id and a.info == b.info
         for k in ("vertices", "faces", "normals", "colors"):
             x, y = getattr(a, k), getattr(b, k)
             assert x.dtype == y.dtype and np.array_equal(x, y)
     d = tmp_path / "m"
-    shutil.copytree(two_parts_dir, d)
+    shutil.copytree(two_parts, d)
     with open(d / "obj_000001.ply", "ab") as f:
         f.write(b"\n")
     cached_render_copies(d, 800, cache=tmp_path / "c")

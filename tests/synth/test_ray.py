@@ -2,23 +2,11 @@
 
 from __future__ import annotations
 
-import json
-import shutil
 from pathlib import Path
 
 import pytest
 
 ray = pytest.importorskip("ray", reason="ray is not installed (optional extra: pip install 'ray==2.60.0')")
-
-
-@pytest.fixture(scope="module")
-def two_parts(lmo_root, tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("models")
-    for o in (1, 6):
-        shutil.copy(lmo_root / "models" / f"obj_{o:06d}.ply", d)
-    info = json.loads((lmo_root / "models" / "models_info.json").read_text())
-    (d / "models_info.json").write_text(json.dumps({k: info[k] for k in ("1", "6")}))
-    return d
 
 
 def _files(root: Path) -> dict[str, bytes]:

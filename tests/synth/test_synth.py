@@ -6,7 +6,6 @@ Kept small: 2 LM-O parts, tiny images, a handful of images per test.
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -20,19 +19,6 @@ from partpose.data.bop import BopDataset
 from partpose.data.io import read_image
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def two_parts(lmo_root, tmp_path_factory) -> Path:
-    """A models folder with two small LM-O parts (ape 1, cat 6) to keep loading fast."""
-    d = tmp_path_factory.mktemp("models")
-    for o in (1, 6):
-        shutil.copy(lmo_root / "models" / f"obj_{o:06d}.ply", d)
-    import json
-
-    info = json.loads((lmo_root / "models" / "models_info.json").read_text())
-    (d / "models_info.json").write_text(json.dumps({k: info[k] for k in ("1", "6")}))
-    return d
 
 
 def _settings(**kw):
