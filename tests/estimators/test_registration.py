@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
-import trimesh
+from reg_helpers import DictCatalog, add_error, l_part
 
-from partpose.data.catalog import ObjectModel, compute_model_info
 from partpose.errors import InputError
 from partpose.estimators.base import PoseEstimates
 from partpose.estimators.depth import DepthFrame
@@ -15,33 +14,10 @@ from partpose.estimators.registration import (
 from partpose.estimators.registration_synth import NoiseConfig, make_scene
 
 
-def _l_part(obj_id=1) -> ObjectModel:
-    """An asymmetric L-shaped bracket with a boss (~90 mm), so that its pose is unique."""
-    a = trimesh.creation.box((80, 30, 20))
-    b = trimesh.creation.box((20, 30, 60))
-    b.apply_translation((30, 0, 20))
-    c = trimesh.creation.cylinder(radius=8, height=20)
-    c.apply_translation((-25, 0, 18))
-    m = trimesh.util.concatenate([a, b, c])
-    v = np.asarray(m.vertices, np.float32)
-    return ObjectModel(obj_id, v, np.asarray(m.faces, np.int32), np.asarray(m.vertex_normals, np.float32),
-                       info=compute_model_info(v))
-
-
-class _Catalog(dict):
-    @property
-    def obj_ids(self):
-        return sorted(self)
-
-
-def _add(a, b, pts):
-    return float(np.linalg.norm(a.apply(pts) - b.apply(pts), axis=1).mean())
-
-
 @pytest.fixture(scope="module")
 def setup():
-    part = _l_part()
-    cat = _Catalog({1: part})
+    part = l_part()
+    cat = DictCatalog({1: part})
     cfg = RegistrationConfig(views=ViewSelectionConfig(n_views=60, n_inplane=8), ransac_restarts=3, refine_top=5)
     est = RegistrationEstimator(cat, cfg)
     return part, cat, est
@@ -61,7 +37,7 @@ def test_masked_registration_on_noisy_synthetic_rgbd(setup):
             if v < 0.7:
                 continue
             n += 1
-            err = _add(pose, gt, part.vertices)
+            err = add_error(pose, gt, part.vertices)
             ok += err < 0.1 * part.diameter
             if err < 0.1 * part.diameter:
                 assert score > 0.3

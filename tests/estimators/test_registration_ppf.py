@@ -2,9 +2,8 @@
 
 import numpy as np
 import pytest
-import trimesh
+from reg_helpers import DictCatalog, add_error, l_part
 
-from partpose.data.catalog import ObjectModel, compute_model_info
 from partpose.errors import InputError
 from partpose.estimators.base import Observation, PoseEstimates
 from partpose.estimators.depth import DepthFrame
@@ -14,35 +13,11 @@ from partpose.estimators.registration_synth import NoiseConfig, make_scene
 from partpose.geometry.pose import Pose
 
 
-def _l_part(obj_id=1) -> ObjectModel:
-    """The asymmetric L-shaped bracket of test_registration.py, coloured red."""
-    a = trimesh.creation.box((80, 30, 20))
-    b = trimesh.creation.box((20, 30, 60))
-    b.apply_translation((30, 0, 20))
-    c = trimesh.creation.cylinder(radius=8, height=20)
-    c.apply_translation((-25, 0, 18))
-    m = trimesh.util.concatenate([a, b, c])
-    v = np.asarray(m.vertices, np.float32)
-    colors = np.tile(np.array([[200, 60, 40]], np.uint8), (len(v), 1))
-    return ObjectModel(obj_id, v, np.asarray(m.faces, np.int32), np.asarray(m.vertex_normals, np.float32),
-                       colors=colors, info=compute_model_info(v))
-
-
-class _Catalog(dict):
-    @property
-    def obj_ids(self):
-        return sorted(self)
-
-
-def _add(a, b, pts):
-    return float(np.linalg.norm(a.apply(pts) - b.apply(pts), axis=1).mean())
-
-
 @pytest.fixture(scope="module")
 def part_est():
-    part = _l_part()
+    part = l_part(rgb=(200, 60, 40))
     cfg = RegistrationConfig(views=ViewSelectionConfig(n_views=30, n_inplane=6), ppf_refs=250, ppf_clusters=6)
-    return part, RegistrationEstimator(_Catalog({1: part}), cfg)
+    return part, RegistrationEstimator(DictCatalog({1: part}), cfg)
 
 
 def test_ppf_votes_recover_a_transformed_model(part_est):
@@ -56,7 +31,7 @@ def test_ppf_votes_recover_a_transformed_model(part_est):
     gt = Pose(random_rotation(rng), np.array([20.0, -10.0, 600.0]))
     hyps = pm.match(gt.apply(P), N @ gt.R.T, max_refs=60)
     best = cluster_poses(hyps, part.diameter)[0][0]
-    assert _add(best, gt, part.vertices) < 0.1 * part.diameter
+    assert add_error(best, gt, part.vertices) < 0.1 * part.diameter
 
 
 def test_maskfree_finds_the_part_on_a_table_and_scores_a_wrong_pose_low(part_est):
@@ -69,7 +44,7 @@ def test_maskfree_finds_the_part_on_a_table_and_scores_a_wrong_pose_low(part_est
     frame = DepthFrame(sc.depth, sc.camera, rgb)
     res = est.estimate(frame, obj_ids=[1])
     assert isinstance(res, PoseEstimates) and res.obj_ids == [1]
-    assert _add(res.poses[0], sc.poses[0], part.vertices) < 0.1 * part.diameter
+    assert add_error(res.poses[0], sc.poses[0], part.vertices) < 0.1 * part.diameter
     assert res.scores[0] > 0.4 and res.extras[0]["source"] == "ppf"
     # the same pose, 1.2 diameters aside on the table: colour and depth disagree -> low score
     off = Pose(sc.poses[0].R, sc.poses[0].t + np.array([1.2 * part.diameter, 0, 0]))
@@ -84,6 +59,6 @@ def test_observation_input_and_missing_depth(part_est):
     sc = make_scene([part], rng, n_objects=1, distance_mm=600, spread_mm=40)
     img = np.zeros(sc.depth.shape + (3,), np.uint8)
     res = est.estimate(Observation(img, sc.camera, sc.depth), masks=sc.masks, mask_obj_ids=[1])
-    assert len(res) == 1 and _add(res.poses[0], sc.poses[0], part.vertices) < 0.1 * part.diameter
+    assert len(res) == 1 and add_error(res.poses[0], sc.poses[0], part.vertices) < 0.1 * part.diameter
     with pytest.raises(InputError, match="needs depth"):
         est.estimate(Observation(img, sc.camera), masks=sc.masks, mask_obj_ids=[1])
