@@ -7,6 +7,7 @@ index), so the dataset does not depend on the number of workers, on their schedu
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import multiprocessing as mp
 import time
@@ -424,10 +425,8 @@ def _init_worker(spec: WorkerSpec) -> None:
     global _WORKER
     import os
 
-    try:
+    with contextlib.suppress(OSError):
         os.nice(0)
-    except OSError:
-        pass
     _WORKER = Worker(spec)
 
 

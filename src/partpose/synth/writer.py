@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -212,9 +213,7 @@ def write_dataset_files(root: Path, camera, models_dir) -> None:
         write_json_atomic(p, cam)
     link = root / "models"
     if not link.exists() and not link.is_symlink():
-        try:
+        with contextlib.suppress(OSError):
             os.symlink(Path(models_dir).resolve(), link, target_is_directory=True)
-        except OSError:
-            pass
     with atomic_path(root / ".gitignore") as tmp:  # datasets are never meant to be committed
         tmp.write_text("*\n")
