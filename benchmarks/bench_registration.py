@@ -211,7 +211,8 @@ def bench_lmo(oracle: bool) -> None:
         n_ok += err < 0.1 * m.diameter
         print(f"  obj {g.obj_id:2d} visib {g.info['visib_fract']:.2f}  ADD(-S) {err:7.1f} mm = {err / m.diameter:.3f} d  "
               f"{'OK ' if err < 0.1 * m.diameter else 'bad'} score {res.scores[i]:.2f} (fit {ex['fit']:.2f}, "
-              f"cov {ex['coverage']:.2f}, colour {ex.get('colour', -1):.2f}) {ex['time']:.1f} s ({ex['source']})")
+              f"cov {ex['coverage']:.2f}, outline cont. {ex.get('continuation', 0):.2f}, colour {ex.get('colour', -1):.2f}, "
+              f"support {ex.get('support', -1):.2f}) {ex['time']:.1f} s ({ex['source']})")
     print(f"  -> {n_ok}/{len(gts)} within ADD(-S) 0.1 d (mask-free)")
     if oracle:
         masks = oracle_masks(est, frame, gts, cat)

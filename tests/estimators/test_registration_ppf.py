@@ -62,3 +62,40 @@ def test_observation_input_and_missing_depth(part_est):
     assert len(res) == 1 and add_error(res.poses[0], sc.poses[0], part.vertices) < 0.1 * part.diameter
     with pytest.raises(InputError, match="needs depth"):
         est.estimate(Observation(img, sc.camera), masks=sc.masks, mask_obj_ids=[1])
+
+
+def test_cluster_poses_merges_symmetric_equivalents():
+    from partpose.geometry.rotations import axis_angle_to_rotmat
+
+    a = Pose(axis_angle_to_rotmat([0.3, -0.2, 0.5]), np.array([10.0, 0.0, 600.0]))
+    flip = Pose(axis_angle_to_rotmat([0, 0, np.pi]), np.zeros(3))  # a 180-degree symmetry about z
+    b = a @ flip  # the symmetric equivalent: far from a in rotation
+    hyps = [(a, 5), (b, 4)]
+    assert [w for _, w in cluster_poses(hyps, 100.0)] == [5, 4]
+    merged = cluster_poses(hyps, 100.0, symmetries=[Pose.identity(), flip])
+    assert len(merged) == 1 and merged[0][1] == 9
+
+
+def test_support_plausibility_resting_sunk_floating(part_est):
+    part, est = part_est
+    pose = Pose(np.eye(3), np.array([0.0, 0.0, 600.0]))
+    _, _, _, pts = est._model(1)
+    n = np.array([0.0, -1.0, 0.0])  # "up" is -y in the camera frame
+    low = float((pose.apply(pts) @ n).min())
+    d = part.diameter
+    rest = est.support_plausibility(1, pose, (n, -low))  # lowest point exactly on the plane
+    sunk = est.support_plausibility(1, pose, (n, -low + 0.25 * d))  # 0.25 d below: 0.1 d past the 0.15 d limit
+    floating = est.support_plausibility(1, pose, (n, -low - 0.25 * d))
+    assert rest == pytest.approx(1.0)
+    assert sunk == pytest.approx(np.exp(-1.0), rel=1e-3) and floating == pytest.approx(np.exp(-1.0), rel=1e-3)
+
+
+def test_maskfree_score_is_fit_squared_times_coverage_terms(part_est):
+    part, est = part_est
+    rng = np.random.default_rng(11)
+    sc = make_scene([part], rng, n_objects=1, distance_mm=600, spread_mm=40, noise=NoiseConfig(sigma_mm=1.0))
+    frame = DepthFrame(sc.depth, sc.camera)
+    off = Pose(sc.poses[0].R, sc.poses[0].t + np.array([20.0, 0.0, 0.0]))  # half off the part: violations
+    s = est._maskfree_score(1, off, frame, part.diameter, None)
+    assert 0.0 < s.fit < 0.99 and s.n_inliers > 0
+    assert s.score == pytest.approx(s.fit**2 * s.coverage * (1 - s.continuation), rel=1e-6)

@@ -210,6 +210,7 @@ class DepthScoreConfig:
     normal_deg: float = 35.0  # with observed normals: an inlier's rendered and observed normals agree this well
     occlusion_aware: bool = False  # coverage over the rendered pixels not hidden by a nearer observed surface
     # (at least 30 % of them), so that occluded parts are not penalised for what they cannot show
+    fit_power: float = 1.0  # score = fit ** fit_power * coverage (* ...): > 1 punishes free-space violations more
     boundary_px: int = 0  # > 0: ring this wide (strided px) outside the silhouette; the fraction of it where the
     # observed surface continues at the model's depth (no depth edge at the outline) scales the score by (1 - it)
 
@@ -222,6 +223,10 @@ class DepthScore:
     n_rendered: int
     continuation: float = 0.0  # fraction of the outline ring where the observed surface continues (boundary_px)
     colour: float | None = None  # colour agreement (mask-free with RGB), already multiplied into score
+    support: float | None = None  # support plausibility (mask-free with a table plane), already in score
+    n_inliers: int = 0  # rendered pixels (strided) whose observed depth (and normal) agrees
+    n_violations: int = 0  # ... where the observed surface lies behind the model (free-space violations)
+    n_occluded: int = 0  # ... where the observed surface lies in front of the model (occluders or wrong pose)
 
 
 class DepthScorer:
@@ -270,15 +275,16 @@ class DepthScorer:
         else:
             n_mask_out = 0
         ni, nv = int(inl.sum()), int(viol.sum())
+        n_occ = int((valid & (diff <= -tau)).sum())
         fit = ni / max(ni + nv + n_mask_out, 1)
         cov = ni / n
         if self.config.occlusion_aware:
-            n_occ = int((valid & (diff <= -tau)).sum())
             cov = ni / max(n - n_occ, 0.3 * n)
         cont = 0.0
         if self.config.boundary_px > 0:
             cont = self._continuation(rd, ren, depth, roi, st, tau)
-        return DepthScore(float(fit * cov * (1.0 - cont)), float(fit), float(cov), n, float(cont))
+        return DepthScore(float(fit**self.config.fit_power * cov * (1.0 - cont)), float(fit), float(cov), n, float(cont),
+                          n_inliers=ni, n_violations=nv, n_occluded=n_occ)
 
     def _continuation(self, rd, ren, depth, roi, st, tau) -> float:
         """Fraction of the ring just outside the rendered silhouette whose observed depth is within ``tau`` of the
@@ -492,13 +498,18 @@ class RegistrationConfig:
     use_colour: bool = True  # mask-free: multiply the score by the colour agreement when RGB and model colours exist
     maskfree_boundary_px: int = 2  # mask-free: outline-continuation ring (DepthScoreConfig.boundary_px)
     maskfree_occlusion_aware: bool = False  # mask-free: DepthScoreConfig.occlusion_aware
+    maskfree_fit_power: float = 2.0  # mask-free: DepthScoreConfig.fit_power
+    support_sink: float = 0.15  # mask-free support plausibility: lowest model point at most this x d below ...
+    support_float: float = 0.15  # ... and this x d above the table plane (0: not checked; stacked parts: 0)
     plane_height: float = 1.2  # mask-free: search points up to this x the largest diameter above the plane ...
     plane_margin_mm: float = 30.0  # ... and over the plane's footprint (this close to a plane point)
     ppf: PpfConfig = PpfConfig(dist_step=0.07, model_voxel=0.07)  # point-pair-feature voting (mask-free)
     scene_normal_radius_mm: float = 10.0  # mask-free: scene normals for PPF from this neighbourhood
     ppf_refs: int = 1500  # scene reference points (random subset) voted with per object
-    ppf_prescore: int = 0  # > ppf_clusters: this many clusters pre-scored; half the refined ones chosen by score
-    ppf_clusters: int = 16  # heaviest pose clusters refined by ICP and scored (mask-free)
+    ppf_clusters: int = 16  # heaviest pose clusters refined by ICP and scored (mask-free) ...
+    ppf_prescore: int = 64  # ... plus, among this many heaviest, the ``ppf_prescore_top`` best by the (pre-ICP)
+    ppf_prescore_top: int = 8  # score that are not already among them (thin / occluded parts get few votes)
+    ppf_symmetric: bool = True  # pose clustering merges symmetric equivalents (models_info symmetries)
     top_hypotheses: int = 12  # (kept for configs) refined hypotheses at most
     refine_rounds: int = 2  # ICP rounds, each re-rendering the visible model points
     cloud: CloudConfig = CloudConfig()  # depth back-projection
@@ -522,7 +533,8 @@ class RegistrationEstimator:
         self.renderer = RaycastRenderer(max_faces=config.render_max_faces)
         self.scorer = DepthScorer(self.renderer, config.score)
         self.maskfree_scorer = DepthScorer(self.renderer, replace(config.score, boundary_px=config.maskfree_boundary_px,
-                                                                  occlusion_aware=config.maskfree_occlusion_aware))
+                                                                  occlusion_aware=config.maskfree_occlusion_aware,
+                                                                  fit_power=config.maskfree_fit_power))
         self.views = ViewSelector(self.renderer, config.views)
         self._models: dict = {}
         self._ppf: dict = {}
@@ -711,10 +723,12 @@ class RegistrationEstimator:
         return cand[1].score
 
     # ---- mask-free mode ----------------------------------------------------------------------------------
-    def scene_points(self, frame: DepthFrame, max_height: float | None = None) -> np.ndarray:
+    def scene_points(self, frame: DepthFrame, max_height: float | None = None, out: dict | None = None) -> np.ndarray:
         """Scene cloud (mm) without the dominant plane (the table): points on the camera side of it only and, with
         ``max_height`` (mm), at most that far above it and over the plane's footprint (within ``plane_margin``
-        of a plane point) -- parts rest on the table; walls and clutter beyond it are not searched."""
+        of a plane point) -- parts rest on the table; walls and clutter beyond it are not searched. With ``out`` (a
+        dict), ``out["plane"]`` is set to ``(n, d)`` (unit normal towards the camera side, ``n . p + d`` = height
+        above the plane, mm) when a plane was found."""
         import open3d as o3d
         from scipy.spatial import cKDTree
 
@@ -729,6 +743,8 @@ class RegistrationEstimator:
                 n, d = -n, -d
             s = pts @ n + d
             keep = s > self.config.plane_distance_mm
+            if out is not None:
+                out["plane"] = (n, d)
             if max_height is not None:
                 keep &= s < max_height
                 onplane = pts[np.asarray(inl)][:: 4]
@@ -768,39 +784,59 @@ class RegistrationEstimator:
             cache[key] = PointSet(ds)
         return cache[key]
 
-    def _maskfree_score(self, obj_id, pose, frame, diameter, normals) -> DepthScore:
-        """Depth + normal agreement x (1 - outline continuation) x colour agreement (when RGB is given): a pose
-        pasted onto some other surface of the scene scores low."""
+    def _maskfree_score(self, obj_id, pose, frame, diameter, normals, plane=None) -> DepthScore:
+        """Depth + normal agreement x (1 - outline continuation) x colour agreement (when RGB is given) x support
+        plausibility (with the table ``plane``): a pose pasted onto some other surface of the scene scores low."""
         ds = self.maskfree_scorer.score(obj_id, pose, frame.depth, frame.camera, diameter, None, normals)
         col = self.colour_agreement(obj_id, pose, frame) if self.config.use_colour else None
-        if col is None:
-            return ds
-        return replace(ds, score=ds.score * col, colour=col)
+        if col is not None:
+            ds = replace(ds, score=ds.score * col, colour=col)
+        if plane is not None:
+            sup = self.support_plausibility(obj_id, pose, plane)
+            ds = replace(ds, score=ds.score * sup, support=sup)
+        return ds
 
-    def estimate_maskfree(self, frame: DepthFrame, obj_id: int, scene_pts: np.ndarray, scene_cache: dict) -> PoseEstimates:
+    def support_plausibility(self, obj_id: int, pose: Pose, plane) -> float:
+        """1 when the part rests on the table ``plane`` = (n, d): its lowest point within ``support_sink`` x d
+        below and ``support_float`` x d above the plane; falls off as exp(-(excess / (0.1 d))^2) beyond (a part
+        cannot sink into the table; in a table scene it does not float either). A limit of 0 is not checked."""
+        c = self.config
+        m, _, _, pts = self._model(obj_id)
+        n, d = plane
+        low = float((pose.apply(pts) @ n).min() + d)
+        ex = 0.0
+        if c.support_sink > 0:
+            ex = max(ex, -low - c.support_sink * m.diameter)
+        if c.support_float > 0:
+            ex = max(ex, low - c.support_float * m.diameter)
+        return float(np.exp(-((ex / (0.1 * m.diameter)) ** 2)))
+
+    def maskfree_candidates(self, frame: DepthFrame, obj_id: int, scene_pts: np.ndarray, scene_cache: dict) -> list:
         """PPF voting over the scene (table removed) -> pose clusters -> ICP on the heaviest -> depth + normal
-        agreement score (free space violations included); the best-scoring pose is returned with its score."""
-        t0 = time.perf_counter()
+        agreement score. Returns every refined hypothesis as (pose, DepthScore, source), unsorted."""
         c = self.config
         m, vox, _, _ = self._model(obj_id)
         if len(scene_pts) < 10:
-            return _one(obj_id, Pose.identity(), None, time.perf_counter() - t0)
+            return []
         pm = self._ppf_model(obj_id)
         vs = round(float(c.ppf.model_voxel * m.diameter), 1)
         scene_v = self._scene_cache(frame, scene_pts, scene_cache, vs)
         scene_icp = self._scene_cache(frame, scene_pts, scene_cache, round(vox, 1))
         nrm = scene_cache["normals"]
+        plane = scene_cache.get("plane")
         hyps = pm.match(scene_v.points, np.asarray(scene_v.pcd.normals), c.ppf_refs,
                         np.random.default_rng(obj_id))
         hyps = [h for h in hyps if h[0].t[2] > c.cloud.min_depth_mm]
-        clusters = cluster_poses(hyps, m.diameter, max_clusters=max(c.ppf_clusters, c.ppf_prescore))
-        if c.ppf_prescore > c.ppf_clusters:
-            # the heaviest half by votes, the rest by the (pre-ICP) score among the next ones: thin parts get few votes
-            k = c.ppf_clusters // 2
-            rest = sorted(clusters[k:], key=lambda q: -self._maskfree_score(obj_id, q[0], frame, m.diameter, nrm).score)
-            clusters = clusters[:k] + rest[: c.ppf_clusters - k]
+        syms = m.symmetries[:: max(1, len(m.symmetries) // 36)] if c.ppf_symmetric and m.symmetric else None
+        clusters = cluster_poses(hyps, m.diameter, max_clusters=max(c.ppf_clusters, c.ppf_prescore), symmetries=syms)
+        if c.ppf_prescore > c.ppf_clusters and c.ppf_prescore_top > 0:
+            # the heaviest by votes plus the best of the next ones by the (pre-ICP) score
+            rest = clusters[c.ppf_clusters :]
+            pre = [self._maskfree_score(obj_id, q[0], frame, m.diameter, nrm, plane).score for q in rest]
+            order = np.argsort(-np.asarray(pre), kind="stable")[: c.ppf_prescore_top]
+            clusters = clusters[: c.ppf_clusters] + [rest[k] for k in order]
         if not clusters:
-            return _one(obj_id, Pose.identity(), None, time.perf_counter() - t0)
+            return []
         from scipy.spatial import cKDTree
 
         P = scene_icp.points
@@ -811,11 +847,18 @@ class RegistrationEstimator:
             if len(idx) < 10:
                 continue
             p = self.refine(obj_id, p, subset(scene_icp, idx), frame, vox)
-            cands.append((p, self._maskfree_score(obj_id, p, frame, m.diameter, nrm), "ppf"))
+            cands.append((p, self._maskfree_score(obj_id, p, frame, m.diameter, nrm, plane), "ppf"))
         if not cands:
             p = clusters[0][0]
-            return _one(obj_id, p, self._maskfree_score(obj_id, p, frame, m.diameter, nrm), time.perf_counter() - t0,
-                        "ppf")
+            cands.append((p, self._maskfree_score(obj_id, p, frame, m.diameter, nrm, plane), "ppf"))
+        return cands
+
+    def estimate_maskfree(self, frame: DepthFrame, obj_id: int, scene_pts: np.ndarray, scene_cache: dict) -> PoseEstimates:
+        """``maskfree_candidates``; the best-scoring pose is returned with its score."""
+        t0 = time.perf_counter()
+        cands = self.maskfree_candidates(frame, obj_id, scene_pts, scene_cache)
+        if not cands:
+            return _one(obj_id, Pose.identity(), None, time.perf_counter() - t0)
         best = max(cands, key=lambda q: q[1].score)
         return _one(obj_id, best[0], best[1], time.perf_counter() - t0, best[2])
 
@@ -846,8 +889,8 @@ class RegistrationEstimator:
             for oid in ids:
                 if oid not in self.catalog:
                     raise InputError(f"unknown obj_id {oid}; the catalog has {self.catalog.obj_ids}")
-            scene = self.scene_points(frame, self.config.plane_height * max(self.catalog[o].diameter for o in ids))
             cache: dict = {}
+            scene = self.scene_points(frame, self.config.plane_height * max(self.catalog[o].diameter for o in ids), cache)
             for oid in ids:
                 _extend(out, self.estimate_maskfree(frame, oid, scene, cache))
         out.timings["total"] = time.perf_counter() - t0
@@ -899,6 +942,8 @@ def _one(obj_id: int, pose: Pose, ds, seconds: float, source: str = "") -> PoseE
         ex["colour"] = float(ds.colour)
     if ds is not None and ds.continuation:
         ex["continuation"] = float(ds.continuation)
+    if ds is not None and ds.support is not None:
+        ex["support"] = float(ds.support)
     return PoseEstimates([pose], [int(obj_id)], [float(score)], [ex])
 
 

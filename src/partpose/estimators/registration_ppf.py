@@ -148,9 +148,11 @@ class PpfModel:
 
 
 def cluster_poses(hyps: list[tuple[Pose, int]], diameter: float, t_frac: float = 0.1, r_deg: float = 20.0,
-                  max_clusters: int | None = None) -> list[tuple[Pose, int]]:
+                  max_clusters: int | None = None, symmetries=None) -> list[tuple[Pose, int]]:
     """Greedy pose clustering (Drost et al.): hypotheses (most votes first) join the first cluster whose seed is
-    within ``t_frac * diameter`` and ``r_deg``; a cluster's weight is its members' summed votes. Returns
+    within ``t_frac * diameter`` and ``r_deg``; a cluster's weight is its members' summed votes. With
+    ``symmetries`` (object-frame Poses ``S``, e.g. ``ObjectModel.symmetries``), a hypothesis also joins when it is
+    that close to ``seed @ S``: the votes of symmetric equivalents add up instead of splitting. Returns
     (seed pose, weight), heaviest first."""
     if not hyps:
         return []
@@ -158,17 +160,22 @@ def cluster_poses(hyps: list[tuple[Pose, int]], diameter: float, t_frac: float =
     Rs = np.array([p.R for p, _ in hyps])
     v = np.array([w for _, w in hyps], np.float64)
     cos_r = np.cos(np.radians(r_deg))
+    syms = [Pose.identity()] if not symmetries else list(symmetries)
     seeds: list[int] = []
     weight: list[float] = []
     assigned = np.full(len(hyps), -1)
     for i in range(len(hyps)):
         if assigned[i] >= 0:
             continue
-        # everything not yet assigned that is close to hypothesis i joins its cluster
+        # everything not yet assigned that is close to hypothesis i (or a symmetric equivalent) joins its cluster
         free = np.flatnonzero(assigned < 0)
-        dt = np.linalg.norm(ts[free] - ts[i], axis=1)
-        tr = np.einsum("nij,ij->n", Rs[free], Rs[i])  # trace(R_i^T R_j)
-        close = free[(dt < t_frac * diameter) & ((tr - 1) / 2 > cos_r)]
+        near = np.zeros(len(free), bool)
+        for S in syms:
+            Ri, ti = Rs[i] @ S.R, ts[i] + Rs[i] @ S.t
+            dt = np.linalg.norm(ts[free] - ti, axis=1)
+            tr = np.einsum("nij,ij->n", Rs[free], Ri)  # trace(R_i^T R_j)
+            near |= (dt < t_frac * diameter) & ((tr - 1) / 2 > cos_r)
+        close = free[near]
         assigned[close] = len(seeds)
         seeds.append(i)
         weight.append(float(v[close].sum()))
