@@ -89,3 +89,48 @@ def test_ddp_two_cpu_processes(fixture_root, tmp_path):
     recs = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [x["images_seen"] for x in recs if x["kind"] == "train"] == [4, 8]
     assert torch.load(out / "last.pt", weights_only=False)["images_seen"] == 8
+
+
+@pytest.mark.parametrize("preset", sorted(__import__("partpose.models.dense", fromlist=["x"]).DENSE_PRESETS))
+def test_every_dense_preset_trains_two_steps(preset, fixture_root, tmp_path):
+    from partpose.train.loop import TrainConfig, train
+
+    out = tmp_path / "run"
+    res = train(TrainConfig(data=fixture_root, out=out, preset=preset, batch_size=2, max_images=4, num_workers=0,
+                            dev_every_images=0, progress=False, warmup_images=1,
+                            overrides={"input_size": 64, "pretrained": False}))
+    assert res["step"] == 2 and np.isfinite(res["last"]["loss"])
+    from partpose.models.dense import load_dense_weights
+
+    model, payload = load_dense_weights(out / "weights_last.pt")
+    assert payload["extra"]["preset"] == preset and model.config.input_size == 64
+    # resuming a dense run with a keypoint preset is refused with a clear message
+    from partpose.errors import InputError
+
+    with pytest.raises(InputError, match="dense checkpoint"):
+        train(TrainConfig(data=fixture_root, out=out, preset="lite0", batch_size=2, max_images=6, num_workers=0,
+                          dev_every_images=0, progress=False))
+
+
+def test_dense_occlusion_losses_switch_on_after_half(fixture_root):
+    """Seed 003: L_mi-2D + L_mc-3D join the loss after occ_start (0.5) of training, only in the occlusion presets."""
+    from partpose.data.catalog import Catalog
+    from partpose.models.dense import DenseCorrNet, dense_losses, get_dense_preset, object_table
+    from partpose.train.data import AugmentConfig, collate
+    from partpose.train.dense_data import DenseTrainSet
+
+    cat = Catalog.from_dir(fixture_root / "models")
+    torch.manual_seed(0)
+    for preset, expect_on in (("dense_lite0", True), ("dense_lite0_noocc", False)):
+        cfg = get_dense_preset(preset).replace(pretrained=False, input_size=64)
+        ds = DenseTrainSet(fixture_root, cat, cfg, augment=AugmentConfig(enabled=False), min_visible_px=1)
+        batch = collate([ds[i] for i in range(2)])
+        batch["mask_vis"][:, :, :8] = 0  # hide the left half: those amodal cells are invisible
+        model = DenseCorrNet(cfg, cat.obj_ids, object_table(cat, cfg))
+        out = model(batch["image"].float(), batch["obj_idx"], batch["box"], batch["K"])
+        early = dense_losses(model, out, batch, progress=0.49)
+        late = dense_losses(model, out, batch, progress=0.5)
+        assert float(early["mi2d"]) == 0 and float(early["mc3d"]) == 0
+        assert (float(late["mi2d"]) > 0 and float(late["mc3d"]) > 0) == expect_on
+        extra = float((late["loss"] - early["loss"]).detach())
+        assert extra == pytest.approx(float(late["mi2d"] + late["mc3d"]) if expect_on else 0.0, rel=1e-5, abs=1e-6)

@@ -1,10 +1,13 @@
-"""``partpose predict``: poses from RGB images with the keypoint-voting network.
+"""``partpose predict``: poses from RGB images with the keypoint-voting network (``--method keypoint``), the
+OA-Pose dense-correspondence network (``--method dense``, boxes from the keypoint network's instance masks) or from
+depth by CAD registration (``--method registration``).
 
 - ``partpose predict --dataset DIR --out results.csv``: BOP results CSV over the dataset's test targets.
 - ``partpose predict --image IMG --camera CAMERA.json --out OUT_DIR``: ``poses.json`` + ``overlay.png`` (the posed
   models drawn on the image).
 
-``--weights`` defaults to the model shipped in the repository (8 LM-O objects, trained on renders only).
+``--weights`` defaults to the model shipped in the repository for the method (8 LM-O objects, trained on renders
+only).
 """
 
 from __future__ import annotations
@@ -14,7 +17,8 @@ from pathlib import Path
 
 from partpose.cli.config import arg
 
-HELP = "Estimate part poses from RGB with the keypoint network: a BOP dataset -> results CSV, or one image -> JSON + overlay."
+HELP = ("Estimate part poses (keypoint or dense network from RGB, or registration from depth): a BOP dataset -> "
+        "results CSV, or one image -> JSON + overlay.")
 
 
 @dataclass(frozen=True)
@@ -23,14 +27,19 @@ class Config:
     dataset: str = arg("", help="BOP dataset folder: predict every test target image")
     image: str = arg("", help="one RGB image (PNG/JPEG)")
     camera: str = arg("", help="camera JSON for --image ({cam_K, width, height} or BOP camera.json); default: the BOP scene_camera.json next to the image")
-    weights: str = arg("", help="weights file (default: the shipped LM-O model)")
+    weights: str = arg("", help="weights file of the method's network (default: the shipped LM-O model)")
+    detector_weights: str = arg("", help="--method dense: keypoint-network weights whose instance masks give the "
+                                         "boxes (default: the shipped LM-O keypoint model)")
+    dense_pose: str = arg("pnp", help="--method dense: pnp (PnP-RANSAC on the dense correspondences) or patch "
+                                      "(the learned Patch-PnP head)", choices=["pnp", "patch"])
     split: str = arg("test", help="dataset split folder")
     models: str = arg("", help="models folder for the overlay (default: DATASET/models or the LM-O models)")
     min_score: float = arg(0.0, help="drop estimates scoring below this")
     threads: int = arg(1, help="torch CPU threads (1 is fastest on a busy 2-core machine)")
     pnp: str = arg("epnp", help="PnP inside RANSAC", choices=["epnp", "sqpnp"])
-    method: str = arg("keypoint", help="keypoint (RGB network) or registration (depth, mask-free CAD registration)",
-                      choices=["keypoint", "registration"])
+    method: str = arg("keypoint", help="keypoint (RGB keypoint voting), dense (RGB dense correspondences) or "
+                                       "registration (depth, mask-free CAD registration)",
+                      choices=["keypoint", "dense", "registration"])
     depth: str = arg("", help="--method registration --image: depth PNG (scaled by the camera JSON's depth_scale)")
 
 
@@ -123,8 +132,17 @@ def main(config: Config) -> int:
     if config.method == "registration":
         return _registration(config)
     torch.set_num_threads(max(int(config.threads), 1))
-    weights = Path(config.weights) if config.weights else DEFAULT_WEIGHTS
-    est = KeypointPoseEstimator.from_weights(weights, VotingConfig(pnp=config.pnp))
+    if config.method == "dense":
+        from partpose.estimators.dense import DEFAULT_DENSE_WEIGHTS, DenseConfig, DensePoseEstimator
+
+        weights = Path(config.weights) if config.weights else DEFAULT_DENSE_WEIGHTS
+        est = DensePoseEstimator.from_weights(weights, config.detector_weights or None,
+                                              DenseConfig(pose=config.dense_pose))
+        keypoints = est.detector.keypoints
+    else:
+        weights = Path(config.weights) if config.weights else DEFAULT_WEIGHTS
+        est = KeypointPoseEstimator.from_weights(weights, VotingConfig(pnp=config.pnp))
+        keypoints = est.keypoints
 
     if config.dataset:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -143,8 +161,7 @@ def main(config: Config) -> int:
         rows = [r for r in rows if r.score >= config.min_score]
         write_results_csv(out, rows)
         if times:
-            keys = ("network", "instances", "voting", "pnp", "total")
-            mean = {k: 1000 * float(np.mean([t[k] for t in times])) for k in keys}
+            mean = {k: 1000 * float(np.mean([t.get(k, 0.0) for t in times])) for k in times[0]}
             print("mean ms per image: " + ", ".join(f"{k} {v:.0f}" for k, v in mean.items()))
         print(f"wrote {len(rows)} estimates for {len(times)} images to {out}")
         return 0
@@ -191,10 +208,11 @@ def main(config: Config) -> int:
            "timings_s": res.timings,
            "poses": [{"obj_id": int(o), "score": float(s), "cam_from_obj": p.to_list16(),
                       "R": p.R.reshape(-1).tolist(), "t_mm": p.t.tolist(),
-                      "keypoints_2d": np.asarray(e["keypoints_2d"]).tolist()}
+                      **({"keypoints_2d": np.asarray(e["keypoints_2d"]).tolist()} if "keypoints_2d" in e else {}),
+                      **({"box": list(e["box"])} if "box" in e else {})}
                      for o, p, s, e in zip(res.obj_ids, res.poses, res.scores, res.extras)]}
     write_json_atomic(out / "poses.json", doc)
-    write_image_atomic(out / "overlay.png", _draw_overlay(image, res, camera, catalog, est.keypoints))
+    write_image_atomic(out / "overlay.png", _draw_overlay(image, res, camera, catalog, keypoints))
     print(json.dumps({"n_poses": len(res), "time_ms": round(1000 * dt, 1), "out": str(out)}))
     for o, p, s in sorted(zip(res.obj_ids, res.poses, res.scores), key=lambda x: -x[2]):
         print(f"  obj {o:3d}  score {s:.3f}  t_mm {np.round(p.t, 1).tolist()}")

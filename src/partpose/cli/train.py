@@ -1,5 +1,6 @@
-"""``partpose train --data SYNTH_DIR --out RUN_DIR [--config PRESET]``: train the keypoint-voting network on
-BOP-format synthetic renders (``partpose synth``). Resumes from RUN_DIR/last.pt when present."""
+"""``partpose train --data SYNTH_DIR --out RUN_DIR [--config PRESET]``: train the keypoint-voting network
+(presets lite0...) or the OA-Pose dense-correspondence network (presets dense_...) on BOP-format synthetic renders
+(``partpose synth``). Resumes from RUN_DIR/last.pt when present."""
 
 from __future__ import annotations
 
@@ -8,15 +9,16 @@ from pathlib import Path
 
 from partpose.cli.config import arg
 
-HELP = "Train the PVNet-style keypoint network on synthetic BOP data (CPU default; AMP on GPU; torchrun for DDP)."
+HELP = ("Train the keypoint network (lite0...) or the dense-correspondence network (dense_...) on synthetic BOP "
+        "data (CPU default; AMP on GPU; torchrun for DDP).")
 
 
 @dataclass(frozen=True)
 class Config:
     data: Path = arg(help="BOP dataset folder from `partpose synth` (with models/ and the train split)")
     out: Path = arg(help="run folder: last.pt (resume), weights_*.pt, metrics.jsonl")
-    config: str = arg("lite0", help="model preset: lite0, lite0_cbam, lite0_gates, lite0_cbam_gates, resnet18, "
-                                   "resnet18_cbam")
+    config: str = arg("lite0", help="model preset: keypoint lite0, lite0_cbam, lite0_gates, lite0_cbam_gates, "
+                                   "resnet18, resnet18_cbam; dense dense_lite0, dense_lite0_noocc, dense_resnet18")
     models: str = arg("", help="models folder (default: DATA/models)")
     split: str = arg("train_synth", help="training split folder inside DATA")
     batch_size: int = arg(8, help="images per step (per process)")
@@ -28,7 +30,8 @@ class Config:
     dev_data: str = arg("", help="BOP dataset whose test split gives the learning curve (never trained on)")
     dev_every_images: int = arg(4000, help="images between dev evaluations (0: never)")
     device: str = arg("auto", help="auto, cpu, cuda, cuda:1 ...")
-    crop: str = arg("", help="training crop W,H in pixels, multiples of 32 (default: the preset's, 160,128)")
+    crop: str = arg("", help="keypoint presets: training crop W,H in pixels, multiples of 32 (default 160,128)")
+    crops_per_image: int = arg(2, help="crops taken from each decoded training image (amortises decoding on CPU)")
     input_scale: float = arg(0.0, help="image resize factor for the network (default: the preset's)")
     seed: int = arg(0, help="random seed")
     limit_images: int = arg(0, help="train on the first N images only, fixed list (equal-budget comparisons)")
@@ -37,10 +40,14 @@ class Config:
 
 def main(config: Config) -> int:
     from partpose.errors import InputError
-    from partpose.models.pvnet import get_preset
     from partpose.train.loop import TrainConfig, train
+    from partpose.train.tasks import all_presets
 
-    get_preset(config.config)
+    if config.config not in all_presets():
+        raise InputError(f"unknown model preset {config.config!r}; choose from {', '.join(all_presets())}")
+    dense = config.config.startswith("dense")
+    if dense and (config.crop or config.input_scale):
+        raise InputError("--crop and --input-scale apply to keypoint presets; dense crops are the preset's input_size")
     if not Path(config.data).is_dir():
         raise InputError(f"{config.data}: data folder not found")
     overrides = {}
@@ -58,7 +65,8 @@ def main(config: Config) -> int:
                             split=config.split, batch_size=config.batch_size, max_images=config.max_images, lr=config.lr,
                             num_workers=config.workers, threads=config.threads, ckpt_every_s=config.ckpt_every_s,
                             dev_data=Path(config.dev_data) if config.dev_data else None, dev_every_images=config.dev_every_images, device=config.device,
-                            seed=config.seed, overrides=overrides, limit_items=config.limit_images, progress=config.progress))
+                            seed=config.seed, overrides=overrides, limit_items=config.limit_images, progress=config.progress,
+                            crops_per_image=config.crops_per_image))
     import os
 
     if int(os.environ.get("RANK", "0")) != 0:

@@ -85,18 +85,15 @@ class KeypointPoseEstimator:
         return out["seg"][0].float().softmax(0), out["vec"][0].float(), scale
 
     @torch.no_grad()
-    def estimate(self, observation: Observation, catalog=None) -> PoseEstimates:
-        t0 = time.perf_counter()
-        probs, vec, scale = self.network(observation.image)
-        t1 = time.perf_counter()
-        res = PoseEstimates()
+    def instances(self, probs: torch.Tensor, vec: torch.Tensor, scale: float, camera, catalog=None) -> list:
+        """Network outputs -> instances ``(class index, obj_id, pixels (N, 2) full-res, dirs (K, N, 2), probs (N,))``
+        separated by their voted centres (at most ``max_instances`` per object)."""
         vc = self.voting
         gen = torch.Generator(device=probs.device).manual_seed(vc.seed)
         stride = self.model.config.out_stride
         conf, label = probs.max(0)
-        cam = observation.camera
-        H, W = cam.height, cam.width
-        found = []  # (obj_index, obj_id, pixel tensor (N,2) full-res, dirs (K,N,2), probs (N,))
+        H, W = camera.height, camera.width
+        found = []
         for ci, oid in enumerate(self.model.obj_ids):
             if catalog is not None and oid not in catalog:
                 continue
@@ -117,6 +114,32 @@ class KeypointPoseEstimator:
                 if g.numel() > vc.max_pixels:
                     g = g[torch.randperm(g.numel(), generator=gen, device=g.device)[: vc.max_pixels]]
                 found.append((ci, oid, pix[g], d[:, g], p[g]))
+        return found
+
+    @torch.no_grad()
+    def detect(self, observation: Observation, catalog=None) -> list[dict]:
+        """2D detections from the instance masks: ``{"obj_id", "box": (x0, y0, x1, y1) px, "score", "n_pixels"}``;
+        the box covers the instance's mask cells (each cell is ``stride / input_scale`` pixels wide)."""
+        probs, vec, scale = self.network(observation.image)
+        cell = self.model.config.out_stride / scale
+        dets = []
+        for _ci, oid, pix, _d, p in self.instances(probs, vec, scale, observation.camera, catalog):
+            lo = pix.min(0).values.cpu().numpy() - cell / 2
+            hi = pix.max(0).values.cpu().numpy() + cell / 2
+            dets.append({"obj_id": int(oid), "box": (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),
+                         "score": float(p.mean()), "n_pixels": int(pix.shape[0])})
+        return dets
+
+    @torch.no_grad()
+    def estimate(self, observation: Observation, catalog=None) -> PoseEstimates:
+        t0 = time.perf_counter()
+        probs, vec, scale = self.network(observation.image)
+        t1 = time.perf_counter()
+        res = PoseEstimates()
+        vc = self.voting
+        gen = torch.Generator(device=probs.device).manual_seed(vc.seed)
+        cam = observation.camera
+        found = self.instances(probs, vec, scale, cam, catalog)
         t2 = time.perf_counter()
         t_vote = t_pnp = 0.0
         for _ci, oid, pix, d, p in found:

@@ -62,6 +62,50 @@ def _procedural_background(h: int, w: int, rng: np.random.Generator) -> np.ndarr
     return bg
 
 
+def photometric(img: np.ndarray, fg: np.ndarray, inside: np.ndarray, a: AugmentConfig, rng: np.random.Generator):
+    """Online photometric augmentation of a crop (shared by the keypoint and dense training sets).
+
+    ``img`` (h, w, 3) uint8 crop; ``fg`` (h, w) bool object pixels (kept when the background is swapped);
+    ``inside`` (h, w) bool pixels that came from the source image (the rest is filled). -> (augmented uint8 image,
+    list of random-erasing rectangles ``(x0, y0, w, h)`` in crop pixels: occluders the caller must remove from the
+    visible targets)."""
+    import cv2
+
+    ch, cw = img.shape[:2]
+    if rng.random() < a.background_p:
+        bg = _procedural_background(ch, cw, rng)
+        fgm = cv2.dilate(fg.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        img = np.where(fgm[..., None], img, bg)
+    elif not inside.all():  # fill the border outside the source image
+        img = img.copy()
+        img[~inside] = rng.integers(0, 256, 3, dtype=np.uint8)
+    img = img.astype(np.float32)
+    j = a.color_jitter
+    img = img * rng.uniform(1 - j, 1 + j) + rng.uniform(-40 * j, 40 * j)  # contrast / brightness
+    img = img * rng.uniform(1 - j / 2, 1 + j / 2, 3)  # colour balance
+    gray = img.mean(axis=2, keepdims=True)
+    img = gray + (img - gray) * rng.uniform(1 - j, 1 + j)  # saturation
+    if rng.random() < a.blur_p:
+        kk = int(rng.choice([3, 5]))
+        img = cv2.GaussianBlur(img, (kk, kk), 0)
+    if rng.random() < a.noise_p:
+        img = img + rng.normal(0, rng.uniform(2, 10), img.shape).astype(np.float32)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    erased = []
+    if rng.random() < a.erase_p:
+        for _ in range(int(rng.integers(1, 4))):
+            ew = int(rng.uniform(0.08, 0.3) * cw)
+            eh = int(rng.uniform(0.08, 0.3) * ch)
+            x0 = int(rng.integers(0, cw - ew))
+            y0 = int(rng.integers(0, ch - eh))
+            if rng.random() < 0.5:
+                img[y0:y0 + eh, x0:x0 + ew] = rng.integers(0, 256, 3, dtype=np.uint8)
+            else:
+                img[y0:y0 + eh, x0:x0 + ew] = rng.integers(0, 256, (eh, ew, 3), dtype=np.uint8)
+            erased.append((x0, y0, ew, eh))
+    return img, erased
+
+
 class KeypointTrainSet:
     """Map-style dataset. ``__getitem__(i)`` -> dict of numpy arrays: ``image`` (3, h, w) uint8, ``labels`` (h/s, w/s)
     int64 (0 background, c = 1 + index of the object in ``obj_ids``), ``vectors`` (K, 2, h/s, w/s) float32."""
@@ -189,44 +233,17 @@ class KeypointTrainSet:
                                 borderValue=0)
         valid = cv2.warpAffine(np.ones((H, W), np.uint8), Ro, (ow, oh), flags=cv2.INTER_NEAREST,
                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        # --- photometric ----------------------------------------------------------------------------------
+        # --- photometric ---------------------------------------------------------------------------------
         if a.enabled:
-            if rng.random() < a.background_p:
-                inst_full = cv2.warpAffine(inst, R, (self.crop_w, self.crop_h), flags=cv2.INTER_NEAREST,
-                                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-                bg = _procedural_background(self.crop_h, self.crop_w, rng)
-                fgm = cv2.dilate((inst_full > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-                img = np.where(fgm[..., None], img, bg)
-            else:  # fill the border outside the source image
-                vf = cv2.warpAffine(np.ones((H, W), np.uint8), R, (self.crop_w, self.crop_h), flags=cv2.INTER_NEAREST)
-                if not vf.all():
-                    img[vf == 0] = rng.integers(0, 256, 3, dtype=np.uint8)
-            img = img.astype(np.float32)
-            j = a.color_jitter
-            img = img * rng.uniform(1 - j, 1 + j) + rng.uniform(-40 * j, 40 * j)  # contrast / brightness
-            img = img * rng.uniform(1 - j / 2, 1 + j / 2, 3)  # colour balance
-            gray = img.mean(axis=2, keepdims=True)
-            img = gray + (img - gray) * rng.uniform(1 - j, 1 + j)  # saturation
-            if rng.random() < a.blur_p:
-                kk = int(rng.choice([3, 5]))
-                img = cv2.GaussianBlur(img, (kk, kk), 0)
-            if rng.random() < a.noise_p:
-                img = img + rng.normal(0, rng.uniform(2, 10), img.shape).astype(np.float32)
-            img = np.clip(img, 0, 255).astype(np.uint8)
-            if rng.random() < a.erase_p:  # random-erasing occluders: their pixels are background in the targets
-                for _ in range(int(rng.integers(1, 4))):
-                    ew = int(rng.uniform(0.08, 0.3) * self.crop_w)
-                    eh = int(rng.uniform(0.08, 0.3) * self.crop_h)
-                    x0 = int(rng.integers(0, self.crop_w - ew))
-                    y0 = int(rng.integers(0, self.crop_h - eh))
-                    if rng.random() < 0.5:
-                        img[y0:y0 + eh, x0:x0 + ew] = rng.integers(0, 256, 3, dtype=np.uint8)
-                    else:
-                        img[y0:y0 + eh, x0:x0 + ew] = rng.integers(0, 256, (eh, ew, 3), dtype=np.uint8)
-                    ox0, oy0 = int(math.ceil((x0 + 0.5) / st - 0.5)), int(math.ceil((y0 + 0.5) / st - 0.5))
-                    ox1, oy1 = int(math.floor((x0 + ew - 0.5) / st - 0.5)) + 1, int(
-                        math.floor((y0 + eh - 0.5) / st - 0.5)) + 1
-                    inst_o[max(oy0, 0):max(oy1, 0), max(ox0, 0):max(ox1, 0)] = 0
+            inst_full = cv2.warpAffine(inst, R, (self.crop_w, self.crop_h), flags=cv2.INTER_NEAREST,
+                                       borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            inside = cv2.warpAffine(np.ones((H, W), np.uint8), R, (self.crop_w, self.crop_h), flags=cv2.INTER_NEAREST)
+            img, erased = photometric(img, inst_full > 0, inside > 0, a, rng)
+            for x0, y0, ew, eh in erased:  # random-erasing occluders: their pixels are background in the targets
+                ox0, oy0 = int(math.ceil((x0 + 0.5) / st - 0.5)), int(math.ceil((y0 + 0.5) / st - 0.5))
+                ox1, oy1 = int(math.floor((x0 + ew - 0.5) / st - 0.5)) + 1, int(
+                    math.floor((y0 + eh - 0.5) / st - 0.5)) + 1
+                inst_o[max(oy0, 0):max(oy1, 0), max(ox0, 0):max(ox1, 0)] = 0
         # --- targets --------------------------------------------------------------------------------------
         kpk = next(iter(self.keypoints.values())).shape[0]
         labels = np.zeros((oh, ow), np.int64)

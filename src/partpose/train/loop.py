@@ -1,4 +1,4 @@
-"""Training loop for the keypoint network: AdamW + warm-up/cosine LR, atomic checkpoints every few minutes and
+"""Training loop for the keypoint network and the dense-correspondence network (``train/tasks.py``): AdamW + warm-up/cosine LR, atomic checkpoints every few minutes and
 resume, rich progress bar with img/s, a JSONL metrics log, periodic dev evaluation (learning curve: ADD(-S) 0.1 d
 recall against training images seen). CPU by default; AMP on CUDA; DistributedDataParallel under torchrun."""
 
@@ -75,8 +75,8 @@ def train(cfg: TrainConfig) -> dict:
 
     from partpose.data.catalog import Catalog
     from partpose.errors import InputError
-    from partpose.models.pvnet import KeypointNet, get_preset, keypoint_losses, save_weights
-    from partpose.train.data import AugmentConfig, KeypointTrainSet, collate, list_images
+    from partpose.train.data import AugmentConfig, collate, list_images
+    from partpose.train.tasks import make_task
 
     ws, rank, local = _dist_info()
     if ws > 1 and not tdist.is_initialized():
@@ -92,10 +92,8 @@ def train(cfg: TrainConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     models_dir = Path(cfg.models) if cfg.models else Path(cfg.data) / "models"
     catalog = Catalog.from_dir(models_dir)
-    keypoints = object_keypoints(catalog)
     obj_ids = catalog.obj_ids
-    mcfg = get_preset(cfg.preset).replace(**{k: (tuple(v) if isinstance(v, list) else v)
-                                            for k, v in cfg.overrides.items()})
+    task = make_task(cfg.preset, cfg.overrides, catalog)
 
     ckpt_path = out / "last.pt"
     state = None
@@ -103,11 +101,11 @@ def train(cfg: TrainConfig) -> dict:
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         if state.get("obj_ids") != obj_ids:
             raise InputError(f"{ckpt_path}: checkpoint objects {state.get('obj_ids')} differ from {obj_ids}")
-        from partpose.models.pvnet import KeypointNetConfig
-
-        mcfg = KeypointNetConfig.from_dict(state["config"])
-        keypoints = {int(k): np.asarray(v) for k, v in state["keypoints"].items()}
-    model = KeypointNet(mcfg if state is None else mcfg.replace(pretrained=False), obj_ids)
+        if state.get("family", "keypoint") != task.family:
+            raise InputError(f"{ckpt_path}: a {state.get('family', 'keypoint')} checkpoint, not {task.family} "
+                             f"({cfg.preset}); use another --out")
+        task.restore(state)
+    model = task.build_model(resumed=state is not None)
     if state is not None:
         model.load_state_dict(state["model"])
     model = model.to(device)
@@ -130,9 +128,7 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.limit_items:
         items = items[: cfg.limit_items]
     items = items[rank::ws]
-    ds = KeypointTrainSet(cfg.data, obj_ids, keypoints, mcfg.input_scale, mcfg.crop_size, mcfg.out_stride,
-                          split=cfg.split, augment=AugmentConfig(enabled=cfg.augment), seed=cfg.seed + 1000 * rank,
-                          items=items)
+    ds = task.dataset(cfg.data, cfg.split, AugmentConfig(enabled=cfg.augment), cfg.seed + 1000 * rank, items)
 
     class _Sampler(torch.utils.data.Sampler):
         """Endless shuffled keys (epoch, scene_id, im_id); the image list is rescanned every epoch so that a run
@@ -176,25 +172,23 @@ def train(cfg: TrainConfig) -> dict:
                 f.write(json.dumps(rec) + "\n")
 
     def export(path, extra):
-        save_weights(path, model, keypoints, extra={"images_seen": images_seen, "preset": cfg.preset, **extra})
+        task.export(path, model, {"images_seen": images_seen, "preset": cfg.preset, **extra})
 
     def checkpoint():
         if not is_main:
             return
         _atomic_save({"model": model.state_dict(), "opt": opt.state_dict(), "images_seen": images_seen, "step": step,
-                      "config": mcfg.to_dict(), "obj_ids": obj_ids, "best_dev": best_dev,
-                      "keypoints": {k: v.tolist() for k, v in keypoints.items()}}, ckpt_path)
+                      "obj_ids": obj_ids, "best_dev": best_dev, "family": task.family, **task.state()}, ckpt_path)
         export(out / "weights_last.pt", {})
 
     def dev_eval():
         nonlocal best_dev
         if not is_main or cfg.dev_data is None:
             return None
-        from partpose.estimators.keypoint import KeypointPoseEstimator
         from partpose.train.deveval import add_recall, predict_dataset
 
         model.eval()
-        est = KeypointPoseEstimator(model, keypoints)
+        est = task.estimator(model)
         t0 = time.time()
         rows, _ = predict_dataset(est, cfg.dev_data)
         rec = add_recall(rows, cfg.dev_data)
@@ -234,21 +228,16 @@ def train(cfg: TrainConfig) -> dict:
                     TextColumn("{task.completed:>7.0f}/{task.total:.0f} img"), TextColumn("{task.fields[stats]}"),
                     TimeElapsedColumn(), TimeRemainingColumn(), disable=not (cfg.progress and is_main))
     with prog:
-        task = prog.add_task("train", total=cfg.max_images, completed=images_seen, preset=cfg.preset, stats="")
+        bar = prog.add_task("train", total=cfg.max_images, completed=images_seen, preset=cfg.preset, stats="")
         it = iter(loader)
         while images_seen < cfg.max_images and not stop["flag"]:
             batch = next(it)
-            x = batch["image"].to(device, non_blocking=True).float()
-            if device.type == "cpu":
-                x = x.contiguous(memory_format=torch.channels_last)
-            labels = batch["labels"].to(device)
-            vectors = batch["vectors"].to(device)
             lr = lr_at(images_seen, cfg)
             for g in opt.param_groups:
                 g["lr"] = lr
             with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
-                out_ = ddp_model(x)
-            losses = keypoint_losses(out_, labels, vectors, mcfg)
+                out_ = task.forward(ddp_model, batch, device)
+            losses = task.losses(model, out_, batch, device, images_seen / max(cfg.max_images, 1))
             opt.zero_grad(set_to_none=True)
             scaler.scale(losses["loss"]).backward()
             scaler.unscale_(opt)
@@ -256,8 +245,8 @@ def train(cfg: TrainConfig) -> dict:
             scaler.step(opt)
             scaler.update()
             step += 1
-            images_seen += x.shape[0] * ws
-            n_window += x.shape[0] * ws
+            images_seen += batch["image"].shape[0] * ws
+            n_window += batch["image"].shape[0] * ws
             now = time.time()
             if now - t_window > 5:
                 ips = n_window / (now - t_window)
@@ -266,8 +255,8 @@ def train(cfg: TrainConfig) -> dict:
             if step % 10 == 0 or step <= 2:
                 log({"kind": "train", "step": step, "images_seen": images_seen, "lr": lr, "img_s": ips, **last,
                      "time": now})
-            prog.update(task, completed=images_seen,
-                        stats=f"loss {last['loss']:.3f} seg {last['seg']:.3f} vec {last['vec']:.3f} {ips:.1f} img/s")
+            prog.update(bar, completed=images_seen,
+                        stats=" ".join(f"{k} {v:.3f}" for k, v in list(last.items())[:4]) + f" {ips:.1f} img/s")
             if now - t_last_ckpt > cfg.ckpt_every_s:
                 checkpoint()
                 t_last_ckpt = now

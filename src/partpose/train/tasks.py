@@ -1,0 +1,142 @@
+"""What the training loop trains: one small task object per network family, so that one loop (checkpoints,
+resume, LR schedule, DDP, dev curve) serves the keypoint network (seeds 001/002) and the dense-correspondence
+network (seed 003). A preset name picks the family: ``lite0`` ... are keypoint presets, ``dense_*`` dense ones."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class KeypointTask:
+    family = "keypoint"
+
+    def __init__(self, preset: str, overrides: dict, catalog):
+        from partpose.models.pvnet import get_preset
+
+        self.catalog = catalog
+        self.mcfg = get_preset(preset).replace(**{k: (tuple(v) if isinstance(v, list) else v)
+                                                  for k, v in overrides.items()})
+        self.keypoints = {oid: np.asarray(catalog[oid].keypoints, dtype=np.float64) for oid in catalog.obj_ids}
+
+    def restore(self, state: dict) -> None:
+        from partpose.models.pvnet import KeypointNetConfig
+
+        self.mcfg = KeypointNetConfig.from_dict(state["config"])
+        self.keypoints = {int(k): np.asarray(v) for k, v in state["keypoints"].items()}
+
+    def state(self) -> dict:
+        return {"config": self.mcfg.to_dict(), "keypoints": {k: v.tolist() for k, v in self.keypoints.items()}}
+
+    def build_model(self, resumed: bool):
+        from partpose.models.pvnet import KeypointNet
+
+        return KeypointNet(self.mcfg.replace(pretrained=False) if resumed else self.mcfg, self.catalog.obj_ids)
+
+    def dataset(self, data, split, augment, seed, items):
+        from partpose.train.data import KeypointTrainSet
+
+        c = self.mcfg
+        return KeypointTrainSet(data, self.catalog.obj_ids, self.keypoints, c.input_scale, c.crop_size, c.out_stride,
+                                split=split, augment=augment, seed=seed, items=items)
+
+    def forward(self, model, batch, device):
+        import torch
+
+        x = batch["image"].to(device, non_blocking=True).float()
+        if device.type == "cpu":
+            x = x.contiguous(memory_format=torch.channels_last)
+        return model(x)
+
+    def losses(self, model, out, batch, device, progress: float) -> dict:
+        from partpose.models.pvnet import keypoint_losses
+
+        return keypoint_losses(out, batch["labels"].to(device), batch["vectors"].to(device), self.mcfg)
+
+    def export(self, path, model, extra: dict) -> None:
+        from partpose.models.pvnet import save_weights
+
+        save_weights(path, model, self.keypoints, extra=extra)
+
+    def estimator(self, model):
+        from partpose.estimators.keypoint import KeypointPoseEstimator
+
+        return KeypointPoseEstimator(model, self.keypoints)
+
+
+class DenseTask:
+    """Dense correspondences (OA-Pose). Dev evaluation detects with the shipped keypoint network's instance masks
+    (``detector_weights``) and runs Patch-PnP; ``dense_pnp`` chooses PnP-RANSAC instead."""
+
+    family = "dense"
+
+    def __init__(self, preset: str, overrides: dict, catalog, detector_weights=None, dev_pose: str = "pnp"):
+        from partpose.models.dense import get_dense_preset, object_table
+
+        self.catalog = catalog
+        self.mcfg = get_dense_preset(preset).replace(**{k: (tuple(v) if isinstance(v, list) else v)
+                                                        for k, v in overrides.items()})
+        self.objects = object_table(catalog, self.mcfg)
+        self.detector_weights = detector_weights
+        self.dev_pose = dev_pose
+        self._detector = None
+
+    def restore(self, state: dict) -> None:
+        from partpose.models.dense import DenseNetConfig
+
+        self.mcfg = DenseNetConfig.from_dict(state["config"])
+
+    def state(self) -> dict:
+        return {"config": self.mcfg.to_dict(), "keypoints": {}}
+
+    def build_model(self, resumed: bool):
+        from partpose.models.dense import DenseCorrNet
+
+        cfg = self.mcfg.replace(pretrained=False) if resumed else self.mcfg
+        return DenseCorrNet(cfg, self.catalog.obj_ids, self.objects)
+
+    def dataset(self, data, split, augment, seed, items):
+        from partpose.train.dense_data import DenseTrainSet
+
+        return DenseTrainSet(data, self.catalog, self.mcfg, split=split, augment=augment, seed=seed, items=items)
+
+    def forward(self, model, batch, device):
+        import torch
+
+        x = batch["image"].to(device, non_blocking=True).float()
+        if device.type == "cpu":
+            x = x.contiguous(memory_format=torch.channels_last)
+        return model(x, batch["obj_idx"].to(device), batch["box"].to(device), batch["K"].to(device))
+
+    def losses(self, model, out, batch, device, progress: float) -> dict:
+        from partpose.models.dense import dense_losses
+
+        b = {k: v.to(device) for k, v in batch.items() if k != "image"}
+        return dense_losses(model, out, b, progress)
+
+    def export(self, path, model, extra: dict) -> None:
+        from partpose.models.dense import save_dense_weights
+
+        save_dense_weights(path, model, extra=extra)
+
+    def estimator(self, model):
+        from partpose.estimators.dense import DenseConfig, DensePoseEstimator
+        from partpose.estimators.keypoint import KeypointPoseEstimator
+
+        if self._detector is None:
+            self._detector = KeypointPoseEstimator.from_weights(self.detector_weights)
+        return DensePoseEstimator(model, self._detector, DenseConfig(pose=self.dev_pose))
+
+
+def make_task(preset: str, overrides: dict, catalog, **kw):
+    from partpose.models.dense import DENSE_PRESETS
+
+    if preset in DENSE_PRESETS:
+        return DenseTask(preset, overrides, catalog, **kw)
+    return KeypointTask(preset, overrides, catalog)
+
+
+def all_presets() -> list[str]:
+    from partpose.models.dense import DENSE_PRESETS
+    from partpose.models.pvnet import PRESETS
+
+    return [*PRESETS, *DENSE_PRESETS]

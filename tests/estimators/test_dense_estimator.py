@@ -1,0 +1,133 @@
+"""Dense estimator (seed 003): ray-cast targets, PnP on a perfect XYZ map, the estimator's interface."""
+
+import numpy as np
+import pytest
+import torch
+
+from partpose.errors import InputError
+from partpose.geometry.pose import Pose
+from partpose.geometry.rotations import axis_angle_to_rotmat
+
+
+@pytest.fixture(scope="module")
+def fixture_root(tmp_path_factory):
+    from partpose.train.fixture import make_fixture
+
+    root = tmp_path_factory.mktemp("dense_fx")
+    make_fixture(root, n_images=2, split="train_synth")
+    return root
+
+
+@pytest.fixture(scope="module")
+def dense_set(fixture_root):
+    from partpose.data.catalog import Catalog
+    from partpose.models.dense import get_dense_preset
+    from partpose.train.data import AugmentConfig
+    from partpose.train.dense_data import DenseTrainSet
+
+    cat = Catalog.from_dir(fixture_root / "models")
+    cfg = get_dense_preset("dense_lite0").replace(pretrained=False)
+    return DenseTrainSet(fixture_root, cat, cfg, augment=AugmentConfig(enabled=False), min_visible_px=1)
+
+
+K_LMO = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]])
+
+
+def test_pnp_on_perfect_xyz_map_recovers_pose(dense_set):
+    """Ray-cast (perfect) XYZ map of a part at a known pose -> dense EPnP-RANSAC + LM: pose within 0.1 mm ADD."""
+    from partpose.estimators.dense import dense_pnp
+    from partpose.eval.pose_error import add
+
+    oid = dense_set.obj_ids[0]
+    model = dense_set.catalog[oid]
+    gt = Pose(axis_angle_to_rotmat([0.4, -0.9, 0.3]), np.array([30.0, -20.0, 650.0]))
+    o = K_LMO @ gt.t
+    box = (o[0] / o[2] + 3.0, o[1] / o[2] - 2.0, 1.5 * 572.4 * model.diameter / gt.t[2])
+    tg = dense_set.targets(gt, oid, K_LMO, box)
+    m = tg["mask_amo"]
+    assert m.sum() > 100
+    mn, size = dense_set._norm[oid]
+    X = tg["xyz"][:, m].T.astype(np.float64) * size + mn
+    uv = tg["pix"][:, m].T
+    est, inl = dense_pnp(uv, X, K_LMO, reproj_px=1.0)
+    assert est is not None and len(inl) == m.sum()
+    err = add(est.R, est.t, gt.R, gt.t, model.vertices.astype(np.float64))
+    assert err < 0.1
+
+
+def test_targets_are_exact_and_visible_inside_amodal(fixture_root, dense_set):
+    from partpose.geometry.camera import project_points
+
+    s = dense_set[0]
+    m = s["mask_amo"] > 0
+    assert m.sum() > 20
+    assert np.all(s["mask_vis"] <= s["mask_amo"])
+    oid = dense_set.obj_ids[int(s["obj_idx"])]
+    mn, size = dense_set._norm[oid]
+    X = s["xyz"][:, m].T.astype(np.float64) * size + mn
+    from partpose.geometry.camera import Camera
+
+    uv = project_points(X, Pose(s["R"].astype(np.float64), s["t"].astype(np.float64)),
+                        Camera(s["K"].astype(np.float64), 640, 480))
+    from partpose.models.dense import cell_pixels
+
+    pix = cell_pixels(torch.tensor(s["box"][None], dtype=torch.float64), 32)[0].numpy()[:, m].T
+    assert np.abs(uv - pix).max() < 0.01  # every XYZ target projects onto its own cell centre (px)
+
+
+def test_canonical_symmetric_pose_is_unique():
+    from partpose.train.dense_data import canonical_symmetric_pose
+
+    syms = [Pose.identity(), Pose(axis_angle_to_rotmat([0, 0, np.pi]), np.zeros(3))]
+    gt = Pose(axis_angle_to_rotmat([0.3, 0.2, 2.0]), np.array([10.0, 5.0, 700.0]))
+    a = canonical_symmetric_pose(gt, syms)
+    b = canonical_symmetric_pose(gt @ syms[1], syms)
+    assert np.allclose(a.R, b.R, atol=1e-9) and np.allclose(a.t, b.t)
+    assert canonical_symmetric_pose(gt, syms[:1]) is gt
+
+
+def test_estimator_needs_detections_and_skips_unknown_objects(dense_set):
+    from partpose.estimators.base import Observation
+    from partpose.estimators.dense import DensePoseEstimator
+    from partpose.geometry.camera import Camera
+    from partpose.models.dense import DenseCorrNet, object_table
+
+    cfg = dense_set.cfg
+    model = DenseCorrNet(cfg, dense_set.obj_ids, object_table(dense_set.catalog, cfg))
+    est = DensePoseEstimator(model)
+    obs = Observation(np.zeros((480, 640, 3), np.uint8), Camera(K_LMO, 640, 480))
+    with pytest.raises(InputError, match="needs a detector"):
+        est.estimate(obs)
+    assert len(est.estimate(obs, detections=[{"obj_id": 999, "box": (0, 0, 50, 50), "score": 1.0}])) == 0
+    from partpose.estimators.dense import DenseConfig
+
+    est = DensePoseEstimator(model, config=DenseConfig(pose="patch"))
+    res = est.estimate(obs, detections=[{"obj_id": dense_set.obj_ids[0], "box": (100, 100, 180, 160), "score": 0.5}])
+    assert len(res) == 1 and np.isfinite(res.poses[0].t).all() and 0 <= res.scores[0] <= 1
+
+
+def test_crop_image_and_targets_are_aligned(fixture_root, dense_set):
+    """The crop image (crop_affine) and the ray-cast targets (cell_pixels) describe the same pixels: the visible
+    mask warped into the crop and pooled to the output cells matches the visible-mask target."""
+    import cv2
+
+    from partpose.data.bop import BopDataset
+    from partpose.models.dense import crop_affine
+
+    bop = BopDataset(fixture_root, "train_synth")
+    for g in bop.gt(0, 0):
+        m = cv2.imread(str(bop.mask_path(0, 0, g.gt_index, visib=True)), cv2.IMREAD_GRAYSCALE) > 127
+        if m.sum() < 300:
+            continue
+        ys, xs = np.nonzero(m)
+        box = (float(xs.mean()) + 2.3, float(ys.mean()) - 1.7, 1.5 * float(max(np.ptp(xs), np.ptp(ys))))
+        tg = dense_set.targets(g.cam_from_obj, g.obj_id, bop.camera(0, 0).K, box, inst_vis=m)
+        crop = cv2.warpAffine(m.astype(np.float32), crop_affine(box, 128), (128, 128), flags=cv2.INTER_LINEAR)
+        pooled = crop.reshape(32, 4, 32, 4).mean((1, 3)) > 0.5
+        vis = tg["mask_vis"]
+        iou = (pooled & vis).sum() / (pooled | vis).sum()
+        assert iou > 0.9, iou
+        shifted = np.roll(pooled, 1, axis=1)  # one cell off must be measurably worse
+        assert (shifted & vis).sum() / (shifted | vis).sum() < iou
+        return
+    pytest.skip("no large visible instance in the fixture")
