@@ -1,6 +1,7 @@
 """Copy a run's inference weights into the package (``assets/weights``) with its recipe and learning curve.
 
-    python -m partpose.train.ship RUN_DIR [--weights weights_last.pt]
+    python -m partpose.train.ship RUN_DIR [--weights weights_last.pt] [--name keypointnet_lmo] [--recipe keypoint]
+    python -m partpose.train.ship runs/dense_lite0 --name densenet_lmo --recipe dense
 """
 
 from __future__ import annotations
@@ -38,7 +39,21 @@ RECIPE = {
 }
 
 
-def ship(run, weights_name: str = "weights_last.pt", name: str = "keypointnet_lmo") -> Path:
+DENSE_RECIPE = {
+    "data": RECIPE["data"],
+    "train": "partpose train --data data_synth/lmo_union --out runs/dense_lite0 --config dense_lite0 --batch-size 16 "
+             "--max-images 32000 --workers 1 --threads 1 --crops-per-image 4 --dev-data ../shared/data/lmo "
+             "--dev-every-images 8000 --ckpt-every-s 300 --no-progress",
+    "notes": "renders only (no real images); one uninterrupted run on the 2-core CPU box (~6-7 crops/s, a second "
+             "training and a registration session sharing the cores). 32000 crops = the keypoint model's "
+             "runs/lmo_lite0/weights_0032000.pt budget for the equal-budget ablation (benchmarks/ablation_dense.py). "
+             "Boxes at inference come from the shipped keypoint model's instance masks.",
+}
+
+RECIPES = {"keypoint": RECIPE, "dense": DENSE_RECIPE}
+
+
+def ship(run, weights_name: str = "weights_last.pt", name: str = "keypointnet_lmo", recipe: dict = RECIPE) -> Path:
     import torch
 
     from partpose.train.curve import read_curve, smooth_train
@@ -51,7 +66,7 @@ def ship(run, weights_name: str = "weights_last.pt", name: str = "keypointnet_lm
     curve = read_curve(run)
     meta = {"weights": dst.name, "source": str(run / weights_name), "preset": payload["config"]["name"],
             "obj_ids": payload["obj_ids"], "images_seen": payload["extra"].get("images_seen"),
-            "size_bytes": dst.stat().st_size, "recipe": RECIPE, "learning_curve_dev_add01": curve["dev"],
+            "size_bytes": dst.stat().st_size, "recipe": recipe, "learning_curve_dev_add01": curve["dev"],
             "train_loss_smoothed": smooth_train(curve["train"], 2000)}
     (ASSETS / f"{name}.json").write_text(json.dumps(meta, indent=1))
     return dst
@@ -61,8 +76,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("run")
     ap.add_argument("--weights", default="weights_last.pt")
+    ap.add_argument("--name", default="keypointnet_lmo", help="file name in assets/weights (no suffix)")
+    ap.add_argument("--recipe", default="keypoint", choices=sorted(RECIPES))
     a = ap.parse_args(argv)
-    print(ship(a.run, a.weights))
+    print(ship(a.run, a.weights, a.name, RECIPES[a.recipe]))
     return 0
 
 
