@@ -99,3 +99,24 @@ def test_maskfree_score_is_fit_squared_times_coverage_terms(part_est):
     s = est._maskfree_score(1, off, frame, part.diameter, None)
     assert 0.0 < s.fit < 0.99 and s.n_inliers > 0
     assert s.score == pytest.approx(s.fit**2 * s.coverage * (1 - s.continuation), rel=1e-6)
+
+
+def test_in_image_fraction_and_occlusion_aware_visible_points(part_est):
+    from partpose.geometry.camera import Camera
+
+    part, est = part_est
+    est._model(1)
+    cam = Camera(np.array([[500.0, 0, 159.5], [0, 500.0, 119.5], [0, 0, 1]]), 320, 240)
+    centre = Pose(np.eye(3), np.array([0.0, 0.0, 600.0]))
+    edge = Pose(np.eye(3), np.array([-159.5 / 500 * 600, 0.0, 600.0]))  # part centre on the left image border
+    assert est.renderer.in_image_fraction(1, centre, cam) == pytest.approx(1.0)
+    assert 0.3 < est.renderer.in_image_fraction(1, edge, cam) < 0.7
+    assert est.renderer.in_image_fraction(1, Pose(np.eye(3), np.array([0.0, 0.0, -600.0])), cam) == 0.0
+    # an occluder 100 mm in front of the part over the left half of the image hides those model points
+    vis = est.visible_model_points(1, centre, cam, 4.0)
+    depth = est.renderer.render_depth(1, centre, cam)
+    depth[:, :160] = np.where(depth[:, :160] > 0, 480.0, 0.0)
+    occl = est.visible_model_points(1, centre, cam, 4.0, depth)
+    assert len(occl) < 0.75 * len(vis)
+    x = centre.apply(occl.points)[:, 0]
+    assert np.mean(x > -2.0) > 0.95  # what is left lies in the right half (x >= 0 mm, 1 px slack)

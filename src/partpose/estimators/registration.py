@@ -211,6 +211,8 @@ class DepthScoreConfig:
     occlusion_aware: bool = False  # coverage over the rendered pixels not hidden by a nearer observed surface
     # (at least 30 % of them), so that occluded parts are not penalised for what they cannot show
     fit_power: float = 1.0  # score = fit ** fit_power * coverage (* ...): > 1 punishes free-space violations more
+    outside_unexplained: bool = False  # coverage x the fraction of the model that projects into the image: what the
+    # camera does not see is not confirmed (a pose half off the image border is no better than a half occluded one)
     boundary_px: int = 0  # > 0: ring this wide (strided px) outside the silhouette; the fraction of it where the
     # observed surface continues at the model's depth (no depth edge at the outline) scales the score by (1 - it)
 
@@ -280,6 +282,8 @@ class DepthScorer:
         cov = ni / n
         if self.config.occlusion_aware:
             cov = ni / max(n - n_occ, 0.3 * n)
+        if self.config.outside_unexplained:
+            cov *= self.renderer.in_image_fraction(key, pose, camera)
         cont = 0.0
         if self.config.boundary_px > 0:
             cont = self._continuation(rd, ren, depth, roi, st, tau)
@@ -499,6 +503,8 @@ class RegistrationConfig:
     maskfree_boundary_px: int = 2  # mask-free: outline-continuation ring (DepthScoreConfig.boundary_px)
     maskfree_occlusion_aware: bool = False  # mask-free: DepthScoreConfig.occlusion_aware
     maskfree_fit_power: float = 2.0  # mask-free: DepthScoreConfig.fit_power
+    maskfree_outside_unexplained: bool = True  # mask-free: DepthScoreConfig.outside_unexplained
+    maskfree_icp_occlusion: bool = True  # mask-free ICP leaves out model points hidden behind observed occluders
     support_sink: float = 0.15  # mask-free support plausibility: lowest model point at most this x d below ...
     support_float: float = 0.15  # ... and this x d above the table plane (0: not checked; stacked parts: 0)
     plane_height: float = 1.2  # mask-free: search points up to this x the largest diameter above the plane ...
@@ -534,6 +540,7 @@ class RegistrationEstimator:
         self.scorer = DepthScorer(self.renderer, config.score)
         self.maskfree_scorer = DepthScorer(self.renderer, replace(config.score, boundary_px=config.maskfree_boundary_px,
                                                                   occlusion_aware=config.maskfree_occlusion_aware,
+                                                                  outside_unexplained=config.maskfree_outside_unexplained,
                                                                   fit_power=config.maskfree_fit_power))
         self.views = ViewSelector(self.renderer, config.views)
         self._models: dict = {}
@@ -556,9 +563,12 @@ class RegistrationEstimator:
             self._models[obj_id] = (m, vox, ps, eval_pts)
         return self._models[obj_id]
 
-    def visible_model_points(self, obj_id: int, pose: Pose, camera: Camera, voxel: float) -> PointSet | None:
+    def visible_model_points(self, obj_id: int, pose: Pose, camera: Camera, voxel: float,
+                             depth: np.ndarray | None = None) -> PointSet | None:
         """The model points (object frame, with normals) seen from the camera at ``pose``: front-facing and not
-        self-occluded in the rendered depth -- the rendered-view cloud of seed 004, Algorithm 1."""
+        self-occluded in the rendered depth -- the rendered-view cloud of seed 004, Algorithm 1. With the observed
+        ``depth``, points hidden behind a nearer observed surface (an occluder, by more than the scoring
+        tolerance) are left out too, so that ICP does not pull the model onto the occluder."""
         import open3d as o3d
 
         _, _, ps, _ = self._model(obj_id)
@@ -576,6 +586,14 @@ class RegistrationEstimator:
         iv = np.clip(np.round((uv[:, 1] - v0) / st).astype(int), 0, d.shape[0] - 1)
         rd = d[iv, iu]
         vis = front & (rd > 0) & (pc[:, 2] <= rd + max(2 * voxel, 0.02 * self.catalog[obj_id].diameter))
+        if depth is not None:
+            tau = max(self.config.score.tau_mm, self.config.score.tau_diameter * self.catalog[obj_id].diameter)
+            u = np.clip(np.round(uv[:, 0]).astype(int), 0, camera.width - 1)
+            v = np.clip(np.round(uv[:, 1]).astype(int), 0, camera.height - 1)
+            zo = depth[v, u]
+            occ = vis & (zo > 0) & (zo < pc[:, 2] - tau)
+            if np.count_nonzero(vis & ~occ) >= max(6, 0.2 * np.count_nonzero(vis)):
+                vis &= ~occ
         idx = np.flatnonzero(vis)
         if len(idx) < 6:
             return None
@@ -585,11 +603,14 @@ class RegistrationEstimator:
 
     # ---- refinement + scoring ---------------------------------------------------------------------------
     def refine(self, obj_id: int, init: Pose, target: PointSet, frame: DepthFrame, voxel: float,
-               icp_config: IcpConfig | None = None) -> Pose:
+               icp_config: IcpConfig | None = None, occlusion_aware: bool = False) -> Pose:
+        """ICP rounds against ``target``, each with the model points visible at the current pose (and, with
+        ``occlusion_aware``, not hidden behind the observed depth)."""
         icp = Icp(icp_config or self.config.icp)
         pose = init
         for _ in range(self.config.refine_rounds):
-            src = self.visible_model_points(obj_id, pose, frame.camera, voxel)
+            src = self.visible_model_points(obj_id, pose, frame.camera, voxel,
+                                            frame.depth if occlusion_aware else None)
             if src is None or len(src) < 6:
                 break
             pose = icp.run(src, target, pose, voxel).transformation
@@ -846,7 +867,7 @@ class RegistrationEstimator:
             idx = tree.query_ball_point(p.t, 0.8 * m.diameter)
             if len(idx) < 10:
                 continue
-            p = self.refine(obj_id, p, subset(scene_icp, idx), frame, vox)
+            p = self.refine(obj_id, p, subset(scene_icp, idx), frame, vox, occlusion_aware=c.maskfree_icp_occlusion)
             cands.append((p, self._maskfree_score(obj_id, p, frame, m.diameter, nrm, plane), "ppf"))
         if not cands:
             p = clusters[0][0]

@@ -28,6 +28,7 @@ class RaycastRenderer:
         self.max_faces = max_faces  # decimate meshes above this (fast scoring); None = exact meshes
         self._meshes: dict = {}
         self._scenes: dict = {}
+        self._samples: dict = {}
 
     def add_model(self, model, key=None) -> None:
         key = model.obj_id if key is None else key
@@ -61,6 +62,30 @@ class RaycastRenderer:
         if u1 < u0 or v1 < v0:
             return None
         return int(u0), int(v0), int(u1 - u0 + 1), int(v1 - v0 + 1)
+
+    def surface_samples(self, key, n: int = 2000) -> np.ndarray:
+        """``n`` area-weighted surface points (object frame, mm) of a model, deterministic; cached."""
+        if (key, n) not in self._samples:
+            v, f = self._meshes[key]
+            tri = v[f].astype(np.float64)
+            area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+            rng = np.random.default_rng(0)
+            fi = rng.choice(len(f), n, p=area / area.sum())
+            a, b = rng.random((2, n))
+            flip = a + b > 1
+            a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+            t = tri[fi]
+            self._samples[(key, n)] = t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
+        return self._samples[(key, n)]
+
+    def in_image_fraction(self, key, pose: Pose, camera: Camera) -> float:
+        """Fraction of the model's surface (area-weighted samples) in front of the camera and inside the image."""
+        p = pose.apply(self.surface_samples(key))
+        front = p[:, 2] > 1e-3
+        z = np.where(front, p[:, 2], 1.0)
+        uv = p[:, :2] / z[:, None] * np.array([camera.fx, camera.fy]) + np.array([camera.cx, camera.cy])
+        inside = front & (uv[:, 0] >= -0.5) & (uv[:, 1] >= -0.5) & (uv[:, 0] < camera.width - 0.5) & (uv[:, 1] < camera.height - 0.5)
+        return float(inside.mean())
 
     def render_depth_roi(self, key, pose: Pose, camera: Camera, roi=None, stride: int = 1):
         """Depth (h, w) float32 of one model inside ``roi`` = (u0, v0, w, h) (default: its projected box),
