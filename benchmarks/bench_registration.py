@@ -42,6 +42,7 @@ from partpose.estimators.registration_synth import make_scene  # noqa: E402
 from partpose.geometry.rotations import rotation_angle_deg  # noqa: E402
 
 LMO = REPO.parent / "shared" / "data" / "lmo"
+JSON_OUT = None  # --json: per-object rows written here
 
 
 def add_s(est, gt, model) -> float:
@@ -90,7 +91,8 @@ def run_one(est, base, cat, frame, s, oid, gt, mk, vis):
     r = est.estimate_masked(frame, oid, mk)
     pose, score, t = r.poses[0], r.scores[0], r.extras[0]["time"]
     row = dict(scene=s, obj=oid, vis=vis, err=add_s(pose, gt, m), d=m.diameter, t=t,
-               te=float(np.linalg.norm(pose.t - gt.t)), re=rot_err_sym(pose, gt, m), score=score)
+               te=float(np.linalg.norm(pose.t - gt.t)), re=rot_err_sym(pose, gt, m), score=score,
+               fit=r.extras[0]["fit"], cov=r.extras[0]["coverage"], occ=r.extras[0].get("occluded", 0.0))
     if base is not None:
         pb, tb = base.run(frame, oid, mk)
         row.update(berr=add_s(pb, gt, m), bt=tb)
@@ -168,11 +170,28 @@ def report(rows, baseline, label: str) -> None:
               f"median R err {np.median([r['re'] for r in sel]):.2f} deg")
     print(f"time per object: ours {np.mean([r['t'] for r in rows]):.3f} s (median {np.median([r['t'] for r in rows]):.3f},"
           f" n={len(rows)})")
+    score_separation([r["score"] for r in rows if ok(r)], [r["score"] for r in rows if not ok(r)])
+    if JSON_OUT:
+        import json
+
+        Path(JSON_OUT).write_text(json.dumps(rows))
     both = [r for r in rows if "berr" in r]
     if both:
         print(f"same objects, same run (n={len(both)}): ours {np.mean([r['t'] for r in both]):.3f} s/object, recall "
               f"{np.mean([ok(r) for r in both]):.3f} | plain Open3D FPFH+RANSAC(100k)+ICP baseline "
               f"{np.mean([r['bt'] for r in both]):.3f} s/object, recall {np.mean([ok(r, 'berr') for r in both]):.3f}")
+
+
+def score_separation(right, wrong) -> None:
+    """Score ranges of right (ADD(-S) < 0.1 d) and wrong poses and the best single threshold."""
+    if not right or not wrong:
+        print(f"scores: right {len(right)}, wrong {len(wrong)} (nothing to separate)")
+        return
+    ts = sorted(set(right) | set(wrong))
+    best = max(ts, key=lambda t: np.mean([s >= t for s in right]) + np.mean([s < t for s in wrong]))
+    print(f"scores: right {min(right):.2f}..{max(right):.2f} (median {np.median(right):.2f}, n={len(right)}), wrong "
+          f"{min(wrong):.2f}..{max(wrong):.2f} (median {np.median(wrong):.2f}, n={len(wrong)}); best threshold {best:.2f}: "
+          f"{sum(s >= best for s in right)}/{len(right)} right kept, {sum(s >= best for s in wrong)}/{len(wrong)} wrong kept")
 
 
 def oracle_masks(est, frame, gts, cat):
@@ -243,7 +262,10 @@ def main() -> int:
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--baseline-every", type=int, default=1, help="run the baseline on every n-th object (time)")
     ap.add_argument("--no-oracle", action="store_true")
+    ap.add_argument("--json", type=Path, default=None, help="synth/bin: write the per-object rows (JSON) here")
     a = ap.parse_args()
+    global JSON_OUT
+    JSON_OUT = a.json
     if not (LMO / "models").is_dir():
         print(f"{LMO} not found")
         return 1

@@ -91,3 +91,13 @@ def test_bad_inputs_are_clear_errors(setup):
         est.estimate(frame, masks=[m], mask_obj_ids=[])
     with pytest.raises(InputError, match="unknown obj_id"):
         est.estimate(frame, obj_ids=[7])
+
+
+def test_masked_confidence_counts_only_the_unoccluded_silhouette():
+    from partpose.estimators.registration import DepthScore, masked_confidence
+
+    half_hidden = DepthScore(score=0.36, fit=0.9, coverage=0.4, n_rendered=100, n_inliers=40, n_occluded=50)
+    assert masked_confidence(half_hidden) == pytest.approx(0.9**2 * 40 / 50)
+    mostly_hidden = DepthScore(score=0.09, fit=0.9, coverage=0.1, n_rendered=100, n_inliers=10, n_occluded=90)
+    assert masked_confidence(mostly_hidden) == pytest.approx(0.9**2 * 10 / 30)  # at least 30 % of the pixels count
+    assert masked_confidence(DepthScore(0.0, 0.0, 0.0, 0)) == 0.0

@@ -521,6 +521,7 @@ class RegistrationConfig:
     cloud: CloudConfig = CloudConfig()  # depth back-projection
     render_max_faces: int | None = 6000  # CAD meshes decimated to this for scoring renders (None: exact)
     refine_top: int = 3  # hypotheses (after a pre-score) refined by ICP in masked mode
+    masked_fit_power: float = 2.0  # masked mode reports fit ** this x occlusion-aware coverage (masked_confidence)
     retry_fit: float = 0.95  # masked mode: a best fit below this (or a score below retry_score) is "poor" ...
     retry_score: float = 0.0
     retry_views: int = 14  # ... and triggers stage 2: the next view-selection ranks and 180-degree flips of the
@@ -711,6 +712,8 @@ class RegistrationEstimator:
             best = max(cands, key=lambda q: self._select_key(q))
         out = _one(obj_id, best[0], best[1], time.perf_counter() - t0, best[2])
         out.extras[0]["stage"] = stage
+        out.extras[0]["select_score"] = out.scores[0]
+        out.scores[0] = masked_confidence(best[1], c.masked_fit_power)
         return out
 
     def _ransac_inits(self, model_ps, target, vox, seeds, iterations: int | None = None) -> list:
@@ -918,6 +921,17 @@ class RegistrationEstimator:
         return out
 
 
+def masked_confidence(ds: DepthScore, fit_power: float = 2.0) -> float:
+    """The score reported in masked mode: ``fit ** fit_power`` x the coverage of the rendered pixels that are not
+    hidden behind a nearer observed surface (at least 30 % of them count), so that a correct pose of an occluded
+    part is not reported as poor while free-space violations and unexplained mask pixels (``fit``) are punished.
+    Selection among hypotheses still uses ``ds.score``. Synthetic benchmark: see docs/registration.md."""
+    if ds.n_rendered <= 0:
+        return 0.0
+    cov = ds.n_inliers / max(ds.n_rendered - ds.n_occluded, 0.3 * ds.n_rendered)
+    return float(np.clip(ds.fit**fit_power * cov, 0.0, 1.0))
+
+
 def observed_normals(depth: np.ndarray, camera: Camera, box: int = 5) -> np.ndarray:
     """Camera-frame normals (H, W, 3) of a (noisy) depth image: depth box-filtered over valid pixels (``box`` px)
     first; 0 where undefined."""
@@ -965,6 +979,8 @@ def _one(obj_id: int, pose: Pose, ds, seconds: float, source: str = "") -> PoseE
         ex["continuation"] = float(ds.continuation)
     if ds is not None and ds.support is not None:
         ex["support"] = float(ds.support)
+    if ds is not None and ds.n_rendered:
+        ex["occluded"] = ds.n_occluded / ds.n_rendered  # rendered pixels with a nearer observed surface
     return PoseEstimates([pose], [int(obj_id)], [float(score)], [ex])
 
 
