@@ -233,10 +233,16 @@ def bench_lmo(oracle: bool) -> None:
               f"cov {ex['coverage']:.2f}, outline cont. {ex.get('continuation', 0):.2f}, colour {ex.get('colour', -1):.2f}, "
               f"support {ex.get('support', -1):.2f}) {ex['time']:.1f} s ({ex['source']})")
     print(f"  -> {n_ok}/{len(gts)} within ADD(-S) 0.1 d (mask-free)")
+    sc = {True: [], False: []}
+    for g in gts:
+        i = res.best_per_object()[g.obj_id]
+        sc[add_s(res.poses[i], g.cam_from_obj, cat[g.obj_id]) < 0.1 * cat[g.obj_id].diameter].append(res.scores[i])
+    score_separation(sc[True], sc[False])
     if oracle:
         masks = oracle_masks(est, frame, gts, cat)
         n_ok = 0
         print("LM-O image 3 with ORACLE masks (derived from GT poses; not a fair result):")
+        osc: dict = {True: [], False: []}
         for g, mk in zip(gts, masks):
             m = cat[g.obj_id]
             if mk.sum() < 30:
@@ -245,10 +251,12 @@ def bench_lmo(oracle: bool) -> None:
             r = est.estimate_masked(frame, g.obj_id, mk)
             err = add_s(r.poses[0], g.cam_from_obj, m)
             n_ok += err < 0.1 * m.diameter
+            osc[err < 0.1 * m.diameter].append(r.scores[0])
             print(f"  obj {g.obj_id:2d} visib {g.info['visib_fract']:.2f}  ADD(-S) {err:7.1f} mm = {err / m.diameter:.3f} d "
                   f" {'OK ' if err < 0.1 * m.diameter else 'bad'} score {r.scores[0]:.2f}  {r.extras[0]['time']:.2f} s "
                   f"({r.extras[0]['source']})")
         print(f"  -> {n_ok}/{len(gts)} within ADD(-S) 0.1 d (ORACLE masks)")
+        score_separation(osc[True], osc[False])
 
 
 def main() -> int:

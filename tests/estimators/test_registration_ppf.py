@@ -120,3 +120,18 @@ def test_in_image_fraction_and_occlusion_aware_visible_points(part_est):
     assert len(occl) < 0.75 * len(vis)
     x = centre.apply(occl.points)[:, 0]
     assert np.mean(x > -2.0) > 0.95  # what is left lies in the right half (x >= 0 mm, 1 px slack)
+
+
+def test_outline_touching_the_table_is_contact_not_continuation(part_est):
+    part, est = part_est
+    rng = np.random.default_rng(11)
+    sc = make_scene([part], rng, n_objects=1, distance_mm=600, spread_mm=40, noise=NoiseConfig(sigma_mm=1.0))
+    frame = DepthFrame(sc.depth, sc.camera)
+    out: dict = {}
+    est.scene_points(frame, 200.0, out)
+    n, d = out["plane"]
+    assert abs(n @ np.array([0.0, -0.5, -0.866]) - 1) < 1e-3  # the synthetic table, normal towards the camera
+    plain = est._maskfree_score(1, sc.poses[0], frame, part.diameter, None)
+    contact = est._maskfree_score(1, sc.poses[0], frame, part.diameter, None, out["plane"])
+    assert plain.continuation > 0.1 and contact.continuation == 0.0  # the part rests on the table there
+    assert contact.support == pytest.approx(1.0) and contact.score > plain.score

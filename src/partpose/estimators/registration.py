@@ -239,9 +239,11 @@ class DepthScorer:
         self.config = config
 
     def score(self, key, pose: Pose, depth: np.ndarray, camera: Camera, diameter: float, mask=None,
-              normals: np.ndarray | None = None) -> DepthScore:
+              normals: np.ndarray | None = None, contact=None) -> DepthScore:
         """``normals``: observed normal map (H, W, 3) of ``depth`` (``observed_normals``); when given, an inlier
-        pixel also needs the rendered surface normal within ``normal_deg`` of the observed one."""
+        pixel also needs the rendered surface normal within ``normal_deg`` of the observed one. ``contact`` = (n, d,
+        h): the support plane ``n . p + d = 0`` and the part's lowest height ``h`` above it: outline-ring pixels no
+        higher than ``h + tau`` are where the part touches its support, not a continuation (``_continuation``)."""
         st = self.config.stride
         rd, roi = self.renderer.render_depth_roi(key, pose, camera, stride=st)
         if rd is None:
@@ -286,11 +288,11 @@ class DepthScorer:
             cov *= self.renderer.in_image_fraction(key, pose, camera)
         cont = 0.0
         if self.config.boundary_px > 0:
-            cont = self._continuation(rd, ren, depth, roi, st, tau)
+            cont = self._continuation(rd, ren, depth, roi, st, tau, camera, contact)
         return DepthScore(float(fit**self.config.fit_power * cov * (1.0 - cont)), float(fit), float(cov), n, float(cont),
                           n_inliers=ni, n_violations=nv, n_occluded=n_occ)
 
-    def _continuation(self, rd, ren, depth, roi, st, tau) -> float:
+    def _continuation(self, rd, ren, depth, roi, st, tau, camera=None, contact=None) -> float:
         """Fraction of the ring just outside the rendered silhouette whose observed depth is within ``tau`` of the
         model's depth at the outline: a real part ends at a depth edge (or an occluder), a pose pasted onto a
         larger surface does not."""
@@ -314,6 +316,14 @@ class DepthScorer:
             return 0.0
         near = cv2.dilate(big, k)  # the (farthest) model depth next to each ring pixel
         cont = ring & (np.abs(obs - near) < tau)
+        if contact is not None and cont.any():
+            n, d, h_low = contact
+            vv, uu = np.nonzero(cont)
+            z = obs[vv, uu].astype(np.float64)
+            x = (ua + uu * st - camera.cx) * z / camera.fx
+            y = (va + vv * st - camera.cy) * z / camera.fy
+            height = np.stack([x, y, z], axis=1) @ n + d
+            cont[vv[height < h_low + tau], uu[height < h_low + tau]] = False
         return float(cont.sum()) / float(ring.sum())
 
 
@@ -504,6 +514,8 @@ class RegistrationConfig:
     maskfree_occlusion_aware: bool = False  # mask-free: DepthScoreConfig.occlusion_aware
     maskfree_fit_power: float = 2.0  # mask-free: DepthScoreConfig.fit_power
     maskfree_outside_unexplained: bool = True  # mask-free: DepthScoreConfig.outside_unexplained
+    maskfree_contact: bool = True  # mask-free: outline pixels at the part's base level (it touches the table
+    # there) do not count as outline continuation
     maskfree_icp_occlusion: bool = True  # mask-free ICP leaves out model points hidden behind observed occluders
     support_sink: float = 0.15  # mask-free support plausibility: lowest model point at most this x d below ...
     support_float: float = 0.15  # ... and this x d above the table plane (0: not checked; stacked parts: 0)
@@ -811,7 +823,11 @@ class RegistrationEstimator:
     def _maskfree_score(self, obj_id, pose, frame, diameter, normals, plane=None) -> DepthScore:
         """Depth + normal agreement x (1 - outline continuation) x colour agreement (when RGB is given) x support
         plausibility (with the table ``plane``): a pose pasted onto some other surface of the scene scores low."""
-        ds = self.maskfree_scorer.score(obj_id, pose, frame.depth, frame.camera, diameter, None, normals)
+        contact = None
+        if plane is not None and self.config.maskfree_contact:
+            m, _, _, pts = self._model(obj_id)
+            contact = (plane[0], plane[1], float((pose.apply(pts) @ plane[0]).min() + plane[1]))
+        ds = self.maskfree_scorer.score(obj_id, pose, frame.depth, frame.camera, diameter, None, normals, contact)
         col = self.colour_agreement(obj_id, pose, frame) if self.config.use_colour else None
         if col is not None:
             ds = replace(ds, score=ds.score * col, colour=col)
