@@ -156,6 +156,30 @@ def bench_synth(n_scenes: int, per_scene: int, seed: int, baseline: int) -> None
     report(rows, baseline, "synthetic, GT visible masks")
 
 
+def bench_synth_maskfree(n_scenes: int, per_scene: int, seed: int) -> None:
+    """Mask-free mode (no masks, no GT) on the synthetic table scenes: one estimate per object id in the scene,
+    matched to the nearest GT instance of that id (ADD(-S)); no RGB (depth-only score)."""
+    cat = Catalog.from_dir(LMO / "models")
+    models = [cat[o] for o in cat]
+    est = RegistrationEstimator(cat, RegistrationConfig())
+    gt_renderer = RaycastRenderer()
+    rng = np.random.default_rng(seed)
+    rows = []
+    for s in range(n_scenes):
+        sc = make_scene(models, rng, per_scene, renderer=gt_renderer)
+        frame = DepthFrame(sc.depth, sc.camera)
+        res = est.estimate(frame, obj_ids=sorted(set(sc.obj_ids)))
+        for oid, pose, score, ex in res:
+            m = cat[oid]
+            errs = [(add_s(pose, gt, m), v) for o, gt, v in zip(sc.obj_ids, sc.poses, sc.visib) if o == oid]
+            err, vis = min(errs)
+            rows.append(dict(scene=s, obj=oid, vis=vis, err=err, d=m.diameter, t=ex["time"], te=0.0, re=0.0, score=score))
+            print(f"scene {s:2d} obj {oid:2d} visib {vis:.2f}  ADD(-S) {err:7.2f} mm ({err / m.diameter:.3f} d)  score "
+                  f"{score:.2f} (fit {ex['fit']:.2f}, cov {ex['coverage']:.2f}, cont {ex.get('continuation', 0):.2f}, "
+                  f"support {ex.get('support', -1):.2f})  {ex['time']:.2f} s", flush=True)
+    report(rows, 0, "synthetic, MASK-FREE (one estimate per object id, nearest GT instance)")
+
+
 def report(rows, baseline, label: str) -> None:
     ok = lambda r, k="err": r[k] < 0.1 * r["d"]  # noqa: E731
     print(f"\nADD(-S) < 0.1 d recall against visibility ({label}):")
@@ -270,6 +294,7 @@ def main() -> int:
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--baseline-every", type=int, default=1, help="run the baseline on every n-th object (time)")
     ap.add_argument("--no-oracle", action="store_true")
+    ap.add_argument("--maskfree", action="store_true", help="synth: mask-free mode instead of GT masks")
     ap.add_argument("--json", type=Path, default=None, help="synth/bin: write the per-object rows (JSON) here")
     a = ap.parse_args()
     global JSON_OUT
@@ -277,7 +302,9 @@ def main() -> int:
     if not (LMO / "models").is_dir():
         print(f"{LMO} not found")
         return 1
-    if a.what == "synth":
+    if a.what == "synth" and a.maskfree:
+        bench_synth_maskfree(a.scenes, a.per_scene, a.seed)
+    elif a.what == "synth":
         bench_synth(a.scenes, a.per_scene, a.seed, 0 if a.no_baseline else a.baseline_every)
     elif a.what == "bin":
         bench_bin(a.root, 0 if a.no_baseline else a.baseline_every, a.images)
