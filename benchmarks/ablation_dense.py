@@ -40,14 +40,15 @@ def build_estimator(kind: str, weights: str, detector: str | None):
     return DensePoseEstimator.from_weights(weights, detector, DenseConfig(pose=kind.split("_")[1]))
 
 
-def run_variant(name: str, kind: str, weights: str, dataset: Path, out: Path, detector: str | None) -> dict:
+def run_variant(name: str, kind: str, weights: str, dataset: Path, out: Path, detector: str | None,
+                boxes: str = "detector") -> dict:
     from partpose.data.bop import BopDataset
     from partpose.data.catalog import Catalog
     from partpose.data.io import write_json_atomic
     from partpose.data.results import read_results_csv, write_results_csv
     from partpose.eval.bop19 import EvalOptions, evaluate
     from partpose.eval.report import write_outputs
-    from partpose.train.deveval import predict_dataset
+    from partpose.train.deveval import gt_detections, predict_dataset
 
     vdir = out / name
     vdir.mkdir(parents=True, exist_ok=True)
@@ -56,10 +57,10 @@ def run_variant(name: str, kind: str, weights: str, dataset: Path, out: Path, de
     if not csv.exists():
         est = build_estimator(kind, weights, detector)
         t0 = time.perf_counter()
-        rows, times = predict_dataset(est, dataset)
+        rows, times = predict_dataset(est, dataset, detections=gt_detections if boxes == "gt" else None)
         write_results_csv(csv, rows)
         keys = times[0].keys() if times else []
-        write_json_atomic(meta_path, {"weights": str(weights), "kind": kind, "images": len(times),
+        write_json_atomic(meta_path, {"weights": str(weights), "kind": kind, "boxes": boxes, "images": len(times),
                                       "predict_s": time.perf_counter() - t0,
                                       "mean_ms": {k: 1000 * float(np.mean([t.get(k, 0) for t in times]))
                                                   for k in keys}})
@@ -91,6 +92,9 @@ def main() -> int:
     ap.add_argument("--dense-noocc", default="", help="dense weights trained without them")
     ap.add_argument("--detector", default="", help="keypoint weights giving the dense boxes (default: shipped)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--boxes", default="detector", choices=["detector", "gt"],
+                    help="detector: the keypoint network's instance masks (deployable); gt: oracle visible boxes "
+                         "for every estimator (isolates the pose stage from detection)")
     args = ap.parse_args()
     import torch
 
@@ -106,12 +110,12 @@ def main() -> int:
     rows = []
     for name, kind, w in variants:
         t0 = time.perf_counter()
-        rows.append(run_variant(name, kind, w, Path(args.dataset), out, det))
+        rows.append(run_variant(name, kind, w, Path(args.dataset), out, det, args.boxes))
         print(f"{name}: ADD(-S) 0.1d {rows[-1]['recall_add_s_0.1d']:.3f} ({time.perf_counter() - t0:.0f} s)",
               flush=True)
     from partpose.data.io import write_json_atomic
 
-    write_json_atomic(out / "ablation.json", {"dataset": args.dataset, "variants": rows})
+    write_json_atomic(out / "ablation.json", {"dataset": args.dataset, "boxes": args.boxes, "variants": rows})
     head = "| variant | " + " | ".join(h for _, h in METRICS) + " | " + " | ".join(
         f"visib {lo:.1f}-{min(hi, 1):.1f}" for lo, hi in BINS) + " |"
     lines = [head, "|" + "---|" * (1 + len(METRICS) + len(BINS))]
@@ -135,7 +139,7 @@ def main() -> int:
     ax.set_xticks(xs + 0.4 - wdt / 2, [f"{lo:.1f}-{min(hi, 1):.1f}" for lo, hi in BINS])
     ax.set_xlabel("visib_fract")
     ax.set_ylabel("ADD(-S) < 0.1 d recall")
-    ax.set_title("LM-O dev: recall against visibility (equal training budget)")
+    ax.set_title(f"LM-O dev, {args.boxes} boxes: recall against visibility (equal budget)")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "recall_vs_visib.png", dpi=120)

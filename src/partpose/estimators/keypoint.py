@@ -118,20 +118,65 @@ class KeypointPoseEstimator:
 
     @torch.no_grad()
     def detect(self, observation: Observation, catalog=None) -> list[dict]:
-        """2D detections from the instance masks: ``{"obj_id", "box": (x0, y0, x1, y1) px, "score", "n_pixels"}``;
-        the box covers the instance's mask cells (each cell is ``stride / input_scale`` pixels wide)."""
+        """2D detections from the instance masks: ``{"obj_id", "box": (x0, y0, x1, y1) px, "score", "n_pixels"}``.
+
+        The class map on real images has scattered false-positive cells, so the box is that of the instance's
+        8-connected blob (on the output grid, each cell ``stride / input_scale`` pixels wide) with the largest
+        probability mass, not of all its pixels; score = that blob's mean probability."""
+        import cv2
+
         probs, vec, scale = self.network(observation.image)
         cell = self.model.config.out_stride / scale
+        cam = observation.camera
+        gh, gw = int(np.ceil(cam.height / cell)), int(np.ceil(cam.width / cell))
         dets = []
-        for _ci, oid, pix, _d, p in self.instances(probs, vec, scale, observation.camera, catalog):
-            lo = pix.min(0).values.cpu().numpy() - cell / 2
-            hi = pix.max(0).values.cpu().numpy() + cell / 2
+        for _ci, oid, pix, _d, p in self.instances(probs, vec, scale, cam, catalog):
+            P = pix.cpu().numpy()
+            pr = p.cpu().numpy()
+            q = np.clip(np.floor((P + 0.5) / cell).astype(int), 0, [gw - 1, gh - 1])
+            grid = np.zeros((gh, gw), np.uint8)
+            grid[q[:, 1], q[:, 0]] = 1
+            n, lab = cv2.connectedComponents(grid, connectivity=8)
+            comp = lab[q[:, 1], q[:, 0]]
+            mass = np.bincount(comp, weights=pr, minlength=n)
+            mass[0] = 0
+            k = int(np.argmax(mass))
+            sel = comp == k
+            lo, hi = P[sel].min(0) - cell / 2, P[sel].max(0) + cell / 2
             dets.append({"obj_id": int(oid), "box": (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),
-                         "score": float(p.mean()), "n_pixels": int(pix.shape[0])})
+                         "score": float(pr[sel].mean()), "n_pixels": int(sel.sum())})
         return dets
 
+    def instances_in_boxes(self, probs, vec, scale: float, detections: list[dict]) -> list:
+        """Like :meth:`instances`, but one instance per given detection ``{"obj_id", "box": (x0, y0, x1, y1)}``:
+        the object's class pixels inside the box (boxes from another detector, or oracle boxes in ablations)."""
+        vc = self.voting
+        gen = torch.Generator(device=probs.device).manual_seed(vc.seed)
+        stride = self.model.config.out_stride
+        conf, label = probs.max(0)
+        found = []
+        for d in detections:
+            oid = int(d["obj_id"])
+            if oid not in self.model.obj_ids:
+                continue
+            ci = self.model.obj_ids.index(oid)
+            ys, xs = ((label == ci + 1) & (conf >= vc.min_prob)).nonzero(as_tuple=True)
+            u = ((xs.float() * stride + (stride - 1) / 2) + 0.5) / scale - 0.5
+            v = ((ys.float() * stride + (stride - 1) / 2) + 0.5) / scale - 0.5
+            x0, y0, x1, y1 = (float(b) for b in d["box"])
+            inside = (u >= x0) & (u <= x1) & (v >= y0) & (v <= y1)
+            if int(inside.sum()) < vc.min_pixels:
+                continue
+            g = inside.nonzero(as_tuple=True)[0]
+            if g.numel() > vc.max_pixels:
+                g = g[torch.randperm(g.numel(), generator=gen, device=g.device)[: vc.max_pixels]]
+            pix = torch.stack([u[g], v[g]], 1)
+            found.append((ci, oid, pix, vec[ci][:, :, ys[g], xs[g]].permute(0, 2, 1), conf[ys[g], xs[g]]))
+        return found
+
     @torch.no_grad()
-    def estimate(self, observation: Observation, catalog=None) -> PoseEstimates:
+    def estimate(self, observation: Observation, catalog=None, detections: list[dict] | None = None) -> PoseEstimates:
+        """``detections`` (optional): boxes ``{"obj_id", "box"}`` replacing the network's instance separation."""
         t0 = time.perf_counter()
         probs, vec, scale = self.network(observation.image)
         t1 = time.perf_counter()
@@ -139,7 +184,11 @@ class KeypointPoseEstimator:
         vc = self.voting
         gen = torch.Generator(device=probs.device).manual_seed(vc.seed)
         cam = observation.camera
-        found = self.instances(probs, vec, scale, cam, catalog)
+        if detections is None:
+            found = self.instances(probs, vec, scale, cam, catalog)
+        else:
+            found = self.instances_in_boxes(probs, vec, scale, [d for d in detections if catalog is None
+                                                                or d["obj_id"] in catalog])
         t2 = time.perf_counter()
         t_vote = t_pnp = 0.0
         for _ci, oid, pix, d, p in found:

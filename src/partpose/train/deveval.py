@@ -21,8 +21,23 @@ def adi_error(pose_est: Pose, pose_gt: Pose, pts: np.ndarray) -> float:
     return float(d.mean())
 
 
-def predict_dataset(estimator, root, split: str = "test", targets_only: bool = True, progress=None):
-    """Run ``estimator`` on every image with a target -> list of ``PoseResult`` (BOP CSV rows) and timings."""
+def gt_detections(ds, scene_id: int, im_id: int, min_visib: float = 0.1) -> list[dict]:
+    """Oracle 2D detections from the GT: the visible box (``bbox_visib``) of every instance with ``visib_fract >=
+    min_visib``, score 1. For ablations that isolate the pose stage from detection (never for reported results
+    without saying so)."""
+    out = []
+    for g in ds.gt(scene_id, im_id):
+        info = g.info or {}
+        x, y, w, h = info.get("bbox_visib", (0, 0, 0, 0))
+        if w > 0 and h > 0 and float(info.get("visib_fract", 1.0)) >= min_visib:
+            out.append({"obj_id": g.obj_id, "box": (x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5), "score": 1.0})
+    return out
+
+
+def predict_dataset(estimator, root, split: str = "test", targets_only: bool = True, progress=None,
+                    detections=None):
+    """Run ``estimator`` on every image with a target -> list of ``PoseResult`` (BOP CSV rows) and timings.
+    ``detections``: optional ``f(dataset, scene_id, im_id) -> [{obj_id, box, score}]`` passed to the estimator."""
     import time
 
     from partpose.data.bop import BopDataset
@@ -39,7 +54,8 @@ def predict_dataset(estimator, root, split: str = "test", targets_only: bool = T
     for n, (sid, im) in enumerate(sorted(wanted)):
         obs = Observation(ds.rgb(sid, im), ds.camera(sid, im))
         t0 = time.perf_counter()
-        est = estimator.estimate(obs)
+        est = estimator.estimate(obs) if detections is None else estimator.estimate(
+            obs, detections=detections(ds, sid, im))
         dt = time.perf_counter() - t0
         times.append(est.timings)
         order = np.argsort(-np.asarray(est.scores)) if len(est) else []
