@@ -135,3 +135,11 @@ def test_outline_touching_the_table_is_contact_not_continuation(part_est):
     contact = est._maskfree_score(1, sc.poses[0], frame, part.diameter, None, out["plane"])
     assert plain.continuation > 0.1 and contact.continuation == 0.0  # the part rests on the table there
     assert contact.support == pytest.approx(1.0) and contact.score > plain.score
+
+
+def test_support_plausibility_never_below_its_floor(part_est):
+    part, est = part_est
+    pose = Pose(np.eye(3), np.array([0.0, 0.0, 600.0]))
+    n = np.array([0.0, -1.0, 0.0])
+    far = est.support_plausibility(1, pose, (n, 5000.0))  # a "table" 5 m below: the part floats far above it
+    assert far == pytest.approx(est.config.support_floor) and est.config.support_floor == 0.1

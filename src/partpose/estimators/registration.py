@@ -519,11 +519,13 @@ class RegistrationConfig:
     maskfree_icp_occlusion: bool = True  # mask-free ICP leaves out model points hidden behind observed occluders
     support_sink: float = 0.15  # mask-free support plausibility: lowest model point at most this x d below ...
     support_float: float = 0.15  # ... and this x d above the table plane (0: not checked; stacked parts: 0)
+    support_floor: float = 0.1  # ... the factor never drops below this (a wrong plane does not zero every score)
     plane_height: float = 1.2  # mask-free: search points up to this x the largest diameter above the plane ...
     plane_margin_mm: float = 30.0  # ... and over the plane's footprint (this close to a plane point)
     ppf: PpfConfig = PpfConfig(dist_step=0.07, model_voxel=0.07)  # point-pair-feature voting (mask-free)
     scene_normal_radius_mm: float = 10.0  # mask-free: scene normals for PPF from this neighbourhood
     ppf_refs: int = 1500  # scene reference points (random subset) voted with per object
+    ppf_seed: int = 0  # seed of that random subset (with the obj_id)
     ppf_clusters: int = 16  # heaviest pose clusters refined by ICP and scored (mask-free) ...
     ppf_prescore: int = 64  # ... plus, among this many heaviest, the ``ppf_prescore_top`` best by the (pre-ICP)
     ppf_prescore_top: int = 8  # score that are not already among them (thin / occluded parts get few votes)
@@ -838,8 +840,9 @@ class RegistrationEstimator:
 
     def support_plausibility(self, obj_id: int, pose: Pose, plane) -> float:
         """1 when the part rests on the table ``plane`` = (n, d): its lowest point within ``support_sink`` x d
-        below and ``support_float`` x d above the plane; falls off as exp(-(excess / (0.1 d))^2) beyond (a part
-        cannot sink into the table; in a table scene it does not float either). A limit of 0 is not checked."""
+        below and ``support_float`` x d above the plane; falls off as exp(-(excess / (0.1 d))^2) beyond, down to
+        ``support_floor`` (a part cannot sink into the table; in a table scene it does not float either). A limit
+        of 0 is not checked."""
         c = self.config
         m, _, _, pts = self._model(obj_id)
         n, d = plane
@@ -849,7 +852,7 @@ class RegistrationEstimator:
             ex = max(ex, -low - c.support_sink * m.diameter)
         if c.support_float > 0:
             ex = max(ex, low - c.support_float * m.diameter)
-        return float(np.exp(-((ex / (0.1 * m.diameter)) ** 2)))
+        return float(max(np.exp(-((ex / (0.1 * m.diameter)) ** 2)), c.support_floor))
 
     def maskfree_candidates(self, frame: DepthFrame, obj_id: int, scene_pts: np.ndarray, scene_cache: dict) -> list:
         """PPF voting over the scene (table removed) -> pose clusters -> ICP on the heaviest -> depth + normal
@@ -865,7 +868,7 @@ class RegistrationEstimator:
         nrm = scene_cache["normals"]
         plane = scene_cache.get("plane")
         hyps = pm.match(scene_v.points, np.asarray(scene_v.pcd.normals), c.ppf_refs,
-                        np.random.default_rng(obj_id))
+                        np.random.default_rng(obj_id + 7919 * c.ppf_seed))
         hyps = [h for h in hyps if h[0].t[2] > c.cloud.min_depth_mm]
         syms = m.symmetries[:: max(1, len(m.symmetries) // 36)] if c.ppf_symmetric and m.symmetric else None
         clusters = cluster_poses(hyps, m.diameter, max_clusters=max(c.ppf_clusters, c.ppf_prescore), symmetries=syms)
