@@ -131,3 +131,44 @@ def test_crop_image_and_targets_are_aligned(fixture_root, dense_set):
         assert (shifted & vis).sum() / (shifted | vis).sum() < iou
         return
     pytest.skip("no large visible instance in the fixture")
+
+
+@pytest.fixture(scope="module")
+def lmo_mini_obs():
+    from pathlib import Path
+
+    from partpose.data.bop import BopDataset
+    from partpose.estimators.base import Observation
+
+    root = Path(__file__).resolve().parents[2] / "examples" / "lmo_mini"
+    ds = BopDataset(root, "test")
+    return ds, Observation(ds.rgb(2, 3), ds.camera(2, 3))
+
+
+def test_detect_boxes_are_compact_blobs(lmo_mini_obs):
+    """Detections come from one blob of the class map: boxes stay object-sized even with scattered false positives
+    (the boxes of all instance pixels covered most of the image)."""
+    from partpose.estimators.keypoint import KeypointPoseEstimator
+
+    ds, obs = lmo_mini_obs
+    dets = KeypointPoseEstimator.from_weights().detect(obs)
+    assert len(dets) >= 4
+    areas = [(d["box"][2] - d["box"][0]) * (d["box"][3] - d["box"][1]) / (640 * 480) for d in dets]
+    assert np.median(areas) < 0.1 and all(0 < d["score"] <= 1 for d in dets)
+
+
+def test_keypoint_estimator_with_given_boxes(lmo_mini_obs):
+    from partpose.estimators.keypoint import KeypointPoseEstimator
+    from partpose.train.deveval import gt_detections
+
+    ds, obs = lmo_mini_obs
+    est = KeypointPoseEstimator.from_weights()
+    dets = gt_detections(ds, 2, 3)
+    res = est.estimate(obs, detections=dets)
+    assert 0 < len(res) <= len(dets)
+    assert set(res.obj_ids) <= {d["obj_id"] for d in dets}
+    for _oid, _pose, _s, extra in res:
+        assert extra["n_pixels"] >= est.voting.min_pixels
+    # an unknown object or an empty box gives nothing
+    assert len(est.estimate(obs, detections=[{"obj_id": 999, "box": (0, 0, 100, 100)},
+                                             {"obj_id": 5, "box": (0, 0, 1, 1)}])) == 0
