@@ -92,7 +92,8 @@ def run_one(est, base, cat, frame, s, oid, gt, mk, vis):
     pose, score, t = r.poses[0], r.scores[0], r.extras[0]["time"]
     row = dict(scene=s, obj=oid, vis=vis, err=add_s(pose, gt, m), d=m.diameter, t=t,
                te=float(np.linalg.norm(pose.t - gt.t)), re=rot_err_sym(pose, gt, m), score=score,
-               fit=r.extras[0]["fit"], cov=r.extras[0]["coverage"], occ=r.extras[0].get("occluded", 0.0))
+               fit=r.extras[0]["fit"], cov=r.extras[0]["coverage"], occ=r.extras[0].get("occluded", 0.0),
+               stage=r.extras[0].get("stage"), n_target=r.extras[0].get("n_target"))
     if base is not None:
         pb, tb = base.run(frame, oid, mk)
         row.update(berr=add_s(pb, gt, m), bt=tb)

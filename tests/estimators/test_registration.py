@@ -101,3 +101,22 @@ def test_masked_confidence_counts_only_the_unoccluded_silhouette():
     mostly_hidden = DepthScore(score=0.09, fit=0.9, coverage=0.1, n_rendered=100, n_inliers=10, n_occluded=90)
     assert masked_confidence(mostly_hidden) == pytest.approx(0.9**2 * 10 / 30)  # at least 30 % of the pixels count
     assert masked_confidence(DepthScore(0.0, 0.0, 0.0, 0)) == 0.0
+
+
+def test_no_expensive_ransac_retry_for_a_tiny_instance(setup):
+    from dataclasses import replace
+
+    part, cat, est = setup
+    rng = np.random.default_rng(3)
+    sc = make_scene([part], rng, n_objects=1, distance_mm=600, spread_mm=40, noise=NoiseConfig(sigma_mm=1.0))
+    frame = DepthFrame(sc.depth, sc.camera)
+    v, u = np.nonzero(sc.masks[0])
+    tiny = np.zeros_like(sc.masks[0])
+    cv, cu = int(np.median(v)), int(np.median(u))
+    tiny[cv - 10 : cv + 10, cu - 10 : cu + 10] = True
+    tiny &= sc.masks[0]
+    always_poor = RegistrationEstimator(cat, replace(est.config, retry_fit=1.01))  # every fit is "poor"
+    r = always_poor.estimate_masked(frame, 1, tiny)
+    assert r.extras[0]["n_target"] < 100 and r.extras[0]["stage"] == 2
+    full = always_poor.estimate_masked(frame, 1, sc.masks[0])
+    assert full.extras[0]["n_target"] >= 100 and full.extras[0]["stage"] == 3

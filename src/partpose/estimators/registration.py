@@ -541,7 +541,9 @@ class RegistrationConfig:
     retry_views: int = 14  # ... and triggers stage 2: the next view-selection ranks and 180-degree flips of the
     retry_refine: int = 5  # best pose, the best this many refined; still poor -> stage 3:
     retry_ransac: int = 2  # this many more RANSAC seeds
-    retry_ransac_iterations: int = 100000  # of this many iterations each
+    retry_ransac_iterations: int = 100000  # of this many iterations each; not for a target of fewer than
+    retry_ransac_min_points: int = 100  # this many voxels (tiny / hopeless instances: 1 of 5 right on the synthetic
+    # benchmark, and that one from a stage-2 flip)
     retry_icp: IcpConfig = IcpConfig(distances_factor=(6.0, 2.5, 1.0), iterations=(20, 20, 20))  # wider basin
 
 
@@ -717,7 +719,7 @@ class RegistrationEstimator:
                 more += self._view_inits(obj_id, m, frame, mask, centre, vox, (c.views.top_k, c.views.top_k + c.retry_views))
             cands += self._refine_ranked(obj_id, more, target, frame, m, vox, mask, c.retry_refine, c.retry_icp)
             best = max(cands, key=lambda q: self._select_key(q))
-        if poor(best) and c.retry_ransac > 0:
+        if poor(best) and c.retry_ransac > 0 and len(target) >= c.retry_ransac_min_points:
             # stage 3 (expensive): more RANSAC seeds with many more iterations
             stage = 3
             seeds = range(c.ransac_restarts, c.ransac_restarts + c.retry_ransac)
@@ -726,6 +728,7 @@ class RegistrationEstimator:
             best = max(cands, key=lambda q: self._select_key(q))
         out = _one(obj_id, best[0], best[1], time.perf_counter() - t0, best[2])
         out.extras[0]["stage"] = stage
+        out.extras[0]["n_target"] = len(target)
         out.extras[0]["select_score"] = out.scores[0]
         out.scores[0] = masked_confidence(best[1], c.masked_fit_power)
         return out
