@@ -103,6 +103,18 @@ def run_one(est, base, cat, frame, s, oid, gt, mk, vis):
     return row
 
 
+def prepare(est, cat) -> None:
+    """One-off per model, outside the per-object timings (as the baseline's model FPFH): surface sampling, FPFH,
+    view templates."""
+    t0 = time.perf_counter()
+    for o in cat:
+        est._model(o)
+        if est.config.use_view_selection:
+            est.views.templates(o, cat[o].diameter)
+    print(f"one-off model preparation (FPFH + {est.config.views.n_views * est.config.views.n_inplane} view templates "
+          f"per model): {(time.perf_counter() - t0) / len(cat):.2f} s per model")
+
+
 def bench_bin(root: Path, baseline: int, max_images: int) -> None:
     """``partpose synth --scene bin --depth-noise`` data: depth_noisy/ + mask_visib/ (GT visible masks)."""
     from partpose.data.bop import BopDataset
@@ -111,6 +123,7 @@ def bench_bin(root: Path, baseline: int, max_images: int) -> None:
     ds = BopDataset(root, "train_synth")
     cat = Catalog.from_dir(LMO / "models")
     est = RegistrationEstimator(cat, RegistrationConfig())
+    prepare(est, cat)
     base = PlainBaseline(cat) if baseline else None
     rows = []
     n = 0
@@ -137,13 +150,7 @@ def bench_synth(n_scenes: int, per_scene: int, seed: int, baseline: int) -> None
     est = RegistrationEstimator(cat, RegistrationConfig())
     base = PlainBaseline(cat)
     gt_renderer = RaycastRenderer()  # exact meshes for the synthetic ground truth
-    t0 = time.perf_counter()
-    for o in cat:  # one-off per model: surface sampling, FPFH, view templates
-        est._model(o)
-        if est.config.use_view_selection:
-            est.views.templates(o, cat[o].diameter)
-    print(f"one-off model preparation (FPFH + {est.config.views.n_views * est.config.views.n_inplane} view templates "
-          f"per model): {(time.perf_counter() - t0) / len(cat):.2f} s per model")
+    prepare(est, cat)
     rng = np.random.default_rng(seed)
     rows = []
     for s in range(n_scenes):
