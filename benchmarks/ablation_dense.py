@@ -88,7 +88,7 @@ def main() -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--dataset", default=str(LMO))
     ap.add_argument("--keypoint", required=True, help="keypoint-network weights at the same budget")
-    ap.add_argument("--dense", required=True, help="dense weights trained with the occlusion losses")
+    ap.add_argument("--dense", default="", help="dense weights trained with the occlusion losses")
     ap.add_argument("--dense-noocc", default="", help="dense weights trained without them")
     ap.add_argument("--detector", default="", help="keypoint weights giving the dense boxes (default: shipped)")
     ap.add_argument("--threads", type=int, default=1)
@@ -102,8 +102,9 @@ def main() -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     det = args.detector or None
-    variants = [("keypoint", "keypoint", args.keypoint),
-                ("dense_pnp_occ", "dense_pnp", args.dense), ("dense_patch_occ", "dense_patch", args.dense)]
+    variants = [("keypoint", "keypoint", args.keypoint)]
+    if args.dense:
+        variants += [("dense_pnp_occ", "dense_pnp", args.dense), ("dense_patch_occ", "dense_patch", args.dense)]
     if args.dense_noocc:
         variants += [("dense_pnp_noocc", "dense_pnp", args.dense_noocc),
                      ("dense_patch_noocc", "dense_patch", args.dense_noocc)]

@@ -100,3 +100,28 @@ def test_estimator_on_synthetic_field_recovers_pose():
     assert res.obj_ids == [7]
     assert rotation_angle_deg(res.poses[0].R, pose.R) < 0.5 and np.linalg.norm(res.poses[0].t - pose.t) < 3.0
     assert 0.5 < res.scores[0] <= 1.0
+
+
+@pytest.mark.parametrize("pose", ["pnp", "patch"])
+def test_predict_dense_dataset_and_image(tiny_weights, tmp_path, pose):
+    """``--method dense``: boxes from the keypoint weights, dense weights on the crops -> valid CSV / JSON."""
+    from partpose.cli.main import main
+    from partpose.data.catalog import Catalog
+    from partpose.data.results import read_results_csv
+    from partpose.models.dense import DenseCorrNet, get_dense_preset, object_table, save_dense_weights
+
+    root, w = tiny_weights
+    cat = Catalog.from_dir(root / "models")
+    cfg = get_dense_preset("dense_lite0").replace(pretrained=False, input_size=64)
+    dw = tmp_path / "dense.pt"
+    save_dense_weights(dw, DenseCorrNet(cfg, cat.obj_ids, object_table(cat, cfg)))
+    out = tmp_path / "dense.csv"
+    args = ["--method", "dense", "--weights", str(dw), "--detector-weights", str(w), "--dense-pose", pose]
+    assert main(["predict", "--dataset", str(root), "--out", str(out), *args]) == 0
+    for r in read_results_csv(out):
+        assert r.obj_id in cat.obj_ids and 0 <= r.score <= 1
+    img = next((root / "test").glob("*/rgb/*"))
+    assert main(["predict", "--image", str(img), "--out", str(tmp_path / "one"), *args]) == 0
+    doc = json.loads((tmp_path / "one" / "poses.json").read_text())
+    assert all(len(p["box"]) == 3 for p in doc["poses"])
+    assert (tmp_path / "one" / "overlay.png").exists()
