@@ -143,3 +143,25 @@ def test_support_plausibility_never_below_its_floor(part_est):
     n = np.array([0.0, -1.0, 0.0])
     far = est.support_plausibility(1, pose, (n, 5000.0))  # a "table" 5 m below: the part floats far above it
     assert far == pytest.approx(est.config.support_floor) and est.config.support_floor == 0.1
+
+
+def test_maskfree_refines_the_heaviest_clusters_plus_the_best_prescored(part_est, monkeypatch):
+    from dataclasses import replace
+
+    part, est = part_est
+    rng = np.random.default_rng(11)
+    sc = make_scene([part], rng, n_objects=1, distance_mm=600, spread_mm=40, noise=NoiseConfig(sigma_mm=1.0))
+    frame = DepthFrame(sc.depth, sc.camera)
+    for top, expected in ((0, 6), (3, 9)):
+        e = RegistrationEstimator(est.catalog, replace(est.config, ppf_clusters=6, ppf_prescore=20, ppf_prescore_top=top))
+        calls: list = []
+
+        def counting(*a, _orig=e.refine, _calls=calls, **k):
+            _calls.append(1)
+            return _orig(*a, **k)
+
+        monkeypatch.setattr(e, "refine", counting)
+        cache: dict = {}
+        scene = e.scene_points(frame, 200.0, cache)
+        e.maskfree_candidates(frame, 1, scene, cache)
+        assert len(calls) == expected

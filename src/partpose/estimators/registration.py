@@ -881,6 +881,8 @@ class RegistrationEstimator:
             pre = [self._maskfree_score(obj_id, q[0], frame, m.diameter, nrm, plane).score for q in rest]
             order = np.argsort(-np.asarray(pre), kind="stable")[: c.ppf_prescore_top]
             clusters = clusters[: c.ppf_clusters] + [rest[k] for k in order]
+        else:
+            clusters = clusters[: c.ppf_clusters]
         if not clusters:
             return []
         from scipy.spatial import cKDTree
