@@ -179,9 +179,10 @@ def bench_synth_maskfree(n_scenes: int, per_scene: int, seed: int) -> None:
         res = est.estimate(frame, obj_ids=sorted(set(sc.obj_ids)))
         for oid, pose, score, ex in res:
             m = cat[oid]
-            errs = [(add_s(pose, gt, m), v) for o, gt, v in zip(sc.obj_ids, sc.poses, sc.visib) if o == oid]
-            err, vis = min(errs)
-            rows.append(dict(scene=s, obj=oid, vis=vis, err=err, d=m.diameter, t=ex["time"], te=0.0, re=0.0, score=score))
+            err, vis, gt = min(((add_s(pose, gt, m), v, gt) for o, gt, v in zip(sc.obj_ids, sc.poses, sc.visib)
+                                if o == oid), key=lambda q: q[0])
+            rows.append(dict(scene=s, obj=oid, vis=vis, err=err, d=m.diameter, t=ex["time"],
+                             te=float(np.linalg.norm(pose.t - gt.t)), re=rot_err_sym(pose, gt, m), score=score))
             print(f"scene {s:2d} obj {oid:2d} visib {vis:.2f}  ADD(-S) {err:7.2f} mm ({err / m.diameter:.3f} d)  score "
                   f"{score:.2f} (fit {ex['fit']:.2f}, cov {ex['coverage']:.2f}, cont {ex.get('continuation', 0):.2f}, "
                   f"support {ex.get('support', -1):.2f})  {ex['time']:.2f} s", flush=True)
