@@ -120,3 +120,25 @@ def test_no_expensive_ransac_retry_for_a_tiny_instance(setup):
     assert r.extras[0]["n_target"] < 100 and r.extras[0]["stage"] == 2
     full = always_poor.estimate_masked(frame, 1, sc.masks[0])
     assert full.extras[0]["n_target"] >= 100 and full.extras[0]["stage"] == 3
+
+
+def test_masked_icp_sees_the_observed_depth_only_when_occlusion_aware(setup):
+    from dataclasses import replace
+
+    part, cat, est = setup
+    rng = np.random.default_rng(3)
+    sc = make_scene([part], rng, n_objects=1, distance_mm=600, spread_mm=40, noise=NoiseConfig(sigma_mm=1.0))
+    frame = DepthFrame(sc.depth, sc.camera)
+    for flag in (True, False):
+        e = RegistrationEstimator(cat, replace(est.config, masked_icp_occlusion=flag))
+        seen = []
+        orig = e.visible_model_points
+
+        def spy(*a, _orig=orig, _seen=seen, **k):
+            _seen.append(len(a) > 4 and a[4] is not None)
+            return _orig(*a, **k)
+
+        e.visible_model_points = spy
+        r = e.estimate_masked(frame, 1, sc.masks[0])
+        assert add_error(r.poses[0], sc.poses[0], part.vertices) < 0.1 * part.diameter
+        assert any(seen) == flag

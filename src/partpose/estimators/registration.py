@@ -535,6 +535,7 @@ class RegistrationConfig:
     cloud: CloudConfig = CloudConfig()  # depth back-projection
     render_max_faces: int | None = 6000  # CAD meshes decimated to this for scoring renders (None: exact)
     refine_top: int = 3  # hypotheses (after a pre-score) refined by ICP in masked mode
+    masked_icp_occlusion: bool = True  # masked ICP leaves out model points hidden behind observed occluders
     masked_fit_power: float = 2.0  # masked mode reports fit ** this x occlusion-aware coverage (masked_confidence)
     retry_fit: float = 0.95  # masked mode: a best fit below this (or a score below retry_score) is "poor" ...
     retry_score: float = 0.0
@@ -755,7 +756,7 @@ class RegistrationEstimator:
         pre = sorted(inits, key=lambda q: -self._score(obj_id, q[0], frame, m.diameter, mask).score)
         out = []
         for p, src in pre[:top]:
-            p = self.refine(obj_id, p, target, frame, vox, icp)
+            p = self.refine(obj_id, p, target, frame, vox, icp, occlusion_aware=self.config.masked_icp_occlusion)
             out.append((p, self._score(obj_id, p, frame, m.diameter, mask), src))
         return out
 
