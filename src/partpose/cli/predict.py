@@ -30,8 +30,8 @@ class Config:
     weights: str = arg("", help="weights file of the method's network (default: the shipped LM-O model)")
     detector_weights: str = arg("", help="--method dense: keypoint-network weights whose instance masks give the "
                                          "boxes (default: the shipped LM-O keypoint model)")
-    dense_pose: str = arg("pnp", help="--method dense: pnp (PnP-RANSAC on the dense correspondences) or patch "
-                                      "(the learned Patch-PnP head)", choices=["pnp", "patch"])
+    dense_pose: str = arg("patch", help="--method dense: patch (the learned Patch-PnP head) or pnp (PnP-RANSAC on "
+                                        "the dense correspondences)", choices=["patch", "pnp"])
     split: str = arg("test", help="dataset split folder")
     models: str = arg("", help="models folder for the overlay (default: DATASET/models or the LM-O models)")
     min_score: float = arg(0.0, help="drop estimates scoring below this")

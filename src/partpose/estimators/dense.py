@@ -28,7 +28,7 @@ DEFAULT_DENSE_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "weight
 
 @dataclass(frozen=True)
 class DenseConfig:
-    pose: str = "pnp"  # "pnp": PnP-RANSAC on the dense correspondences; "patch": the Patch-PnP head
+    pose: str = "patch"  # "patch": the Patch-PnP head (best at the shipped budget); "pnp": PnP-RANSAC on the XYZ maps
     mask_thresh: float = 0.5  # a cell is a correspondence when its amodal-mask probability is above this
     pnp_reproj_px: float = 0.0  # RANSAC inlier threshold in pixels (0: 1.5 output cells, scales with the crop)
     pnp_iterations: int = 150

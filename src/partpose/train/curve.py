@@ -31,17 +31,19 @@ def read_curve(run_dir) -> dict:
                                                               "add_0.5d", "proj2d_5px", "proj2d_20px", "proj2d_50px",
                                                               "detected") if k in r}
         elif r.get("kind") == "train":
-            tr[int(r["images_seen"])] = {k: r.get(k) for k in ("images_seen", "loss", "seg", "vec", "img_s", "lr")}
+            tr[int(r["images_seen"])] = {k: v for k, v in r.items() if k not in ("kind", "step", "time")}
     return {"dev": [dev[k] for k in sorted(dev)], "train": [tr[k] for k in sorted(tr)]}
 
 
 def smooth_train(train: list[dict], every: int = 2000) -> list[dict]:
-    """Mean train loss in windows of ``every`` images."""
+    """Mean train losses (every logged loss term: seg/vec for the keypoint net, mask/xyz/pm/... for the dense net)
+    in windows of ``every`` images."""
     out, buf, edge = [], [], every
     for r in train:
         if r["images_seen"] > edge and buf:
-            out.append({"images_seen": edge, **{k: sum(b[k] for b in buf) / len(buf) for k in ("loss", "seg", "vec")},
-                        "img_s": sum(b["img_s"] or 0 for b in buf) / len(buf)})
+            keys = [k for k in buf[0] if k not in ("images_seen", "img_s", "lr")]
+            out.append({"images_seen": edge, **{k: sum(b.get(k) or 0 for b in buf) / len(buf) for k in keys},
+                        "img_s": sum(b.get("img_s") or 0 for b in buf) / len(buf)})
             buf, edge = [], edge + every * ((r["images_seen"] - edge) // every + 1)
         buf.append(r)
     return out
@@ -65,8 +67,8 @@ def plot(curve: dict, path, title: str = "") -> None:
     ax[0].set_ylabel("dev recall (LM-O, 40 real images)")
     ax[0].grid(alpha=0.3)
     t = smooth_train(curve["train"], 1000)
-    ax[1].plot([r["images_seen"] for r in t], [r["seg"] for r in t], label="seg CE")
-    ax[1].plot([r["images_seen"] for r in t], [r["vec"] for r in t], label="vector loss")
+    for k in [k for k in (t[0] if t else {}) if k not in ("images_seen", "img_s", "loss")]:
+        ax[1].plot([r["images_seen"] for r in t], [r[k] for r in t], label=k)
     ax[1].set_xlabel("training images seen (crops)")
     ax[1].legend()
     ax[1].grid(alpha=0.3)

@@ -69,7 +69,7 @@ class DenseTask:
 
     family = "dense"
 
-    def __init__(self, preset: str, overrides: dict, catalog, detector_weights=None, dev_pose: str = "pnp"):
+    def __init__(self, preset: str, overrides: dict, catalog, detector_weights=None, dev_pose: str = "patch"):
         from partpose.models.dense import get_dense_preset, object_table
 
         self.catalog = catalog
