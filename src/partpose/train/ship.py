@@ -44,10 +44,16 @@ DENSE_RECIPE = {
     "train": "partpose train --data data_synth/lmo_union --out runs/dense_lite0 --config dense_lite0 --batch-size 16 "
              "--max-images 32000 --workers 1 --threads 1 --crops-per-image 4 --dev-data ../shared/data/lmo "
              "--dev-every-images 8000 --ckpt-every-s 300 --no-progress",
-    "notes": "renders only (no real images); one uninterrupted run on the 2-core CPU box (~6-7 crops/s, a second "
-             "training and a registration session sharing the cores). 32000 crops = the keypoint model's "
-             "runs/lmo_lite0/weights_0032000.pt budget for the equal-budget ablation (benchmarks/ablation_dense.py). "
-             "Boxes at inference come from the shipped keypoint model's instance masks.",
+    "schedule_history": [
+        "0-32000 crops: runs/dense_lite0, the command above (--max-images 32000), beside runs/dense_lite0_noocc; "
+        "this is the equal-budget ablation model (benchmarks/ablation_dense.py, docs/dense.md)",
+        "32000-33280: runs/dense_lite0_64k (copy of last.pt), --threads 2 --max-images 48000 (stopped: time allowed "
+        "more)",
+        "33280-64000: same run resumed with --max-images 64000 --threads 2 --dev-every-images 100000 (the keypoint "
+        "model's budget); the LR follows cosine(images seen, --max-images), so it rose from 2e-5 to 4.8e-4 at 32000",
+    ],
+    "notes": "renders only (no real images); 2-core CPU box (~6-25 crops/s depending on the other jobs). Boxes at "
+             "inference come from the shipped keypoint model's instance masks.",
 }
 
 RECIPES = {"keypoint": RECIPE, "dense": DENSE_RECIPE}
