@@ -447,23 +447,11 @@ def save_dense_weights(path, model: DenseCorrNet, extra: dict | None = None, hal
 
 def load_dense_weights(path, map_location="cpu") -> tuple[DenseCorrNet, dict]:
     """-> (model in eval mode, float32; payload). Accepts inference weights or a training checkpoint."""
-    from pathlib import Path
+    from partpose.models.pvnet import read_weights
 
-    from partpose.errors import InputError
-
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: weights file not found")
-    try:
-        payload = torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as e:  # noqa: BLE001
-        raise InputError(f"{path}: not a partpose weights file ({type(e).__name__}: {e})") from None
-    if not isinstance(payload, dict) or "config" not in payload or "sym_R" not in (
-            payload.get("state_dict") or payload.get("model") or {}):
-        raise InputError(f"{path}: not a partpose dense-correspondence weights file")
+    payload, sd = read_weights(path, "dense-correspondence", lambda p, sd: "sym_R" in sd, map_location)
     cfg = DenseNetConfig.from_dict(payload["config"]).replace(pretrained=False)
     model = DenseCorrNet(cfg, payload["obj_ids"])
-    sd = payload.get("state_dict") or payload.get("model")
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()})
+    model.load_state_dict(sd)
     model.eval()
     return model, payload

@@ -179,8 +179,10 @@ def save_weights(path, model: KeypointNet, keypoints: dict[int, list], extra: di
         torch.save(payload, tmp)
 
 
-def load_weights(path, map_location="cpu") -> tuple[KeypointNet, dict]:
-    """-> (model in eval mode, float32; payload). Accepts inference weights or a training checkpoint."""
+def read_weights(path, kind: str, is_kind, map_location="cpu") -> tuple[dict, dict]:
+    """Load a partpose weights file or training checkpoint -> (payload, float32 state dict); clear InputErrors
+    for a missing file, an unreadable one, or one that ``is_kind(payload, state_dict)`` rejects (``kind`` names
+    the expected network in the message)."""
     from pathlib import Path
 
     from partpose.errors import InputError
@@ -192,11 +194,17 @@ def load_weights(path, map_location="cpu") -> tuple[KeypointNet, dict]:
         payload = torch.load(path, map_location=map_location, weights_only=False)
     except Exception as e:  # noqa: BLE001
         raise InputError(f"{path}: not a partpose weights file ({type(e).__name__}: {e})") from None
-    if not isinstance(payload, dict) or "config" not in payload:
-        raise InputError(f"{path}: not a partpose keypoint-network weights file")
+    sd = (payload.get("state_dict") or payload.get("model") or {}) if isinstance(payload, dict) else {}
+    if not isinstance(payload, dict) or "config" not in payload or not is_kind(payload, sd):
+        raise InputError(f"{path}: not a partpose {kind} weights file")
+    return payload, {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
+
+
+def load_weights(path, map_location="cpu") -> tuple[KeypointNet, dict]:
+    """-> (model in eval mode, float32; payload). Accepts inference weights or a training checkpoint."""
+    payload, sd = read_weights(path, "keypoint-network", lambda p, sd: "vec_out.weight" in sd, map_location)
     cfg = KeypointNetConfig.from_dict(payload["config"]).replace(pretrained=False)
     model = KeypointNet(cfg, payload["obj_ids"])
-    sd = payload.get("state_dict") or payload.get("model")
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()})
+    model.load_state_dict(sd)
     model.eval()
     return model, payload

@@ -4,6 +4,7 @@ recall against training images seen). CPU by default; AMP on CUDA; DistributedDa
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -214,10 +215,8 @@ def train(cfg: TrainConfig) -> dict:
         stop["flag"] = True
 
     if is_main:
-        try:
+        with contextlib.suppress(ValueError):  # ValueError: not the main thread (no handler there)
             signal.signal(signal.SIGTERM, _on_term)
-        except ValueError:  # not the main thread
-            pass
     model.train()
     t_last_ckpt = time.time()
     next_dev = (images_seen // cfg.dev_every_images + 1) * cfg.dev_every_images if cfg.dev_every_images else None
