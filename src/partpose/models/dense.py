@@ -18,7 +18,6 @@ the rotation, SITE L1), ``L_coor-o`` (Eq. 13, L1 of the amodal XYZ map) and ``L_
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,11 +26,12 @@ from torch import nn
 from torch.nn import functional as F
 
 from partpose.models.blocks import ConvBNReLU, SeparableConv
+from partpose.models.config import ConfigMixin
 from partpose.models.encoders import INPUT_MEAN, INPUT_STD, build_encoder
 
 
 @dataclass(frozen=True)
-class DenseNetConfig:
+class DenseNetConfig(ConfigMixin):
     """Architecture, crop geometry and loss settings (saved in every checkpoint)."""
 
     name: str = "dense_lite0"
@@ -54,17 +54,6 @@ class DenseNetConfig:
     n_points: int = 300  # model points for the point-matching loss
     max_symmetries: int = 64
 
-    def replace(self, **kw) -> DenseNetConfig:
-        return dataclasses.replace(self, **kw)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> DenseNetConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
-        return cls(**kw)
 
     @property
     def out_size(self) -> int:

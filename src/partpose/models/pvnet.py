@@ -13,7 +13,6 @@ the vectors on object pixels, only on the channels of the pixel's own object.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -21,11 +20,12 @@ from torch import nn
 from torch.nn import functional as F
 
 from partpose.models.blocks import AttentionGate, ConvBNReLU, SeparableConv
+from partpose.models.config import ConfigMixin
 from partpose.models.encoders import INPUT_MEAN, INPUT_STD, build_encoder
 
 
 @dataclass(frozen=True)
-class KeypointNetConfig:
+class KeypointNetConfig(ConfigMixin):
     """Architecture + training-resolution settings (saved in every checkpoint)."""
 
     name: str = "lite0"
@@ -47,17 +47,6 @@ class KeypointNetConfig:
     crop_size: tuple[int, int] = (160, 128)
     out_stride: int = 4
 
-    def replace(self, **kw) -> KeypointNetConfig:
-        return dataclasses.replace(self, **kw)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> KeypointNetConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
-        return cls(**kw)
 
 
 #: Named presets. Every preset trains 2 steps on a tiny fixture in tests/train.
