@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from partpose.models import PRESETS
+from partpose.models.dense import DENSE_PRESETS
 from partpose.train.fixture import make_fixture
 
 
@@ -91,7 +92,7 @@ def test_ddp_two_cpu_processes(fixture_root, tmp_path):
     assert torch.load(out / "last.pt", weights_only=False)["images_seen"] == 8
 
 
-@pytest.mark.parametrize("preset", sorted(__import__("partpose.models.dense", fromlist=["x"]).DENSE_PRESETS))
+@pytest.mark.parametrize("preset", sorted(DENSE_PRESETS))
 def test_every_dense_preset_trains_two_steps(preset, fixture_root, tmp_path):
     from partpose.train.loop import TrainConfig, train
 
