@@ -436,11 +436,6 @@ def save_dense_weights(path, model: DenseCorrNet, extra: dict | None = None, hal
 
 def load_dense_weights(path, map_location="cpu") -> tuple[DenseCorrNet, dict]:
     """-> (model in eval mode, float32; payload). Accepts inference weights or a training checkpoint."""
-    from partpose.models.pvnet import read_weights
+    from partpose.models.pvnet import load_network
 
-    payload, sd = read_weights(path, "dense-correspondence", lambda p, sd: "sym_R" in sd, map_location)
-    cfg = DenseNetConfig.from_dict(payload["config"]).replace(pretrained=False)
-    model = DenseCorrNet(cfg, payload["obj_ids"])
-    model.load_state_dict(sd)
-    model.eval()
-    return model, payload
+    return load_network(path, "dense-correspondence", "sym_R", DenseNetConfig, DenseCorrNet, map_location)

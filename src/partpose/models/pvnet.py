@@ -168,10 +168,11 @@ def save_weights(path, model: KeypointNet, keypoints: dict[int, list], extra: di
         torch.save(payload, tmp)
 
 
-def read_weights(path, kind: str, is_kind, map_location="cpu") -> tuple[dict, dict]:
-    """Load a partpose weights file or training checkpoint -> (payload, float32 state dict); clear InputErrors
-    for a missing file, an unreadable one, or one that ``is_kind(payload, state_dict)`` rejects (``kind`` names
-    the expected network in the message)."""
+def load_network(path, kind: str, marker: str, config_cls, model_cls, map_location="cpu"):
+    """Load a partpose weights file or training checkpoint -> (``model_cls`` in eval mode, float32; payload).
+
+    Clear InputErrors for a missing file, an unreadable one, or one whose state dict lacks ``marker`` (a
+    parameter only this network has; ``kind`` names it in the message)."""
     from pathlib import Path
 
     from partpose.errors import InputError
@@ -184,16 +185,15 @@ def read_weights(path, kind: str, is_kind, map_location="cpu") -> tuple[dict, di
     except Exception as e:  # noqa: BLE001
         raise InputError(f"{path}: not a partpose weights file ({type(e).__name__}: {e})") from None
     sd = (payload.get("state_dict") or payload.get("model") or {}) if isinstance(payload, dict) else {}
-    if not isinstance(payload, dict) or "config" not in payload or not is_kind(payload, sd):
+    if not isinstance(payload, dict) or "config" not in payload or marker not in sd:
         raise InputError(f"{path}: not a partpose {kind} weights file")
-    return payload, {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
+    cfg = config_cls.from_dict(payload["config"]).replace(pretrained=False)
+    model = model_cls(cfg, payload["obj_ids"])
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()})
+    model.eval()
+    return model, payload
 
 
 def load_weights(path, map_location="cpu") -> tuple[KeypointNet, dict]:
     """-> (model in eval mode, float32; payload). Accepts inference weights or a training checkpoint."""
-    payload, sd = read_weights(path, "keypoint-network", lambda p, sd: "vec_out.weight" in sd, map_location)
-    cfg = KeypointNetConfig.from_dict(payload["config"]).replace(pretrained=False)
-    model = KeypointNet(cfg, payload["obj_ids"])
-    model.load_state_dict(sd)
-    model.eval()
-    return model, payload
+    return load_network(path, "keypoint-network", "vec_out.weight", KeypointNetConfig, KeypointNet, map_location)

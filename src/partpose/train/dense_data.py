@@ -49,16 +49,11 @@ def canonical_symmetric_pose(cam_from_obj, symmetries):
     """The symmetric equivalent ``cam_from_obj @ S`` whose allocentric rotation is closest to the identity."""
     if len(symmetries) <= 1:
         return cam_from_obj
-    t = np.asarray(cam_from_obj.t, np.float64)
-    z = t / np.linalg.norm(t)
-    axis = np.cross([0.0, 0.0, 1.0], z)
-    s, c = np.linalg.norm(axis), z[2]
-    if s < 1e-9:
-        Rv = np.eye(3)
-    else:
-        k = axis / s
-        Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-        Rv = np.eye(3) + s * Kx + (1 - c) * Kx @ Kx
+    import torch
+
+    from partpose.models.dense import view_rotation
+
+    Rv = view_rotation(torch.tensor(np.asarray(cam_from_obj.t, np.float64)).view(1, 3))[0].numpy()
     best, best_tr = cam_from_obj, -np.inf
     for S in symmetries:
         cand = cam_from_obj @ S
