@@ -10,7 +10,9 @@ from partpose.cli.config import arg
 HELP = ("HTTP pose service: POST /v1/estimate (image + camera [+ depth]) -> poses (+ grasps with --cell); "
         "digital twin at GET /.")
 
-BUNDLED_MODELS = Path(__file__).resolve().parents[3] / "examples" / "lmo_mini" / "models"
+#: Tried when neither --models nor the estimator gives a catalog: the LM-O parts of a partpose checkout, relative
+#: to the current folder (the package ships no meshes, so an installed package needs --models or such an estimator).
+CHECKOUT_MODELS = Path("examples/lmo_mini/models")
 
 
 @dataclass(frozen=True)
@@ -19,8 +21,8 @@ class Config:
                             "base_from_obj and grasps to each answer")
     host: str = arg("127.0.0.1", help="address to listen on")
     port: int = arg(8080, help="HTTP port")
-    models: Path | None = arg(None, help="models folder of the parts (default: the estimator's catalog, else the "
-                              "bundled examples/lmo_mini/models)")
+    models: Path | None = arg(None, help="models folder of the parts (default: the estimator's catalog, else "
+                              f"./{CHECKOUT_MODELS}, the LM-O parts of a partpose checkout)")
     estimator: str = arg("auto", help="estimator to serve: 'auto' (the shipped keypoint estimator), "
                          "'package.module:Factory' or 'file.py:Factory'")
     workers: int = arg(1, help="inference threads")
@@ -56,9 +58,10 @@ def build(config: Config):
     if catalog is None:
         catalog = getattr(estimator, "catalog", None)
     if catalog is None:
-        if not BUNDLED_MODELS.is_dir():
-            raise InputError("no models folder: pass --models")
-        catalog = Catalog.from_dir(BUNDLED_MODELS)
+        if not CHECKOUT_MODELS.is_dir():
+            raise InputError(f"no models folder: pass --models DIR (the estimator has no catalog and ./{CHECKOUT_MODELS}"
+                             " is not here)")
+        catalog = Catalog.from_dir(CHECKOUT_MODELS)
     cell = None
     if config.cell is not None:
         from partpose.serve.cell import CellAdapter

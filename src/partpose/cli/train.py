@@ -19,7 +19,7 @@ class Config:
     out: Path = arg(help="run folder: last.pt (resume), weights_*.pt, metrics.jsonl")
     config: str = arg("lite0", help="model preset: keypoint lite0, lite0_cbam, lite0_gates, lite0_cbam_gates, "
                                    "resnet18, resnet18_cbam; dense dense_lite0, dense_lite0_noocc, dense_resnet18")
-    models: str = arg("", help="models folder (default: DATA/models)")
+    models: Path | None = arg(None, help="models folder (default: DATA/models)")
     split: str = arg("train_synth", help="training split folder inside DATA")
     batch_size: int = arg(8, help="images per step (per process)")
     max_images: int = arg(40000, help="training length in images seen (sets the cosine LR schedule)")
@@ -27,12 +27,13 @@ class Config:
     workers: int = arg(1, help="data-loading worker processes")
     threads: int = arg(1, help="torch CPU threads (1 is fastest on a busy shared CPU)")
     ckpt_every_s: float = arg(300.0, help="seconds between checkpoints")
-    dev_data: str = arg("", help="BOP dataset whose test split gives the learning curve (never trained on)")
+    dev_data: Path | None = arg(None, help="BOP dataset whose test split gives the learning curve (never trained on)")
     dev_every_images: int = arg(4000, help="images between dev evaluations (0: never)")
     device: str = arg("auto", help="auto, cpu, cuda, cuda:1 ...")
-    crop: str = arg("", help="keypoint presets: training crop W,H in pixels, multiples of 32 (default 160,128)")
+    crop: tuple[int, int] | None = arg(None, help="keypoint presets: training crop width and height in pixels, "
+                                       "multiples of 32 (default: the preset's, 160 128)", metavar=("W", "H"))
     crops_per_image: int = arg(2, help="crops taken from each decoded training image (amortises decoding on CPU)")
-    input_scale: float = arg(0.0, help="image resize factor for the network (default: the preset's)")
+    input_scale: float | None = arg(None, help="image resize factor for the network (default: the preset's)")
     seed: int = arg(0, help="random seed")
     limit_images: int = arg(0, help="train on the first N images only, fixed list (equal-budget comparisons)")
     progress: bool = arg(True, help="show a progress bar")
@@ -46,26 +47,25 @@ def main(config: Config) -> int:
     if config.config not in all_presets():
         raise InputError(f"unknown model preset {config.config!r}; choose from {', '.join(all_presets())}")
     dense = config.config.startswith("dense")
-    if dense and (config.crop or config.input_scale):
+    if dense and (config.crop is not None or config.input_scale is not None):
         raise InputError("--crop and --input-scale apply to keypoint presets; dense crops are the preset's input_size")
-    if not Path(config.data).is_dir():
+    if not config.data.is_dir():
         raise InputError(f"{config.data}: data folder not found")
     overrides = {}
-    if config.crop:
-        try:
-            crop = tuple(int(c) for c in config.crop.replace("x", ",").split(","))
-        except ValueError:
-            crop = ()
-        if len(crop) != 2 or any(c <= 0 or c % 32 for c in crop):
-            raise InputError(f"--crop needs W,H, each a positive multiple of 32; got {config.crop!r}")
-        overrides["crop_size"] = crop
-    if config.input_scale:
-        overrides["input_scale"] = float(config.input_scale)
-    res = train(TrainConfig(data=config.data, out=config.out, preset=config.config, models=Path(config.models) if config.models else None,
-                            split=config.split, batch_size=config.batch_size, max_images=config.max_images, lr=config.lr,
-                            num_workers=config.workers, threads=config.threads, ckpt_every_s=config.ckpt_every_s,
-                            dev_data=Path(config.dev_data) if config.dev_data else None, dev_every_images=config.dev_every_images, device=config.device,
-                            seed=config.seed, overrides=overrides, limit_items=config.limit_images, progress=config.progress,
+    if config.crop is not None:
+        if any(c <= 0 or c % 32 for c in config.crop):
+            raise InputError(f"--crop needs W H, each a positive multiple of 32; got {config.crop[0]} {config.crop[1]}")
+        overrides["crop_size"] = config.crop
+    if config.input_scale is not None:
+        if not config.input_scale > 0:
+            raise InputError(f"--input-scale must be > 0, got {config.input_scale}")
+        overrides["input_scale"] = config.input_scale
+    res = train(TrainConfig(data=config.data, out=config.out, preset=config.config, models=config.models,
+                            split=config.split, batch_size=config.batch_size, max_images=config.max_images,
+                            lr=config.lr, num_workers=config.workers, threads=config.threads,
+                            ckpt_every_s=config.ckpt_every_s, dev_data=config.dev_data,
+                            dev_every_images=config.dev_every_images, device=config.device, seed=config.seed,
+                            overrides=overrides, limit_items=config.limit_images, progress=config.progress,
                             crops_per_image=config.crops_per_image))
     import os
 
@@ -73,5 +73,5 @@ def main(config: Config) -> int:
         return 0
     print(f"done: {res['images_seen']} images, {res['step']} steps, last loss {res['last'].get('loss', float('nan')):.4f}"
           + (f", dev ADD(-S) 0.1d {res['dev']['add01_mean']:.3f}" if res.get("dev") else ""))
-    print(f"weights: {Path(config.out) / 'weights_last.pt'}")
+    print(f"weights: {config.out / 'weights_last.pt'}")
     return 0
