@@ -137,13 +137,16 @@ class PoseHypothesis:
 @dataclass
 class PoseEstimates:
     """Parallel lists: ``poses[i]`` (cam_from_obj, mm) of ``obj_ids[i]`` with ``scores[i]`` in [0, 1]; ``extras[i]``
-    holds method details (keypoints, covariances, inlier ratios); ``timings`` seconds per stage."""
+    holds method details (keypoints, covariances, inlier ratios); ``timings`` seconds per stage; ``dropped``: the
+    hypotheses a stage refused (outside the image, outside the working range, empty contour), each with
+    ``extras['reason']`` -- kept for reports, never returned as poses."""
 
     poses: list[Pose] = field(default_factory=list)
     obj_ids: list[int] = field(default_factory=list)
     scores: list[float] = field(default_factory=list)
     extras: list[dict] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    dropped: list[PoseHypothesis] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -166,12 +169,14 @@ class PoseEstimates:
         self.extras += other.extras
         for k, v in other.timings.items():
             self.timings[k] = self.timings.get(k, 0.0) + v
+        self.dropped += other.dropped
 
     def select(self, indices) -> PoseEstimates:
         """A new PoseEstimates with the estimates at ``indices`` (in that order), same timings."""
         idx = [int(i) for i in indices]
         return PoseEstimates([self.poses[i] for i in idx], [self.obj_ids[i] for i in idx],
-                             [self.scores[i] for i in idx], [self.extras[i] for i in idx], dict(self.timings))
+                             [self.scores[i] for i in idx], [self.extras[i] for i in idx], dict(self.timings),
+                             list(self.dropped))
 
     def filter(self, min_score: float) -> PoseEstimates:
         """The estimates scoring at least ``min_score``."""
