@@ -30,14 +30,54 @@ def test_every_preset_trains_two_steps(preset, fixture_root, tmp_path):
     assert [r["step"] for r in recs if r["kind"] == "train"] == [1, 2]
 
 
-def test_resume_continues(fixture_root, tmp_path):
-    from partpose.train.loop import TrainConfig, train
+def _assert_same_state(a: dict, b: dict):
+    """Model tensors and AdamW state (step, exp_avg, exp_avg_sq per parameter; param-group settings) equal."""
+    assert a["model"].keys() == b["model"].keys()
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    sa, sb = a["opt"]["state"], b["opt"]["state"]
+    assert sa.keys() == sb.keys() and len(sa) > 0
+    for i in sa:
+        assert sa[i].keys() == sb[i].keys() == {"step", "exp_avg", "exp_avg_sq"}
+        for k in sa[i]:
+            assert torch.equal(sa[i][k], sb[i][k]), (i, k)
+    assert a["opt"]["param_groups"] == b["opt"]["param_groups"]
 
-    cfg = dict(data=fixture_root, out=tmp_path / "r", preset="lite0", batch_size=2, num_workers=0, dev_every_images=0,
-               progress=False, overrides={"crop_size": (64, 64)})
-    train(TrainConfig(max_images=2, **cfg))
-    res = train(TrainConfig(max_images=6, **cfg))
+
+def test_resume_restores_weights_and_optimizer(fixture_root, tmp_path):
+    """A resumed run starts from the saved weights and AdamW moments, not from a fresh model: resuming with no
+    step left re-saves exactly what was loaded; continuing adds steps to the saved AdamW step count."""
+    import shutil
+
+    from partpose.train.loop import TrainConfig, lr_at, train
+
+    cfg = dict(data=fixture_root, preset="lite0", batch_size=2, num_workers=0, dev_every_images=0, progress=False,
+               warmup_images=1, overrides={"crop_size": (64, 64)})
+    train(TrainConfig(out=tmp_path / "fresh", max_images=0, **cfg))  # no step: the initial model
+    fresh = torch.load(tmp_path / "fresh" / "last.pt", weights_only=False)
+    train(TrainConfig(out=tmp_path / "r", max_images=2, **cfg))  # one step
+    saved = torch.load(tmp_path / "r" / "last.pt", weights_only=False)
+    assert saved["step"] == 1 and saved["images_seen"] == 2 and not fresh["opt"]["state"]
+    changed = [k for k in saved["model"] if saved["model"][k].is_floating_point()
+               and not torch.equal(saved["model"][k], fresh["model"][k])]
+    assert len(changed) > 100  # the step moved the weights: a resume from a fresh model would be seen
+
+    shutil.copytree(tmp_path / "r", tmp_path / "r2")
+    res = train(TrainConfig(out=tmp_path / "r2", max_images=2, **cfg))  # resume, nothing left to do
+    assert res["step"] == 1 and res["images_seen"] == 2
+    _assert_same_state(saved, torch.load(tmp_path / "r2" / "last.pt", weights_only=False))
+
+    res = train(TrainConfig(out=tmp_path / "r", max_images=6, **cfg))  # resume and take two more steps
     assert res["images_seen"] == 6 and res["step"] == 3
+    cont = torch.load(tmp_path / "r" / "last.pt", weights_only=False)
+    assert {float(st["step"]) for st in cont["opt"]["state"].values()} == {3.0}  # 2 if AdamW restarted
+    recs = [json.loads(line) for line in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    train_recs = [r for r in recs if r["kind"] == "train"]
+    assert [r["step"] for r in train_recs] == [1, 2]  # steps 1 and 2 are logged, step 3 is not (every 10th)
+    # the LR schedule continues from the saved image count (2), not from 0
+    assert train_recs[1]["images_seen"] == 4
+    assert train_recs[1]["lr"] == pytest.approx(lr_at(2, TrainConfig(out=tmp_path / "r", max_images=6, **cfg)))
+    assert train_recs[1]["lr"] != pytest.approx(lr_at(0, TrainConfig(out=tmp_path / "r", max_images=6, **cfg)))
 
 
 def test_targets_point_at_projected_keypoints(fixture_root):
@@ -84,7 +124,7 @@ def test_ddp_two_cpu_processes(fixture_root, tmp_path):
     out = tmp_path / "ddp"
     r = subprocess.run([str(torchrun), "--nproc_per_node", "2", "-m", "partpose.cli.main", "train", "--data",
                         str(fixture_root), "--out", str(out), "--max-images", "8", "--batch-size", "2", "--crop",
-                        "64,64", "--workers", "0", "--dev-every-images", "0", "--no-progress"],
+                        "64", "64", "--workers", "0", "--dev-every-images", "0", "--no-progress"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     recs = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
