@@ -54,10 +54,9 @@ def _check_poses(body, catalog):
     assert body["timing_ms"]["estimate"] > 0 and "grasps" not in body
 
 
-def test_lmo_image_returns_poses_keypoint_estimator(server, lmo_image_bytes, camera_json):
-    """The real LM-O image through the shipped keypoint estimator (the server fixture's estimator)."""
-    if server.service.name != "KeypointPoseEstimator":
-        pytest.skip("shipped keypoint weights (src/partpose/assets/weights) not loadable; see the blob test")
+def test_lmo_image_returns_poses_preset_pipeline(server, lmo_image_bytes, camera_json):
+    """The real LM-O image through the shipped rgb-dense preset pipeline (the server fixture's estimator)."""
+    assert server.service.name == "rgb-dense"
     r = post(server, lmo_image_bytes, camera_json)
     assert r.status_code == 200, r.text
     _check_poses(r.json(), server.service.catalog)
@@ -75,6 +74,65 @@ def test_lmo_image_returns_poses_blob_estimator(mini_catalog, lmo_image_bytes, c
         assert r.status_code == 200, r.text
         _check_poses(r.json(), mini_catalog)
         assert r.json()["poses"][0]["cam_from_obj"][:3] == [1.0, 0.0, 0.0]  # the blob estimator's identity R
+
+
+class FixedPoseEstimator:
+    """A plain ``PoseEstimator``: always the same estimates; records the observations it was given."""
+
+    def __init__(self, estimates):
+        self.estimates = estimates
+        self.seen = []
+
+    def estimate(self, observation, catalog, detections=None):
+        self.seen.append(observation)
+        return self.estimates
+
+
+def _fixed_estimates(catalog):
+    from scipy.spatial.transform import Rotation
+
+    from partpose.estimators.base import PoseEstimates
+
+    est = PoseEstimates()
+    rng = np.random.default_rng(7)
+    ids = catalog.obj_ids
+    for k, score in enumerate((0.31, 0.97, 0.5)):
+        R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+        est.append(ids[k], Pose(R, rng.uniform(-150, 150, 3) + [0.0, 0.0, 800.0]), score, {"k": k})
+    est.append(ids[3], Pose(np.eye(3), [0.0, 0.0, 500.0]), float("nan"))  # no finite score: never answered
+    return est
+
+
+def test_fixed_pose_estimator_comes_back_exactly(mini_catalog, lmo_image_bytes, lmo_depth_bytes, camera_json):
+    """What the estimator returns is what the client reads: every finite pose bit for bit (16 numbers, row-major
+    cam_from_obj, mm), its obj_id and score, best score first; and the estimator sees the uploaded RGB (not BGR),
+    the camera and the depth in mm (PNG value x depth_scale)."""
+    import cv2
+    from serve_helpers import LiveServer
+
+    from partpose.serve.app import ServeSettings, create_app
+    from partpose.serve.service import PoseService
+
+    fixed = _fixed_estimates(mini_catalog)
+    est = FixedPoseEstimator(fixed)
+    cam = dict(json.loads(camera_json), depth_scale=0.5)
+    with LiveServer(create_app(PoseService(est, mini_catalog), ServeSettings(warmup=False))) as s:
+        r = post(s, lmo_image_bytes, json.dumps(cam), depth=lmo_depth_bytes)
+    assert r.status_code == 200, r.text
+    got = r.json()["poses"]
+    order = [1, 2, 0]  # scores 0.97, 0.5, 0.31; the NaN score is dropped
+    assert [p["obj_id"] for p in got] == [fixed.obj_ids[i] for i in order]
+    assert [p["score"] for p in got] == [fixed.scores[i] for i in order]
+    for p, i in zip(got, order):
+        assert p["cam_from_obj"] == fixed.poses[i].to_list16()  # exact: no float lost on the way
+        assert p.get("base_from_obj") is None
+    assert len(est.seen) == 1
+    obs = est.seen[0]
+    bgr = cv2.imdecode(np.frombuffer(lmo_image_bytes, np.uint8), cv2.IMREAD_COLOR)
+    assert np.array_equal(obs.image, bgr[:, :, ::-1])
+    np.testing.assert_array_equal(obs.camera.K, [[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]])
+    png = cv2.imdecode(np.frombuffer(lmo_depth_bytes, np.uint8), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(obs.depth, png.astype(np.float32) * np.float32(0.5))
 
 
 def test_depth_accepted_and_used(server, lmo_image_bytes, lmo_depth_bytes, camera_json):
