@@ -1,10 +1,10 @@
-"""Benchmark of the depth-based registration estimator (seed 004).
+"""Benchmark of the depth-based registration estimator (``partpose.estimators.registration``).
 
     .venv/bin/python benchmarks/bench_registration.py synth [--scenes 12]   # recall vs visibility, errors, time
     .venv/bin/python benchmarks/bench_registration.py lmo                   # the real LM-O frame with depth
     .venv/bin/python benchmarks/bench_registration.py bin --root /tmp/binreg   # partpose synth --scene bin data
 
-``synth``: synthetic RGB-D table scenes (``registration_synth.make_scene``: LM-O CAD models, 1 mm @ 1 m
+``synth``: synthetic RGB-D table scenes (``partpose.synth.depth_scenes.make_scene``: LM-O CAD models, 1 mm @ 1 m
 Gaussian noise growing with z^2, 2 % random + 50 % edge dropouts), visible masks from the instance map (GT-derived,
 i.e. perfect instance segmentation). Runs our estimator and a plain Open3D baseline (full-model FPFH at
 0.02 d voxels, RANSAC 100k iterations / 0.999, point-to-plane ICP) on the same masks in the same run.
@@ -25,7 +25,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
 from partpose.data.catalog import Catalog  # noqa: E402
-from partpose.estimators.depth import DepthFrame, depth_to_cloud  # noqa: E402
+from partpose.estimators.base import Detection2D, Observation  # noqa: E402
+from partpose.estimators.depth import depth_to_cloud  # noqa: E402
 from partpose.estimators.registration import (  # noqa: E402
     FeatureConfig,
     FpfhRansac,
@@ -35,11 +36,10 @@ from partpose.estimators.registration import (  # noqa: E402
     RegistrationConfig,
     RegistrationEstimator,
     make_point_set,
-    model_surface_points,
 )
-from partpose.estimators.registration_render import RaycastRenderer  # noqa: E402
-from partpose.estimators.registration_synth import make_scene  # noqa: E402
 from partpose.geometry.rotations import rotation_angle_deg  # noqa: E402
+from partpose.render.raycast import RaycastRenderer  # noqa: E402
+from partpose.synth.depth_scenes import make_scene  # noqa: E402
 
 LMO = REPO.parent / "shared" / "data" / "lmo"
 JSON_OUT = None  # --json: per-object rows written here
@@ -73,7 +73,7 @@ class PlainBaseline:
         m = self.catalog[obj_id]
         vox = max(0.02 * m.diameter, 1.5)
         if obj_id not in self._m:
-            self._m[obj_id] = make_point_set(*model_surface_points(m, 30000), FeatureConfig(vox))
+            self._m[obj_id] = make_point_set(*m.sample_surface(30000), FeatureConfig(vox))
         t0 = time.perf_counter()
         pts = np.asarray(depth_to_cloud(frame.depth, frame.camera, mask, normals=False).points)
         tgt = make_point_set(pts, None, FeatureConfig(vox))
@@ -88,7 +88,7 @@ def run_one(est, base, cat, frame, s, oid, gt, mk, vis):
     if np.count_nonzero(mk & (frame.depth > 0)) < 50:
         return None
     m = cat[oid]
-    r = est.estimate_masked(frame, oid, mk)
+    r = est.masked.estimate_one(frame, oid, mk)
     pose, score, t = r.poses[0], r.scores[0], r.extras[0]["time"]
     row = dict(scene=s, obj=oid, vis=vis, err=add_s(pose, gt, m), d=m.diameter, t=t,
                te=float(np.linalg.norm(pose.t - gt.t)), re=rot_err_sym(pose, gt, m), score=score,
@@ -98,7 +98,7 @@ def run_one(est, base, cat, frame, s, oid, gt, mk, vis):
         pb, tb = base.run(frame, oid, mk)
         row.update(berr=add_s(pb, gt, m), bt=tb)
     print(f"scene {s:2d} obj {oid:2d} visib {vis:.2f}  ADD(-S) {row['err']:7.2f} mm ({row['err'] / m.diameter:.3f} d)"
-          f"  score {score:.2f} fit {r.extras[0]['fit']:.2f}  {t:.2f} s ({r.extras[0]['source']}, stage {r.extras[0].get('stage')})"
+          f"  score {score:.2f} fit {r.extras[0]['fit']:.2f}  {t:.2f} s ({r.extras[0]['hypothesis']}, stage {r.extras[0].get('stage')})"
           + (f"  | baseline {row['berr']:7.2f} mm {row['bt']:.2f} s" if base is not None else ""), flush=True)
     return row
 
@@ -107,11 +107,12 @@ def prepare(est, cat) -> None:
     """One-off per model, outside the per-object timings (as the baseline's model FPFH): surface sampling, FPFH,
     view templates."""
     t0 = time.perf_counter()
+    mc = est.config.masked
     for o in cat:
-        est._model(o)
-        if est.config.use_view_selection:
-            est.views.templates(o, cat[o].diameter)
-    print(f"one-off model preparation (FPFH + {est.config.views.n_views * est.config.views.n_inplane} view templates "
+        est.models.get(o)
+        if mc.use_view_selection:
+            est.masked.views.templates(o, cat[o].diameter)
+    print(f"one-off model preparation (FPFH + {mc.views.n_views * mc.views.n_inplane} view templates "
           f"per model): {(time.perf_counter() - t0) / len(cat):.2f} s per model")
 
 
@@ -134,7 +135,7 @@ def bench_bin(root: Path, baseline: int, max_images: int) -> None:
             n += 1
             p = ds.image_path(sid, im, "depth_noisy")
             depth = read_depth(p, ds.depth_scale(sid, im))
-            frame = DepthFrame(depth, ds.camera(sid, im))
+            frame = Observation(None, ds.camera(sid, im), depth)
             for g in ds.gt(sid, im):
                 mk = read_image(ds.mask_path(sid, im, g.gt_index), "unchanged") > 0
                 b = base if baseline and len(rows) % baseline == 0 else None
@@ -155,7 +156,7 @@ def bench_synth(n_scenes: int, per_scene: int, seed: int, baseline: int) -> None
     rows = []
     for s in range(n_scenes):
         sc = make_scene(models, rng, per_scene, renderer=gt_renderer)
-        frame = DepthFrame(sc.depth, sc.camera)
+        frame = Observation(None, sc.camera, sc.depth)
         for oid, gt, mk, vis in zip(sc.obj_ids, sc.poses, sc.masks, sc.visib):
             b = base if baseline and len(rows) % baseline == 0 else None
             row = run_one(est, b, cat, frame, s, oid, gt, mk, vis)
@@ -175,8 +176,9 @@ def bench_synth_maskfree(n_scenes: int, per_scene: int, seed: int) -> None:
     rows = []
     for s in range(n_scenes):
         sc = make_scene(models, rng, per_scene, renderer=gt_renderer)
-        frame = DepthFrame(sc.depth, sc.camera)
-        res = est.estimate(frame, obj_ids=sorted(set(sc.obj_ids)))
+        frame = Observation(None, sc.camera, sc.depth)
+        res = est.estimate(frame, detections=[Detection2D(o, (0, 0, sc.camera.width, sc.camera.height))
+                                              for o in sorted(set(sc.obj_ids))])
         for oid, pose, score, ex in res:
             m = cat[oid]
             err, vis, gt = min(((add_s(pose, gt, m), v, gt) for o, gt, v in zip(sc.obj_ids, sc.poses, sc.visib)
@@ -248,11 +250,12 @@ def bench_lmo(oracle: bool) -> None:
 
     ds = BopDataset(LMO)
     cat = Catalog.from_dir(ds.models_dir)
-    frame = DepthFrame(ds.depth(2, 3), ds.camera(2, 3), ds.rgb(2, 3))
+    frame = Observation(ds.rgb(2, 3), ds.camera(2, 3), ds.depth(2, 3))
     gts = ds.gt(2, 3)
+    assert sorted(g.obj_id for g in gts) == cat.obj_ids  # mask-free over the whole catalog = the 8 GT objects
     est = RegistrationEstimator(cat, RegistrationConfig())
     t0 = time.perf_counter()
-    res = est.estimate(frame, obj_ids=[g.obj_id for g in gts])
+    res = est.estimate(frame)
     print(f"LM-O test/000002 image 3, MASK-FREE (table footprint, PPF + ICP, depth/normal/outline/colour score), {time.perf_counter() - t0:.1f} s total")
     n_ok = 0
     for g in gts:
@@ -264,7 +267,7 @@ def bench_lmo(oracle: bool) -> None:
         print(f"  obj {g.obj_id:2d} visib {g.info['visib_fract']:.2f}  ADD(-S) {err:7.1f} mm = {err / m.diameter:.3f} d  "
               f"{'OK ' if err < 0.1 * m.diameter else 'bad'} score {res.scores[i]:.2f} (fit {ex['fit']:.2f}, "
               f"cov {ex['coverage']:.2f}, outline cont. {ex.get('continuation', 0):.2f}, colour {ex.get('colour', -1):.2f}, "
-              f"support {ex.get('support', -1):.2f}) {ex['time']:.1f} s ({ex['source']})")
+              f"support {ex.get('support', -1):.2f}) {ex['time']:.1f} s ({ex['hypothesis']})")
     print(f"  -> {n_ok}/{len(gts)} within ADD(-S) 0.1 d (mask-free)")
     sc = {True: [], False: []}
     for g in gts:
@@ -281,13 +284,13 @@ def bench_lmo(oracle: bool) -> None:
             if mk.sum() < 30:
                 print(f"  obj {g.obj_id:2d} oracle mask has no depth")
                 continue
-            r = est.estimate_masked(frame, g.obj_id, mk)
+            r = est.masked.estimate_one(frame, g.obj_id, mk)
             err = add_s(r.poses[0], g.cam_from_obj, m)
             n_ok += err < 0.1 * m.diameter
             osc[err < 0.1 * m.diameter].append(r.scores[0])
             print(f"  obj {g.obj_id:2d} visib {g.info['visib_fract']:.2f}  ADD(-S) {err:7.1f} mm = {err / m.diameter:.3f} d "
                   f" {'OK ' if err < 0.1 * m.diameter else 'bad'} score {r.scores[0]:.2f}  {r.extras[0]['time']:.2f} s "
-                  f"({r.extras[0]['source']})")
+                  f"({r.extras[0]['hypothesis']})")
         print(f"  -> {n_ok}/{len(gts)} within ADD(-S) 0.1 d (ORACLE masks)")
         score_separation(osc[True], osc[False])
 

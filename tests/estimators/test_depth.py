@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from partpose.errors import InputError
+from partpose.estimators.base import Observation
 from partpose.estimators.depth import (
-    DepthFrame,
     SgbmMatcher,
     check_depth,
     check_mask,
@@ -43,8 +43,8 @@ def test_mask_checks():
         check_mask(m, d)
     with pytest.raises(InputError, match="mask is"):
         check_mask(np.ones((10, 10)), d)
-    with pytest.raises(InputError, match="RGB image is"):
-        DepthFrame(d, CAM, rgb=np.zeros((10, 10, 3), np.uint8))
+    with pytest.raises(InputError, match="image is 10x10 but the camera is 64x48"):
+        Observation(np.zeros((10, 10, 3), np.uint8), CAM, d)
 
 
 def test_cloud_of_a_plane_has_camera_facing_normals():
@@ -55,17 +55,21 @@ def test_cloud_of_a_plane_has_camera_facing_normals():
     assert np.all(n[:, 2] < -0.99)
 
 
-def test_depth_frame_from_files(tmp_path):
+def test_depth_observation_from_files(tmp_path):
     from partpose.data.io import write_depth_atomic
 
     d = np.full((48, 64), 750.0)
+    d[0, 0] = 123.4
     write_depth_atomic(tmp_path / "d.png", d, depth_scale=0.1)
     (tmp_path / "cam.json").write_text(json.dumps({**CAM.to_dict(), "depth_scale": 0.1}))
-    f = DepthFrame.from_files(tmp_path / "d.png", tmp_path / "cam.json")
-    assert np.allclose(f.depth, 750.0)
+    f = Observation.from_files(tmp_path / "cam.json", depth_path=tmp_path / "d.png")
+    assert f.image is None and f.depth.dtype == np.float32 and np.allclose(f.depth[1:], 750.0)
+    assert f.depth[0, 0] == pytest.approx(123.4, abs=0.05)  # stored in 0.1 mm units
+    g = Observation.from_files(tmp_path / "cam.json", depth_path=tmp_path / "d.png", depth_scale=0.2)
+    assert np.allclose(g.depth[1:], 1500.0)  # the argument wins over the JSON's depth_scale
     write_depth_atomic(tmp_path / "z.png", np.zeros((48, 64)))
     with pytest.raises(InputError, match="all zero"):
-        DepthFrame.from_files(tmp_path / "z.png", tmp_path / "cam.json")
+        Observation.from_files(tmp_path / "cam.json", depth_path=tmp_path / "z.png")
 
 
 def test_stereo_sgbm_recovers_a_fronto_parallel_plane():

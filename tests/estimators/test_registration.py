@@ -3,23 +3,26 @@ import pytest
 from reg_helpers import DictCatalog, add_error, l_part
 
 from partpose.errors import InputError
-from partpose.estimators.base import PoseEstimates
-from partpose.estimators.depth import DepthFrame
+from partpose.estimators.base import Detection2D, Observation, PoseEstimates, PoseEstimator
 from partpose.estimators.registration import (
+    MaskedConfig,
     RegistrationConfig,
     RegistrationEstimator,
     ViewSelectionConfig,
+    mask_detections,
     shape_nms,
 )
-from partpose.estimators.registration_synth import NoiseConfig, make_scene
+from partpose.synth.depth_scenes import NoiseConfig, make_scene
 
 
 @pytest.fixture(scope="module")
 def setup():
     part = l_part()
     cat = DictCatalog({1: part})
-    cfg = RegistrationConfig(views=ViewSelectionConfig(n_views=60, n_inplane=8), ransac_restarts=3, refine_top=5)
+    cfg = RegistrationConfig(masked=MaskedConfig(views=ViewSelectionConfig(n_views=60, n_inplane=8), ransac_restarts=3,
+                                                 refine_top=5))
     est = RegistrationEstimator(cat, cfg)
+    assert isinstance(est, PoseEstimator)
     return part, cat, est
 
 
@@ -29,11 +32,13 @@ def test_masked_registration_on_noisy_synthetic_rgbd(setup):
     ok, n = 0, 0
     for _ in range(3):
         sc = make_scene([part], rng, n_objects=2, distance_mm=600, spread_mm=80, noise=NoiseConfig(sigma_mm=1.0))
-        frame = DepthFrame(sc.depth, sc.camera)
-        res = est.estimate(frame, masks=sc.masks, mask_obj_ids=sc.obj_ids)
+        frame = Observation(None, sc.camera, sc.depth)
+        res = est.estimate(frame, detections=mask_detections(sc.masks, sc.obj_ids, [0.9] * len(sc.masks)))
         assert isinstance(res, PoseEstimates) and len(res) == len(sc.masks)
         for (oid, pose, score, extras), gt, v in zip(res, sc.poses, sc.visib):
-            assert oid == 1 and 0.0 <= score <= 1.0 and {"fit", "coverage", "time", "source"} <= set(extras)
+            assert oid == 1 and 0.0 <= score <= 1.0 and {"fit", "coverage", "time", "hypothesis"} <= set(extras)
+            assert extras["source"] == "registration" and extras["mode"] == "masked"
+            assert extras["detection_score"] == 0.9 and extras["hypothesis"] in ("ransac", "view", "flip")
             if v < 0.7:
                 continue
             n += 1
@@ -48,14 +53,14 @@ def test_bad_pose_gets_a_low_score(setup):
     part, cat, est = setup
     rng = np.random.default_rng(5)
     sc = make_scene([part], rng, n_objects=1, distance_mm=600)
-    frame = DepthFrame(sc.depth, sc.camera)
+    frame = Observation(None, sc.camera, sc.depth)
     gt = sc.poses[0]
-    good = est.scorer.score(1, gt, frame.depth, frame.camera, part.diameter)
+    good = est.masked.scorer.score(1, gt, frame.depth, frame.camera, part.diameter)
     from partpose.geometry.pose import Pose
     from partpose.geometry.rotations import axis_angle_to_rotmat
 
     bad = Pose(axis_angle_to_rotmat([0, 0, np.pi / 2]) @ gt.R, gt.t + np.array([40.0, 0, 0]))
-    worse = est.scorer.score(1, bad, frame.depth, frame.camera, part.diameter)
+    worse = est.masked.scorer.score(1, bad, frame.depth, frame.camera, part.diameter)
     assert good.score > 0.6 and worse.score < 0.5 * good.score
 
 
@@ -77,20 +82,27 @@ def test_bad_inputs_are_clear_errors(setup):
 
     cam = Camera(np.array([[500.0, 0, 31.5], [0, 500.0, 23.5], [0, 0, 1]]), 64, 48)
     with pytest.raises(InputError, match="all zero"):
-        DepthFrame(np.zeros((48, 64)), cam)
+        Observation(None, cam, np.zeros((48, 64)))
     with pytest.raises(InputError, match="camera is 64x48"):
-        DepthFrame(np.ones((48, 60)), cam)
+        Observation(None, cam, np.ones((48, 60)))
     d = np.zeros((48, 64), np.float32)
     d[:, :20] = 600
-    frame = DepthFrame(d, cam)
+    frame = Observation(None, cam, d)
     m = np.zeros((48, 64), bool)
     m[:, 40:] = True
     with pytest.raises(InputError, match="no depth under the mask"):
-        est.estimate(frame, masks=[m], mask_obj_ids=[1])
-    with pytest.raises(InputError, match="obj_id"):
-        est.estimate(frame, masks=[m], mask_obj_ids=[])
-    with pytest.raises(InputError, match="unknown obj_id"):
-        est.estimate(frame, obj_ids=[7])
+        est.estimate(frame, detections=[Detection2D(1, (40, 0, 24, 48), 0.9, m)])
+    with pytest.raises(InputError, match="2 masks need as many obj_ids"):
+        mask_detections([m, m], [1])
+    with pytest.raises(InputError, match="unknown obj_id 7"):
+        est.estimate(frame, detections=[Detection2D(7, (0, 0, 64, 48))])
+    with pytest.raises(InputError, match="needs depth"):
+        est.estimate(Observation(np.zeros((48, 64, 3), np.uint8), cam))
+    with pytest.raises(InputError, match="takes an Observation"):
+        est.estimate(d)
+    assert len(est.estimate(frame, detections=[])) == 0  # a detector that found nothing: no estimates
+    with pytest.raises(InputError, match="needs a catalog"):
+        RegistrationEstimator().estimate(frame)
 
 
 def test_masked_confidence_counts_only_the_unoccluded_silhouette():
@@ -109,16 +121,17 @@ def test_no_expensive_ransac_retry_for_a_tiny_instance(setup):
     part, cat, est = setup
     rng = np.random.default_rng(3)
     sc = make_scene([part], rng, n_objects=1, distance_mm=600, spread_mm=40, noise=NoiseConfig(sigma_mm=1.0))
-    frame = DepthFrame(sc.depth, sc.camera)
+    frame = Observation(None, sc.camera, sc.depth)
     v, u = np.nonzero(sc.masks[0])
     tiny = np.zeros_like(sc.masks[0])
     cv, cu = int(np.median(v)), int(np.median(u))
     tiny[cv - 10 : cv + 10, cu - 10 : cu + 10] = True
     tiny &= sc.masks[0]
-    always_poor = RegistrationEstimator(cat, replace(est.config, retry_fit=1.01))  # every fit is "poor"
-    r = always_poor.estimate_masked(frame, 1, tiny)
+    cfg = replace(est.config, masked=replace(est.config.masked, retry_fit=1.01))  # every fit is "poor"
+    always_poor = RegistrationEstimator(cat, cfg)
+    r = always_poor.masked.estimate_one(frame, 1, tiny)
     assert r.extras[0]["n_target"] < 100 and r.extras[0]["stage"] == 2
-    full = always_poor.estimate_masked(frame, 1, sc.masks[0])
+    full = always_poor.masked.estimate_one(frame, 1, sc.masks[0])
     assert full.extras[0]["n_target"] >= 100 and full.extras[0]["stage"] == 3
 
 
@@ -128,17 +141,17 @@ def test_masked_icp_sees_the_observed_depth_only_when_occlusion_aware(setup):
     part, cat, est = setup
     rng = np.random.default_rng(3)
     sc = make_scene([part], rng, n_objects=1, distance_mm=600, spread_mm=40, noise=NoiseConfig(sigma_mm=1.0))
-    frame = DepthFrame(sc.depth, sc.camera)
+    frame = Observation(None, sc.camera, sc.depth)
     for flag in (True, False):
-        e = RegistrationEstimator(cat, replace(est.config, masked_icp_occlusion=flag))
+        e = RegistrationEstimator(cat, replace(est.config, masked=replace(est.config.masked, icp_occlusion=flag)))
         seen = []
-        orig = e.visible_model_points
+        orig = e.models.visible_points
 
         def spy(*a, _orig=orig, _seen=seen, **k):
             _seen.append(len(a) > 4 and a[4] is not None)
             return _orig(*a, **k)
 
-        e.visible_model_points = spy
-        r = e.estimate_masked(frame, 1, sc.masks[0])
+        e.models.visible_points = spy
+        r = e.masked.estimate_one(frame, 1, sc.masks[0])
         assert add_error(r.poses[0], sc.poses[0], part.vertices) < 0.1 * part.diameter
         assert any(seen) == flag

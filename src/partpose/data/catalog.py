@@ -100,13 +100,30 @@ class ObjectModel:
     def bbox_corners(self) -> np.ndarray:
         return bbox_corners(self.info)
 
-    def sample_points(self, n: int, seed: int = 0) -> np.ndarray:
-        """``n`` points (n, 3) sampled uniformly on the surface (area-weighted), deterministic for ``seed``."""
+    def sample_surface(self, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` points (n, 3) mm sampled uniformly on the surface (area-weighted, trimesh) with their faces' unit
+        normals (n, 3), object frame, deterministic for ``seed``."""
+        pts, fi, mesh = self._sample_faces(n, seed)
+        return pts, np.asarray(mesh.face_normals[fi], dtype=np.float64)
+
+    def sample_surface_colors(self, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+        """``sample_surface``'s points (n, 3) mm with their face's mean vertex colour (n, 3) float RGB 0..255;
+        None when the model has no vertex colours."""
+        if self.colors is None:
+            return None
+        pts, fi, _ = self._sample_faces(n, seed)
+        return pts, np.asarray(self.colors, np.float64)[:, :3][np.asarray(self.faces)[fi]].mean(axis=1)
+
+    def _sample_faces(self, n: int, seed: int):
         import trimesh
 
-        mesh = trimesh.Trimesh(self.vertices, self.faces, process=False)
-        pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
-        return np.asarray(pts, dtype=np.float64)
+        mesh = trimesh.Trimesh(np.asarray(self.vertices, np.float64), np.asarray(self.faces), process=False)
+        pts, fi = trimesh.sample.sample_surface(mesh, int(n), seed=seed)
+        return np.asarray(pts, dtype=np.float64), np.asarray(fi), mesh
+
+    def sample_points(self, n: int, seed: int = 0) -> np.ndarray:
+        """``n`` points (n, 3) sampled uniformly on the surface (area-weighted), deterministic for ``seed``."""
+        return self.sample_surface(n, seed)[0]
 
     def decimated(self, target_faces: int) -> ObjectModel:
         """A copy with at most ``target_faces`` triangles (quadric decimation, Open3D), for collision/registration."""

@@ -1,6 +1,8 @@
-"""Depth sources for the registration estimator (seed 004): a depth image or a rectified stereo pair (OpenCV
-SGBM; a learned stereo model can plug in as another ``StereoMatcher``), validated, and back-projected to a
-point cloud with normals (mm, camera frame).
+"""Depth sources for depth-based estimators: a depth image or a rectified stereo pair (OpenCV SGBM, Hirschmueller,
+"Stereo Processing by Semiglobal Matching and Mutual Information"; a learned stereo model can plug in as another
+``StereoMatcher``), validated, and back-projected to a point cloud with normals (mm, camera frame). A frame with
+depth is a ``base.Observation`` (``Observation(rgb_or_None, camera, depth)`` or ``Observation.from_files``; from
+a stereo pair: ``Observation(left_rgb, camera, stereo_depth(left, right, camera, baseline_mm))``).
 
 Every bad input raises ``partpose.errors.InputError`` with a one-line reason: empty or all-zero depth, NaN
 depth, an image whose size differs from the camera's, a mask of another size or with no depth inside.
@@ -9,7 +11,6 @@ depth, an image whose size differs from the camera's, a mask of another size or 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -199,33 +200,3 @@ def depth_to_cloud(depth, camera: Camera, mask=None, config: CloudConfig = Cloud
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(config.normal_radius_mm, config.normal_max_nn))
         pcd.orient_normals_towards_camera_location(np.zeros(3))
     return pcd
-
-
-@dataclass(frozen=True)
-class DepthFrame:
-    """One validated observation: depth (mm, float32), camera, optional RGB of the same size."""
-
-    depth: np.ndarray
-    camera: Camera
-    rgb: np.ndarray | None = None
-
-    def __post_init__(self):
-        object.__setattr__(self, "depth", check_depth(self.depth, self.camera))
-        if self.rgb is not None:
-            check_same_size(self.rgb, self.depth, "RGB image", "depth image")
-
-    @classmethod
-    def from_files(cls, depth_path, camera_path, rgb_path=None, depth_scale: float | None = None) -> DepthFrame:
-        """Depth PNG + camera JSON (``depth_scale`` from the argument, else the JSON, else 1.0)."""
-        from partpose.data.io import read_image, read_json
-
-        camera = Camera.from_json(camera_path)
-        if depth_scale is None:
-            depth_scale = float(read_json(camera_path).get("depth_scale", 1.0))
-        depth = read_depth_image(Path(depth_path), depth_scale, camera)
-        rgb = read_image(rgb_path, "color") if rgb_path is not None else None
-        return cls(depth, camera, rgb)
-
-    @classmethod
-    def from_stereo(cls, left, right, camera: Camera, baseline_mm: float, matcher: StereoMatcher | None = None):
-        return cls(stereo_depth(left, right, camera, baseline_mm, matcher), camera, np.asarray(left) if np.asarray(left).ndim == 3 else None)

@@ -1,7 +1,9 @@
-"""Small synthetic RGB-D bin/table scenes for testing and benchmarking the registration estimator, until
-``partpose synth --scene bin`` data is available: CAD models at known poses on a plane, depth by ray casting,
-Gaussian depth noise (sigma grows with z^2 like a structured-light / stereo sensor), random dropouts and
-dropouts along depth discontinuities; visible masks and visibility fractions from the instance map.
+"""Small synthetic depth table scenes (seconds, CPU only) for testing and benchmarking depth-based estimators: CAD
+models at known poses resting on a plane, depth by ray casting (``partpose.render.raycast``), Gaussian depth
+noise whose sigma grows with z^2 like a structured-light / stereo sensor (Khoshelham and Elberink, "Accuracy and
+Resolution of Kinect Depth Data for Indoor Mapping Applications"), random dropouts and dropouts along depth
+discontinuities; visible masks and visibility fractions from the instance map. Full BOP datasets come from
+``partpose synth``.
 """
 
 from __future__ import annotations
@@ -10,10 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from partpose.estimators.registration_render import RaycastRenderer
+from partpose.data.catalog import ObjectModel, compute_model_info
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
 from partpose.geometry.rotations import look_at_rotmat
+from partpose.render.raycast import RaycastRenderer
+from partpose.synth.sampling import random_rotation
 
 LMO_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 
@@ -37,25 +41,12 @@ class SynthScene:
     visib: list[float]  # visible / unoccluded pixels per instance
 
 
-class _Plane:
-    """A square table plane as a 2-triangle mesh (mm, object frame z = 0)."""
-
-    def __init__(self, size: float = 2000.0, key="plane"):
-        s = size / 2
-        self.obj_id = key
-        self.vertices = np.array([[-s, -s, 0], [s, -s, 0], [s, s, 0], [-s, s, 0]], np.float32)
-        self.faces = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
-
-
-def random_rotation(rng) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+def table_plane(size_mm: float = 2000.0) -> ObjectModel:
+    """A square table (2 triangles, ``size_mm`` wide) in its own frame's z = 0 plane, normal +z."""
+    h = size_mm / 2
+    v = np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], np.float32)
+    return ObjectModel(0, v, np.array([[0, 1, 2], [0, 2, 3]], np.int32), np.tile([[0, 0, 1]], (4, 1)).astype(np.float32),
+                       info=compute_model_info(v))
 
 
 def make_scene(models, rng, n_objects: int = 4, camera: Camera | None = None, distance_mm: float = 700.0,
@@ -65,8 +56,7 @@ def make_scene(models, rng, n_objects: int = 4, camera: Camera | None = None, di
     ``distance_mm`` with a camera tilted by ``tilt_deg``; objects may touch and occlude each other."""
     camera = camera or Camera(LMO_K, 640, 480)
     r = renderer or RaycastRenderer()
-    plane = _Plane()
-    r.add_model(plane, "plane")
+    r.add_model(table_plane(), "plane")
     for m in models:
         r.add_model(m, m.obj_id)
     # world: table z = 0; camera looking at the origin from a tilted direction
@@ -99,6 +89,7 @@ def make_scene(models, rng, n_objects: int = 4, camera: Camera | None = None, di
 
 
 def add_noise(depth: np.ndarray, rng, noise: NoiseConfig) -> np.ndarray:
+    """``depth`` (H, W) mm with ``noise``: Gaussian sigma_mm x (z / 1 m)^2, random and depth-edge dropouts (0)."""
     import cv2
 
     d = depth.astype(np.float64)

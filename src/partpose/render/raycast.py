@@ -1,16 +1,16 @@
-"""CPU depth rendering for registration (Open3D ray casting), used to score hypotheses and to render CAD views.
+"""CPU depth rendering by ray casting (Open3D ``RaycastingScene``): many small depth-only renders inside a region
+of interest, on machines without a GPU -- the registration estimator scores hypotheses and renders CAD view
+templates with it; the synthetic depth scenes (``partpose.synth.depth_scenes``) render their ground truth with it.
 
-The project renderer (``partpose.render.Renderer``, moderngl EGL) renders full frames with RGB; registration
-needs many small depth-only renders inside a region of interest, on machines without a GPU, so it casts rays
-with Open3D's ``RaycastingScene`` (same pinhole/pixel-centre convention: pixel (u, v) looks along
-``K^-1 [u, v, 1]``, depth is z in mm, 0 = background).
+The EGL renderer (``partpose.render.Renderer``) renders full frames with RGB; this one follows the same ideal
+pinhole / pixel-centre convention: pixel (u, v) looks along ``K^-1 [u, v, 1]``, depth is z in mm, 0 = background.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from partpose.geometry.camera import Camera
+from partpose.geometry.camera import Camera, project
 from partpose.geometry.pose import Pose
 
 
@@ -22,20 +22,24 @@ def _rays(K: np.ndarray, u0: int, v0: int, w: int, h: int, stride: int = 1) -> n
 
 
 class RaycastRenderer:
-    """Depth of one or several CAD models (mm, object frame) seen by a pinhole camera."""
+    """Depth of one or several CAD models (``partpose.data.catalog.ObjectModel``, mm, object frame) seen by an
+    ideal pinhole camera."""
 
     def __init__(self, max_faces: int | None = None):
         self.max_faces = max_faces  # decimate meshes above this (fast scoring); None = exact meshes
         self._meshes: dict = {}
+        self._models: dict = {}
         self._scenes: dict = {}
         self._samples: dict = {}
 
     def add_model(self, model, key=None) -> None:
+        """Register ``model`` under ``key`` (default ``model.obj_id``); a key already present is kept."""
         key = model.obj_id if key is None else key
         if key in self._meshes:
             return
-        if self.max_faces is not None and hasattr(model, "decimated") and len(model.faces) > self.max_faces:
+        if self.max_faces is not None and len(model.faces) > self.max_faces:
             model = model.decimated(self.max_faces)
+        self._models[key] = model
         self._meshes[key] = (np.asarray(model.vertices, np.float32), np.asarray(model.faces, np.uint32))
 
     def _scene(self, key):
@@ -54,7 +58,7 @@ class RaycastRenderer:
         p = pose.apply(v[:: max(1, len(v) // 2000)])
         if np.any(p[:, 2] <= 1e-3):
             return 0, 0, camera.width, camera.height
-        uv = p[:, :2] / p[:, 2:3] * np.array([camera.fx, camera.fy]) + np.array([camera.cx, camera.cy])
+        uv = project(p, camera.K)
         u0, v0 = np.floor(uv.min(axis=0)).astype(int) - margin
         u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + margin
         u0, v0 = max(u0, 0), max(v0, 0)
@@ -64,27 +68,18 @@ class RaycastRenderer:
         return int(u0), int(v0), int(u1 - u0 + 1), int(v1 - v0 + 1)
 
     def surface_samples(self, key, n: int = 2000) -> np.ndarray:
-        """``n`` area-weighted surface points (object frame, mm) of a model, deterministic; cached."""
+        """``n`` area-weighted surface points (object frame, mm) of the (decimated) model, seed 0; cached."""
         if (key, n) not in self._samples:
-            v, f = self._meshes[key]
-            tri = v[f].astype(np.float64)
-            area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-            rng = np.random.default_rng(0)
-            fi = rng.choice(len(f), n, p=area / area.sum())
-            a, b = rng.random((2, n))
-            flip = a + b > 1
-            a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
-            t = tri[fi]
-            self._samples[(key, n)] = t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
+            self._samples[(key, n)] = self._models[key].sample_surface(n, seed=0)[0]
         return self._samples[(key, n)]
 
     def in_image_fraction(self, key, pose: Pose, camera: Camera) -> float:
         """Fraction of the model's surface (area-weighted samples) in front of the camera and inside the image."""
         p = pose.apply(self.surface_samples(key))
         front = p[:, 2] > 1e-3
-        z = np.where(front, p[:, 2], 1.0)
-        uv = p[:, :2] / z[:, None] * np.array([camera.fx, camera.fy]) + np.array([camera.cx, camera.cy])
-        inside = front & (uv[:, 0] >= -0.5) & (uv[:, 1] >= -0.5) & (uv[:, 0] < camera.width - 0.5) & (uv[:, 1] < camera.height - 0.5)
+        uv = project(np.where(front[:, None], p, (0.0, 0.0, 1.0)), camera.K)
+        inside = (front & (uv[:, 0] >= -0.5) & (uv[:, 1] >= -0.5) & (uv[:, 0] < camera.width - 0.5)
+                  & (uv[:, 1] < camera.height - 0.5))
         return float(inside.mean())
 
     def render_depth_roi(self, key, pose: Pose, camera: Camera, roi=None, stride: int = 1):

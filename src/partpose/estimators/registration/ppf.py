@@ -1,5 +1,5 @@
-"""Point-pair-feature (PPF) voting (Drost et al. 2010) -- the mask-free hypothesis generator of the registration
-estimator: every oriented model point pair ``(m1, m2)`` is hashed by ``F = (|d|, angle(n1, d), angle(n2, d),
+"""Point-pair-feature (PPF) voting (Drost, Ulrich, Navab and Ilic, "Model Globally, Match Locally: Efficient and
+Robust 3D Object Recognition") -- the mask-free hypothesis generator of the registration estimator: every oriented model point pair ``(m1, m2)`` is hashed by ``F = (|d|, angle(n1, d), angle(n2, d),
 angle(n1, n2))``; scene reference points pair up with their neighbours, look up the model pairs with the same
 quantised ``F`` and vote for (model reference point, rotation ``alpha`` about the reference normal). Each scene
 reference's vote peak is a pose ``T_s^-1 Rx(alpha) T_m``. Numpy only (vectorised, chunked), mm.
@@ -18,12 +18,12 @@ from partpose.geometry.pose import Pose
 class PpfConfig:
     """Quantisation and voting."""
 
-    dist_step: float = 0.05  # distance bin = this fraction of the diameter
+    dist_step_frac_d: float = 0.05  # distance bin = this fraction of the diameter
     angle_bins: int = 15  # bins for the three angles in [0, pi] (12 degrees)
     alpha_bins: int = 30  # bins for the rotation about the reference normal (12 degrees)
-    model_voxel: float = 0.04  # model (and scene) sampling = this fraction of the diameter
+    model_voxel_frac_d: float = 0.04  # model (and scene) sampling = this fraction of the diameter
     ref_step: int = 4  # every n-th scene point is a reference point
-    max_dist: float = 1.0  # pairs up to this fraction of the diameter
+    max_dist_frac_d: float = 1.0  # pairs up to this fraction of the diameter
     chunk: int = 64  # scene references voted at once (memory)
 
 
@@ -77,10 +77,10 @@ class PpfModel:
         i, j = i.ravel(), j.ravel()
         keep = i != j
         i, j = i[keep], j[keep]
-        self.d_step = config.dist_step * self.diameter
+        self.d_step = config.dist_step_frac_d * self.diameter
         key, dn = _features(self.points[i], self.normals[i], self.points[j], self.normals[j], self.d_step,
                             config.angle_bins)
-        ok = dn <= config.max_dist * self.diameter
+        ok = dn <= config.max_dist_frac_d * self.diameter
         i, j, key = i[ok], j[ok], key[ok]
         self.R, self.t = _align_to_x(self.points, self.normals)
         alpha = _alpha(self.R[i], self.t[i], self.points[j])
@@ -109,7 +109,7 @@ class PpfModel:
         out = []
         for c0 in range(0, len(refs), c.chunk):
             rr = refs[c0 : c0 + c.chunk]
-            nb = tree.query_ball_point(S[rr], c.max_dist * self.diameter)
+            nb = tree.query_ball_point(S[rr], c.max_dist_frac_d * self.diameter)
             li = np.concatenate([np.full(len(b), k) for k, b in enumerate(nb)]).astype(np.int64)
             j = np.concatenate([np.asarray(b, np.int64) for b in nb])
             s_idx = rr[li]
@@ -147,10 +147,10 @@ class PpfModel:
         return out
 
 
-def cluster_poses(hyps: list[tuple[Pose, int]], diameter: float, t_frac: float = 0.1, r_deg: float = 20.0,
+def cluster_poses(hyps: list[tuple[Pose, int]], diameter: float, t_frac_d: float = 0.1, r_deg: float = 20.0,
                   max_clusters: int | None = None, symmetries=None) -> list[tuple[Pose, int]]:
-    """Greedy pose clustering (Drost et al.): hypotheses (most votes first) join the first cluster whose seed is
-    within ``t_frac * diameter`` and ``r_deg``; a cluster's weight is its members' summed votes. With
+    """Greedy pose clustering (Drost et al., as above): hypotheses (most votes first) join the first cluster whose
+    seed is within ``t_frac_d * diameter`` and ``r_deg``; a cluster's weight is its members' summed votes. With
     ``symmetries`` (object-frame Poses ``S``, e.g. ``ObjectModel.symmetries``), a hypothesis also joins when it is
     that close to ``seed @ S``: the votes of symmetric equivalents add up instead of splitting. Returns
     (seed pose, weight), heaviest first."""
@@ -174,7 +174,7 @@ def cluster_poses(hyps: list[tuple[Pose, int]], diameter: float, t_frac: float =
             Ri, ti = Rs[i] @ S.R, ts[i] + Rs[i] @ S.t
             dt = np.linalg.norm(ts[free] - ti, axis=1)
             tr = np.einsum("nij,ij->n", Rs[free], Ri)  # trace(R_i^T R_j)
-            near |= (dt < t_frac * diameter) & ((tr - 1) / 2 > cos_r)
+            near |= (dt < t_frac_d * diameter) & ((tr - 1) / 2 > cos_r)
         close = free[near]
         assigned[close] = len(seeds)
         seeds.append(i)

@@ -1,0 +1,34 @@
+"""Depth-based pose estimation by CAD-model registration ("CAD-guided 6D pose estimation with deep learning in
+digital twin for industrial collaborative robot manipulation": Shape-NMS, view selection, CAD-to-point-cloud
+registration; mask-free search by point-pair features). See docs/registration.md.
+
+Modules: ``points`` (point sets), ``strategies`` (FPFH-RANSAC, ICP), ``scoring`` (depth/colour agreement),
+``views`` (view selection), ``models`` (per-model data, visible points, ICP rounds), ``masked`` / ``maskfree``
+(the two pipelines), ``ppf`` (point-pair-feature voting), ``estimator`` (``RegistrationEstimator``),
+``legacy_cli`` (``partpose predict --method registration``).
+"""
+
+from partpose.estimators.registration.estimator import RegistrationConfig, RegistrationEstimator
+from partpose.estimators.registration.legacy_cli import predict_dataset, predict_frame
+from partpose.estimators.registration.masked import MaskedConfig, MaskedPipeline, mask_detections, shape_nms
+from partpose.estimators.registration.maskfree import MaskFreeConfig, MaskFreePipeline
+from partpose.estimators.registration.models import ModelConfig, ModelStore
+from partpose.estimators.registration.points import FeatureConfig, PointSet, make_point_set, subset
+from partpose.estimators.registration.ppf import PpfConfig
+from partpose.estimators.registration.scoring import DepthScore, DepthScoreConfig, DepthScorer, masked_confidence
+from partpose.estimators.registration.strategies import (
+    FpfhRansac,
+    FpfhRansacConfig,
+    Icp,
+    IcpConfig,
+    RegistrationResult,
+)
+from partpose.estimators.registration.views import NormalMapDescriptor, ViewSelectionConfig, ViewSelector
+
+__all__ = [
+    "DepthScore", "DepthScoreConfig", "DepthScorer", "FeatureConfig", "FpfhRansac", "FpfhRansacConfig", "Icp",
+    "IcpConfig", "MaskFreeConfig", "MaskFreePipeline", "MaskedConfig", "MaskedPipeline", "ModelConfig",
+    "ModelStore", "NormalMapDescriptor", "PointSet", "PpfConfig", "RegistrationConfig", "RegistrationEstimator",
+    "RegistrationResult", "ViewSelectionConfig", "ViewSelector", "make_point_set", "mask_detections",
+    "masked_confidence", "predict_dataset", "predict_frame", "shape_nms", "subset",
+]

@@ -1,0 +1,251 @@
+"""Mask-free registration: no instance masks, one instance of each object searched in the scene.
+
+The dominant plane (the table, seeded RANSAC) is removed and the search region is the points above it and over its
+footprint. Per object: point-pair-feature voting (``ppf.PpfModel``, Drost et al., "Model Globally, Match Locally:
+Efficient and Robust 3D Object Recognition") -> symmetry-aware pose clustering -> the heaviest clusters plus the
+best pre-scored ones refined by occlusion-aware point-to-plane ICP -> a discriminative score: depth and normal
+agreement x (1 - outline continuation) x colour agreement (with RGB) x table-support plausibility. All mm, camera
+frame.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from partpose.estimators.base import Observation, PoseEstimates
+from partpose.estimators.depth import CloudConfig, depth_to_cloud
+from partpose.estimators.registration.models import ModelStore
+from partpose.estimators.registration.points import PointSet, cloud, subset
+from partpose.estimators.registration.ppf import PpfConfig, PpfModel, cluster_poses
+from partpose.estimators.registration.scoring import (
+    ColourScorer,
+    DepthScore,
+    DepthScoreConfig,
+    DepthScorer,
+    observed_normals,
+    score_extras,
+)
+from partpose.geometry.pose import Pose
+
+
+@dataclass(frozen=True)
+class MaskFreeConfig:
+    """Mask-free search (table scenes)."""
+
+    score: DepthScoreConfig = DepthScoreConfig(boundary_px=2, fit_power=2.0, outside_unexplained=True)  # the
+    # mask-free score: outline continuation, fit squared, what projects outside the image is not confirmed
+    contact: bool = True  # outline pixels at the part's base level (it touches the table there) are no continuation
+    icp_occlusion: bool = True  # ICP leaves out model points hidden behind observed occluders
+    plane_distance_mm: float = 8.0  # RANSAC plane inlier distance for the table
+    plane_min_fraction: float = 0.2  # remove the plane only when it holds this fraction of points
+    plane_height_frac_d: float = 1.2  # search points up to this x the largest diameter above the plane ...
+    plane_margin_mm: float = 30.0  # ... and over the plane's footprint (this close to a plane point)
+    use_colour: bool = True  # multiply the score by the colour agreement when RGB and model colours exist
+    colour_tol: float = 0.08  # chromaticity distance (L1 of r, g) for a colour match
+    support_sink_frac_d: float = 0.15  # support plausibility: lowest model point at most this x d below ...
+    support_float_frac_d: float = 0.15  # ... and this x d above the table plane (0: not checked; stacked parts: 0)
+    support_floor: float = 0.1  # ... the factor never drops below this (a wrong plane does not zero every score)
+    ppf: PpfConfig = PpfConfig(dist_step_frac_d=0.07, model_voxel_frac_d=0.07)  # point-pair-feature voting
+    scene_normal_radius_mm: float = 10.0  # scene normals for PPF from this neighbourhood
+    refs: int = 1500  # scene reference points (random subset) voted with per object
+    seed: int = 0  # seed of that random subset (with the obj_id)
+    clusters: int = 16  # heaviest pose clusters refined by ICP and scored ...
+    prescore: int = 64  # ... plus, among this many heaviest, the ``prescore_top`` best by the (pre-ICP)
+    prescore_top: int = 8  # score that are not already among them (thin / occluded parts get few votes)
+    symmetric_clusters: bool = True  # pose clustering merges symmetric equivalents (models_info symmetries)
+    icp_radius_frac_d: float = 0.8  # ICP target: scene points within this x d of the hypothesis' origin
+
+
+class Scene:
+    """Per-frame data shared by the objects searched: the search-region ``points`` (N, 3) mm, the table ``plane``
+    ``(n, d)`` (unit normal towards the camera side, ``n . p + d`` = height above it, mm) or None, and lazily the
+    scene cloud with normals, its voxel versions and the observed normal map (H, W, 3)."""
+
+    def __init__(self, observation: Observation, points: np.ndarray, plane, normal_radius_mm: float):
+        self.observation = observation
+        self.points = points
+        self.plane = plane
+        self.normal_radius_mm = normal_radius_mm
+        self._pcd = None
+        self._normals = None
+        self._voxels: dict[float, PointSet] = {}
+
+    @property
+    def normals(self) -> np.ndarray:
+        if self._normals is None:
+            self._normals = observed_normals(self.observation.depth, self.observation.camera)
+        return self._normals
+
+    def voxelised(self, voxel_mm: float) -> PointSet:
+        """The search region at ``voxel_mm`` (rounded to 0.1 mm), with camera-facing normals."""
+        import open3d as o3d
+
+        key = round(float(voxel_mm), 1)
+        if self._pcd is None:
+            self._pcd = cloud(self.points)
+            self._pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(self.normal_radius_mm, 30))
+            self._pcd.orient_normals_towards_camera_location(np.zeros(3))
+        if key not in self._voxels:
+            ds = self._pcd.voxel_down_sample(key)
+            ds.normalize_normals()
+            self._voxels[key] = PointSet(ds)
+        return self._voxels[key]
+
+
+class MaskFreePipeline:
+    """``estimate(observation, obj_ids)``: the best pose of each object in one table scene."""
+
+    def __init__(self, models: ModelStore, config: MaskFreeConfig = MaskFreeConfig(), cloud: CloudConfig = CloudConfig()):
+        self.models = models
+        self.config = config
+        self.cloud = cloud
+        self.scorer = DepthScorer(models.renderer, config.score)
+        self.colour = ColourScorer(models.renderer, config.score, config.colour_tol)
+        self._ppf: dict[int, PpfModel] = {}
+
+    def estimate(self, observation: Observation, obj_ids) -> PoseEstimates:
+        ids = [int(o) for o in obj_ids]
+        out = PoseEstimates()
+        if not ids:
+            return out
+        observation.require_depth("mask-free registration")
+        height = self.config.plane_height_frac_d * max(self.models.catalog[o].diameter for o in ids)
+        scene = self.scene(observation, height)
+        for oid in ids:
+            out.extend(self.estimate_one(observation, oid, scene))
+        return out
+
+    def estimate_one(self, observation: Observation, obj_id: int, scene: Scene) -> PoseEstimates:
+        """``candidates``; the best-scoring pose with its score (identity with score 0 when there is none)."""
+        t0 = time.perf_counter()
+        cands = self.candidates(observation, obj_id, scene)
+        pose, ds, hypothesis = max(cands, key=lambda q: q[1].score) if cands else (Pose.identity(), None, "")
+        ex = dict(score_extras(ds), time=time.perf_counter() - t0, source="registration", mode="maskfree",
+                  hypothesis=hypothesis)
+        return PoseEstimates([pose], [int(obj_id)], [0.0 if ds is None else float(ds.score)], [ex])
+
+    def scene(self, observation: Observation, max_height_mm: float | None = None) -> Scene:
+        """The search region: the scene cloud (2 mm voxels) without the dominant plane (the table): points on the
+        camera side of it only and, with ``max_height_mm``, at most that far above it and over the plane's
+        footprint (within ``plane_margin_mm`` of a plane point) -- parts rest on the table; walls and clutter
+        beyond it are not searched. Without a plane (fewer than ``plane_min_fraction`` inliers): every point."""
+        import open3d as o3d
+        from scipy.spatial import cKDTree
+
+        c = self.config
+        depth = observation.require_depth("mask-free registration")
+        pcd = depth_to_cloud(depth, observation.camera, None, self.cloud, normals=False).voxel_down_sample(2.0)
+        pts = np.asarray(pcd.points)
+        o3d.utility.random.seed(0)  # deterministic plane
+        plane, inl = pcd.segment_plane(c.plane_distance_mm, 3, 500)
+        found = None
+        if len(inl) >= c.plane_min_fraction * len(pts):
+            n, d = np.asarray(plane[:3]), float(plane[3])
+            if d < 0:  # signed distance positive on the camera side (camera at origin: n.0 + d = d)
+                n, d = -n, -d
+            found = (n, d)
+            s = pts @ n + d
+            keep = s > c.plane_distance_mm
+            if max_height_mm is not None:
+                keep &= s < max_height_mm
+                onplane = pts[np.asarray(inl)][::4]
+                foot = pts[keep] - s[keep, None] * n  # projections onto the plane
+                near = cKDTree(onplane).query(foot, distance_upper_bound=c.plane_margin_mm)[0]
+                sel = np.flatnonzero(keep)
+                keep[sel[~np.isfinite(near)]] = False
+            pts = pts[keep]
+        return Scene(observation, pts, found, c.scene_normal_radius_mm)
+
+    def ppf_model(self, obj_id: int) -> PpfModel:
+        """The PPF table of ``obj_id``: its surface samples at ``ppf.model_voxel_frac_d`` x d."""
+        if obj_id not in self._ppf:
+            md = self.models.get(obj_id)
+            pcd = cloud(md.surface_points, md.surface_normals)
+            pcd = pcd.voxel_down_sample(self.config.ppf.model_voxel_frac_d * md.model.diameter)
+            pcd.normalize_normals()
+            self._ppf[obj_id] = PpfModel(np.asarray(pcd.points), np.asarray(pcd.normals), md.model.diameter,
+                                         self.config.ppf)
+        return self._ppf[obj_id]
+
+    def score(self, obj_id: int, pose: Pose, observation: Observation, normals: np.ndarray | None = None,
+              plane=None) -> DepthScore:
+        """Depth (+ ``normals``: observed normal map agreement) x (1 - outline continuation) x colour agreement
+        (when RGB is given) x support plausibility (with the table ``plane``): a pose pasted onto some other
+        surface of the scene scores low."""
+        md = self.models.get(obj_id)
+        m = md.model
+        contact = None
+        if plane is not None and self.config.contact:
+            contact = (plane[0], plane[1], float((pose.apply(md.eval_points) @ plane[0]).min() + plane[1]))
+        ds = self.scorer.score(obj_id, pose, observation.depth, observation.camera, m.diameter, None, normals, contact)
+        col = (self.colour.score(obj_id, m, pose, observation.image, observation.depth, observation.camera)
+               if self.config.use_colour else None)
+        if col is not None:
+            ds = replace(ds, score=ds.score * col, colour=col)
+        if plane is not None:
+            sup = self.support_plausibility(obj_id, pose, plane)
+            ds = replace(ds, score=ds.score * sup, support=sup)
+        return ds
+
+    def support_plausibility(self, obj_id: int, pose: Pose, plane) -> float:
+        """1 when the part rests on the table ``plane`` = (n, d): its lowest point within ``support_sink_frac_d``
+        x d below and ``support_float_frac_d`` x d above the plane; falls off as exp(-(excess / (0.1 d))^2)
+        beyond, down to ``support_floor`` (a part cannot sink into the table; in a table scene it does not float
+        either). A limit of 0 is not checked."""
+        c = self.config
+        md = self.models.get(obj_id)
+        d_mm = md.model.diameter
+        n, d = plane
+        low = float((pose.apply(md.eval_points) @ n).min() + d)
+        ex = 0.0
+        if c.support_sink_frac_d > 0:
+            ex = max(ex, -low - c.support_sink_frac_d * d_mm)
+        if c.support_float_frac_d > 0:
+            ex = max(ex, low - c.support_float_frac_d * d_mm)
+        return float(max(np.exp(-((ex / (0.1 * d_mm)) ** 2)), c.support_floor))
+
+    def candidates(self, observation: Observation, obj_id: int, scene: Scene) -> list[tuple[Pose, DepthScore, str]]:
+        """PPF voting over the search region -> pose clusters -> ICP on the heaviest (and the best pre-scored) ->
+        score. Returns every refined hypothesis as (cam_from_obj, DepthScore, "ppf"), unsorted."""
+        c = self.config
+        md = self.models.get(obj_id)
+        m, vox = md.model, md.voxel_mm
+        if len(scene.points) < 10:
+            return []
+        pm = self.ppf_model(obj_id)
+        scene_v = scene.voxelised(c.ppf.model_voxel_frac_d * m.diameter)
+        scene_icp = scene.voxelised(vox)
+        nrm, plane = scene.normals, scene.plane
+        hyps = pm.match(scene_v.points, scene_v.normals, c.refs, np.random.default_rng(obj_id + 7919 * c.seed))
+        hyps = [h for h in hyps if h[0].t[2] > self.cloud.min_depth_mm]
+        syms = m.symmetries[:: max(1, len(m.symmetries) // 36)] if c.symmetric_clusters and m.symmetric else None
+        clusters = cluster_poses(hyps, m.diameter, max_clusters=max(c.clusters, c.prescore), symmetries=syms)
+        if c.prescore > c.clusters and c.prescore_top > 0:
+            # the heaviest by votes plus the best of the next ones by the (pre-ICP) score
+            rest = clusters[c.clusters :]
+            pre = [self.score(obj_id, q[0], observation, nrm, plane).score for q in rest]
+            order = np.argsort(-np.asarray(pre), kind="stable")[: c.prescore_top]
+            clusters = clusters[: c.clusters] + [rest[k] for k in order]
+        else:
+            clusters = clusters[: c.clusters]
+        if not clusters:
+            return []
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(scene_icp.points)
+        occ = observation.depth if c.icp_occlusion else None
+        tau = c.score.tau(m.diameter)
+        cands = []
+        for p, _w in clusters:
+            idx = tree.query_ball_point(p.t, c.icp_radius_frac_d * m.diameter)
+            if len(idx) < 10:
+                continue
+            p = self.models.refine(obj_id, p, subset(scene_icp, idx), observation.camera, vox, None, occ, tau)
+            cands.append((p, self.score(obj_id, p, observation, nrm, plane), "ppf"))
+        if not cands:
+            p = clusters[0][0]
+            cands.append((p, self.score(obj_id, p, observation, nrm, plane), "ppf"))
+        return cands
