@@ -98,11 +98,13 @@ def test_estimator_needs_detections_and_skips_unknown_objects(dense_set):
     obs = Observation(np.zeros((480, 640, 3), np.uint8), Camera(K_LMO, 640, 480))
     with pytest.raises(InputError, match="needs a detector"):
         est.estimate(obs)
-    assert len(est.estimate(obs, detections=[{"obj_id": 999, "box": (0, 0, 50, 50), "score": 1.0}])) == 0
+    from partpose.estimators.base import Detection2D
+
+    assert len(est.estimate(obs, detections=[Detection2D(999, (0, 0, 50, 50), 1.0)])) == 0
     from partpose.estimators.dense import DenseConfig
 
     est = DensePoseEstimator(model, config=DenseConfig(pose="patch"))
-    res = est.estimate(obs, detections=[{"obj_id": dense_set.obj_ids[0], "box": (100, 100, 180, 160), "score": 0.5}])
+    res = est.estimate(obs, detections=[Detection2D.from_xyxy(dense_set.obj_ids[0], (100, 100, 180, 160), 0.5)])
     assert len(res) == 1 and np.isfinite(res.poses[0].t).all() and 0 <= res.scores[0] <= 1
 
 
@@ -153,8 +155,8 @@ def test_detect_boxes_are_compact_blobs(lmo_mini_obs):
     ds, obs = lmo_mini_obs
     dets = KeypointPoseEstimator.from_weights().detect(obs)
     assert len(dets) >= 4
-    areas = [(d["box"][2] - d["box"][0]) * (d["box"][3] - d["box"][1]) / (640 * 480) for d in dets]
-    assert np.median(areas) < 0.1 and all(0 < d["score"] <= 1 for d in dets)
+    areas = [d.box_xywh[2] * d.box_xywh[3] / (640 * 480) for d in dets]
+    assert np.median(areas) < 0.1 and all(0 < d.score <= 1 for d in dets)
 
 
 def test_keypoint_estimator_with_given_boxes(lmo_mini_obs):
@@ -166,9 +168,109 @@ def test_keypoint_estimator_with_given_boxes(lmo_mini_obs):
     dets = gt_detections(ds, 2, 3)
     res = est.estimate(obs, detections=dets)
     assert 0 < len(res) <= len(dets)
-    assert set(res.obj_ids) <= {d["obj_id"] for d in dets}
+    assert set(res.obj_ids) <= {d.obj_id for d in dets}
     for _oid, _pose, _s, extra in res:
         assert extra["n_pixels"] >= est.voting.min_pixels
     # an unknown object or an empty box gives nothing
-    assert len(est.estimate(obs, detections=[{"obj_id": 999, "box": (0, 0, 100, 100)},
-                                             {"obj_id": 5, "box": (0, 0, 1, 1)}])) == 0
+    from partpose.estimators.base import Detection2D
+
+    assert len(est.estimate(obs, detections=[Detection2D(999, (0, 0, 100, 100)), Detection2D(5, (0, 0, 1, 1))])) == 0
+
+
+# ------------------------------------------------------------------------- known answer through a fake network
+@pytest.fixture(scope="module")
+def two_lmo_parts(tmp_path_factory):
+    """Ape (1) and cat (6) of the bundled LM-O models: real, non-symmetric meshes."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from partpose.data.catalog import Catalog
+
+    src = Path(__file__).resolve().parents[2] / "examples" / "lmo_mini" / "models"
+    d = tmp_path_factory.mktemp("lmo2")
+    info = json.loads((src / "models_info.json").read_text())
+    for o in (1, 6):
+        shutil.copy(src / f"obj_{o:06d}.ply", d)
+    (d / "models_info.json").write_text(json.dumps({k: info[k] for k in ("1", "6")}))
+    return Catalog.from_dir(d)
+
+
+def _fake_dense_net(cfg, catalog, targets_of, gt_poses):
+    """A DenseCorrNet whose forward pass returns, for each crop it is given, the ray-cast ground truth of the
+    object at its GT pose (amodal = visible mask as +-10 logits, XYZ normalised with the network's own object
+    table); ``decode_pose`` (the Patch-PnP head) returns the GT pose of the crop's object."""
+    from partpose.models.dense import DenseCorrNet, object_table
+
+    class GroundTruthNet(DenseCorrNet):
+        def forward(self, x, obj_idx, box, K):
+            assert x.shape[1:] == (3, cfg.input_size, cfg.input_size)
+            n = cfg.out_size
+            logit, xyz = torch.full((len(box), n, n), -10.0), torch.zeros(len(box), 3, n, n)
+            for b in range(len(box)):
+                oid = self.obj_ids[int(obj_idx[b])]
+                tg = targets_of(gt_poses[oid], oid, K[b].double().numpy(), tuple(box[b].double().tolist()))
+                mn, size = self.obj_min[obj_idx[b]].double(), self.obj_size[obj_idx[b]].double()
+                X = tg["xyz_mm"]  # (3, n, n) object frame, mm
+                xyz[b] = ((torch.from_numpy(X) - mn.view(3, 1, 1)) / size.view(3, 1, 1)).float()
+                logit[b][torch.from_numpy(tg["mask_amo"])] = 10.0
+            return {"mask_vis": logit, "mask_amo": logit.clone(), "xyz_amo": xyz}
+
+        def decode_pose(self, out, obj_idx, box, K):
+            poses = [gt_poses[self.obj_ids[int(i)]] for i in obj_idx]
+            return (torch.tensor(np.stack([p.R for p in poses]), dtype=torch.float32),
+                    torch.tensor(np.stack([p.t for p in poses]), dtype=torch.float32))
+
+    return GroundTruthNet(cfg, catalog.obj_ids, object_table(catalog, cfg)).eval()
+
+
+def test_fake_network_known_answer(two_lmo_parts, fixture_root):
+    """Two LM-O parts at known poses; the network replaced by one that outputs their ray-cast XYZ maps and masks
+    for whatever crop the estimator makes from the given boxes: ``pose="pnp"`` recovers each GT pose within
+    0.01 mm ADD with every cell an inlier and score = detection score x mask confidence; ``pose="patch"`` returns
+    the head's pose of the right object (crop b -> detection b)."""
+    from partpose.estimators.base import Detection2D, Observation
+    from partpose.estimators.dense import DenseConfig, DensePoseEstimator
+    from partpose.eval.pose_error import add
+    from partpose.geometry.camera import Camera, project_points
+    from partpose.models.dense import get_dense_preset
+    from partpose.train.data import AugmentConfig
+    from partpose.train.dense_data import DenseTrainSet
+
+    cat = two_lmo_parts
+    cfg = get_dense_preset("dense_lite0").replace(pretrained=False)
+    caster = DenseTrainSet(fixture_root, cat, cfg, augment=AugmentConfig(enabled=False), min_visible_px=1)
+
+    def targets_of(pose, oid, K, box):
+        tg = caster.targets(pose, oid, K, box)
+        mn, size = caster._norm[oid]
+        tg["xyz_mm"] = tg["xyz"].astype(np.float64) * size[:, None, None] + mn[:, None, None]
+        return tg
+
+    cam = Camera(K_LMO, 640, 480)
+    gt = {1: Pose(axis_angle_to_rotmat([0.4, -0.9, 0.3]), np.array([-70.0, -20.0, 650.0])),
+          6: Pose(axis_angle_to_rotmat([-1.2, 0.5, 2.0]), np.array([90.0, 35.0, 820.0]))}
+    dets = []
+    for oid, score in ((1, 0.9), (6, 0.6)):
+        uv = project_points(cat[oid].vertices, gt[oid], cam)
+        dets.append(Detection2D.from_xyxy(oid, (*uv.min(0), *uv.max(0)), score=score))
+    obs = Observation(np.zeros((480, 640, 3), np.uint8), cam)
+    net = _fake_dense_net(cfg, cat, targets_of, gt)
+
+    res = DensePoseEstimator(net, config=DenseConfig(pose="pnp", pnp_reproj_px=1.0)).estimate(obs, cat, dets)
+    assert sorted(res.obj_ids) == [1, 6]
+    for oid, pose, score, extra in res:
+        err = add(pose.R, pose.t, gt[oid].R, gt[oid].t, cat[oid].vertices.astype(np.float64))
+        assert err < 0.01, (oid, err)  # measured 4e-5 mm (float32 coordinates)
+        assert extra["n_cells"] > 50 and extra["pnp_inliers"] == extra["n_cells"]
+        assert score == pytest.approx({1: 0.9, 6: 0.6}[oid] * torch.sigmoid(torch.tensor(10.0)).item(), rel=1e-6)
+
+    res = DensePoseEstimator(net, config=DenseConfig(pose="patch")).estimate(obs, cat, dets)
+    assert sorted(res.obj_ids) == [1, 6]
+    for oid, pose, _score, _extra in res:
+        assert np.allclose(pose.R, gt[oid].R, atol=1e-6) and np.allclose(pose.t, gt[oid].t, atol=1e-4)
+    # the answer comes from the network output, not from anything else: the part rendered 5 mm off is found there
+    shifted = {**gt, 1: Pose(gt[1].R, gt[1].t + [5.0, 0.0, 0.0])}
+    res = DensePoseEstimator(_fake_dense_net(cfg, cat, targets_of, shifted),
+                             config=DenseConfig(pose="pnp", pnp_reproj_px=1.0)).estimate(obs, cat, dets[:1])
+    assert np.allclose(res.poses[0].t, gt[1].t + [5.0, 0.0, 0.0], atol=0.01)

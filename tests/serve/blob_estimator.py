@@ -5,19 +5,10 @@ and returns that translation with the identity rotation and the blob's area frac
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
+from partpose.estimators.base import PoseEstimates
 from partpose.geometry.pose import Pose
-
-
-@dataclass
-class PoseEstimates:
-    poses: list
-    obj_ids: list
-    scores: list
-    extras: dict = field(default_factory=dict)
 
 
 class BlobEstimator:
@@ -27,7 +18,7 @@ class BlobEstimator:
         self.sleep_s = sleep_s
         self.calls = 0
 
-    def estimate(self, observation, catalog) -> PoseEstimates:
+    def estimate(self, observation, catalog, detections=None) -> PoseEstimates:
         import time
 
         import cv2
@@ -41,7 +32,7 @@ class BlobEstimator:
         if self.sleep_s:
             time.sleep(self.sleep_s)
         if n <= 1:
-            return PoseEstimates([], [], [])
+            return PoseEstimates()
         i = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
         u, v = (cents[i] * 4 + 1.5)  # back to full-resolution pixel centres
         cam = observation.camera
@@ -55,4 +46,6 @@ class BlobEstimator:
             z = cam.fx * catalog.info(oid)["diameter"] / max(extent, 1.0)
         t = np.array([(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z])
         score = float(stats[i, cv2.CC_STAT_AREA]) / mask.size
-        return PoseEstimates([Pose(np.eye(3), t)], [oid], [score])
+        out = PoseEstimates()
+        out.append(oid, Pose(np.eye(3), t), score, {"source": "blob"})
+        return out

@@ -68,17 +68,11 @@ def camera_json() -> str:
     return (REPO / "examples" / "camera_lmo.json").read_text()
 
 
-def make_estimator(catalog):
-    """The real keypoint estimator when it is importable with its weights, else the blob estimator."""
-    from partpose.errors import InputError
+def make_estimator(catalog, spec: str = "rgb-dense"):
+    """A real preset pipeline (default: the fast RGB one; ``"auto"`` adds registration for depth requests)."""
     from partpose.serve.estimator import load_estimator
 
-    try:
-        return load_estimator("auto", catalog)
-    except InputError:
-        from blob_estimator import BlobEstimator
-
-        return BlobEstimator(catalog)
+    return load_estimator(spec, catalog)
 
 
 @pytest.fixture(scope="session")

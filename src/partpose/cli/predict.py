@@ -1,13 +1,13 @@
-"""``partpose predict``: poses from RGB images with the keypoint-voting network (``--method keypoint``), the
-OA-Pose dense-correspondence network (``--method dense``, boxes from the keypoint network's instance masks) or from
-depth by CAD registration (``--method registration``).
+"""``partpose predict``: part poses with any preset pipeline (``--method``; ``partpose.estimators.pipeline``).
 
-- ``partpose predict --dataset DIR --out results.csv``: BOP results CSV over the dataset's test targets.
-- ``partpose predict --image IMG --camera CAMERA.json --out OUT_DIR``: ``poses.json`` + ``overlay.png`` (the posed
-  models drawn on the image).
+- ``partpose predict --dataset DIR --out results.csv``: BOP results CSV over the dataset's test targets (depth is
+  passed when the dataset has it).
+- ``partpose predict --image IMG [--depth DEPTH] --camera CAMERA.json --out OUT_DIR``: ``poses.json`` (one schema
+  for every method, see :func:`poses_document`) + ``overlay.png`` (the posed models drawn on the image), and a table
+  of the poses on stdout.
 
-``--weights`` defaults to the model shipped in the repository for the method (8 LM-O objects, trained on renders
-only).
+Without ``--method`` the best measured preset on the bundled LM-O frame is used: ``rgbd-registration`` when a depth
+image is given (or sits beside the image in a BOP scene folder), else ``rgb-dense``.
 """
 
 from __future__ import annotations
@@ -16,55 +16,181 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from partpose.cli.config import arg
+from partpose.estimators.pipeline import list_presets
 
-HELP = ("Estimate part poses (keypoint or dense network from RGB, or registration from depth): a BOP dataset -> "
-        "results CSV, or one image -> JSON + overlay.")
+HELP = ("Estimate part poses with a preset pipeline (RGB networks or RGB-D registration): a BOP dataset -> results "
+        "CSV, or one image (+ depth) -> poses.json + overlay.png.")
+
+#: Method names of earlier releases -> presets.
+ALIASES = {"keypoint": "rgb-keypoint", "dense": "rgb-dense", "registration": "rgbd-registration"}
+#: Where the bundled example models are looked for when nothing else gives a models folder (relative to the cwd).
+BUNDLED_MODELS = Path("examples") / "lmo_mini" / "models"
 
 
 @dataclass(frozen=True)
 class Config:
     out: Path = arg(help="results CSV (with --dataset) or an output folder (with --image)")
-    dataset: str = arg("", help="BOP dataset folder: predict every test target image")
-    image: str = arg("", help="one RGB image (PNG/JPEG)")
-    camera: str = arg("", help="camera JSON for --image ({cam_K, width, height} or BOP camera.json); default: the BOP scene_camera.json next to the image")
-    weights: str = arg("", help="weights file of the method's network (default: the shipped LM-O model)")
-    detector_weights: str = arg("", help="--method dense: keypoint-network weights whose instance masks give the "
-                                         "boxes (default: the shipped LM-O keypoint model)")
-    dense_pose: str = arg("patch", help="--method dense: patch (the learned Patch-PnP head) or pnp (PnP-RANSAC on "
-                                        "the dense correspondences)", choices=["patch", "pnp"])
+    method: str | None = arg(None, help="preset pipeline (default: rgbd-registration with depth, else rgb-dense)",
+                             choices=[*list_presets(), *ALIASES])
+    dataset: Path | None = arg(None, help="BOP dataset folder: predict every test target image")
+    image: Path | None = arg(None, help="one RGB image (PNG/JPEG)")
+    depth: Path | None = arg(None, help="--image: its depth PNG (scaled by the camera JSON's depth_scale; default: "
+                             "the BOP depth/ file beside the image when there is one)")
+    camera: Path | None = arg(None, help="camera JSON for --image ({cam_K, width, height} or BOP camera.json); "
+                              "default: the BOP scene_camera.json next to the image")
+    models: Path | None = arg(None, help="models folder (default: DATASET/models, the models of the BOP dataset the "
+                              "image is in, else ./examples/lmo_mini/models)")
+    weights: Path | None = arg(None, help="weights of the method's network (default: the shipped LM-O model)")
+    detector_weights: Path | None = arg(None, help="rgb-dense: keypoint-network weights whose instance masks give "
+                                        "the boxes (default: the shipped LM-O keypoint model)")
+    dense_pose: str = arg("patch", help="rgb-dense: patch (the learned Patch-PnP head) or pnp (PnP-RANSAC on the "
+                          "dense correspondences)", choices=["patch", "pnp"])
+    pnp: str = arg("epnp", help="rgb-keypoint: PnP inside RANSAC", choices=["epnp", "sqpnp"])
     split: str = arg("test", help="dataset split folder")
-    models: str = arg("", help="models folder for the overlay (default: DATASET/models or the LM-O models)")
     min_score: float = arg(0.0, help="drop estimates scoring below this")
-    threads: int = arg(1, help="torch CPU threads (1 is fastest on a busy 2-core machine)")
-    pnp: str = arg("epnp", help="PnP inside RANSAC", choices=["epnp", "sqpnp"])
-    method: str = arg("keypoint", help="keypoint (RGB keypoint voting), dense (RGB dense correspondences) or "
-                                       "registration (depth, mask-free CAD registration)",
-                      choices=["keypoint", "dense", "registration"])
-    depth: str = arg("", help="--method registration --image: depth PNG (scaled by the camera JSON's depth_scale)")
+    threads: int = arg(1, help="CPU threads of torch and OpenCV (1 is fastest on a busy 2-core machine)")
 
 
-def _registration(config: Config) -> int:
-    """``--method registration``: see ``partpose.estimators.registration.predict_dataset`` / ``predict_frame``."""
-    from partpose.data.io import write_json_atomic
+def method_name(config: Config, has_depth: bool) -> str:
+    from partpose.estimators.pipeline import default_preset
+
+    if config.method is None:
+        return default_preset(has_depth)
+    return ALIASES.get(config.method, config.method)
+
+
+def make_estimator(name: str, config: Config, catalog):
+    """The preset pipeline with the CLI's options (only those set away from their defaults are passed on)."""
     from partpose.errors import InputError
-    from partpose.estimators import registration as reg
+    from partpose.estimators.pipeline import make_pipeline
 
-    if config.dataset:
-        n = reg.predict_dataset(config.dataset, config.out, split=config.split)
-        print(f"wrote {n} estimates to {config.out}")
-        return 0
-    if not (config.depth and config.camera and config.models):
-        raise InputError("--method registration --image needs --depth, --camera and --models")
-    res = reg.predict_frame(config.depth, config.camera, config.models, rgb_path=config.image)
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "poses.json", {"poses": [{"obj_id": o, "score": s, "cam_from_obj": p.to_list16()}
-                                                     for o, p, s, _ in res]})
-    print(f"wrote {len(res)} poses to {out / 'poses.json'}")
-    return 0
+    over = {}
+    if config.detector_weights is not None:
+        over["detector_weights"] = config.detector_weights
+    if config.dense_pose != "patch":
+        from partpose.estimators.dense import DenseConfig
+
+        over["dense"] = DenseConfig(pose=config.dense_pose)
+    if config.pnp != "epnp":
+        from partpose.estimators.keypoint import VotingConfig
+
+        over["voting"] = VotingConfig(pnp=config.pnp)
+    try:
+        return make_pipeline(name, catalog, weights=config.weights, threads=max(int(config.threads), 1), **over)
+    except TypeError as e:
+        opts = ", ".join(f"--{k.replace('_', '-')}" for k in over) or "--weights"
+        raise InputError(f"--method {name} does not take {opts} ({e})") from None
 
 
-def _draw_overlay(image, est, camera, catalog, keypoints):
+def find_models(config: Config) -> Path | None:
+    """--models, else DATASET/models, else the models of the BOP dataset holding the image, else the bundled ones."""
+    if config.models is not None:
+        return config.models
+    cands = []
+    if config.dataset is not None:
+        cands.append(config.dataset / "models")
+    if config.image is not None:
+        p = config.image.resolve()
+        cands += [a / "models" for a in list(p.parents)[2:4]]  # DATASET/<split>/<scene>/rgb/IMG
+    cands.append(BUNDLED_MODELS)
+    return next((c for c in cands if c.is_dir()), None)
+
+
+def load_catalog(models: Path | None, required: bool, name: str):
+    from partpose.data.catalog import Catalog
+    from partpose.errors import InputError
+
+    if models is None:
+        if required:
+            raise InputError(f"--method {name} needs the parts' CAD models: pass --models DIR")
+        return None
+    return Catalog.from_dir(models)
+
+
+def _bop_entry(image_path: Path) -> dict | None:
+    import json
+
+    p = image_path.resolve()
+    sc = p.parent.parent / "scene_camera.json"
+    if not sc.exists() or not p.stem.isdigit():
+        return None
+    return json.loads(sc.read_text()).get(str(int(p.stem)))
+
+
+def load_observation(config: Config):
+    """--image (+ --depth) + --camera -> (Observation, depth path or None). A BOP image's scene_camera.json entry
+    gives the camera and depth scale, and its depth/ file the depth, when not passed."""
+    from partpose.data.io import read_image, read_json
+    from partpose.errors import InputError
+    from partpose.estimators.base import Observation
+    from partpose.estimators.depth import read_depth_image
+    from partpose.geometry.camera import Camera
+
+    image = read_image(config.image, "color")
+    entry = _bop_entry(config.image)
+    if config.camera is not None:
+        camera = Camera.from_json(config.camera)
+        depth_scale = float(read_json(config.camera).get("depth_scale", 1.0))
+    elif entry is not None:
+        camera = Camera(entry["cam_K"], image.shape[1], image.shape[0])
+        depth_scale = float(entry.get("depth_scale", 1.0))
+    else:
+        raise InputError("--image needs --camera CAMERA.json (or an image inside a BOP scene folder)")
+    if (camera.width, camera.height) != (image.shape[1], image.shape[0]):
+        sx, sy = image.shape[1] / camera.width, image.shape[0] / camera.height
+        if abs(sx - sy) > 1e-3:
+            raise InputError(f"{config.image} is {image.shape[1]}x{image.shape[0]} but the camera is "
+                             f"{camera.width}x{camera.height} (different aspect)")
+        camera = camera.scaled(sx, sy)
+    depth_path = config.depth
+    if depth_path is None and entry is not None:
+        beside = config.image.resolve().parent.parent / "depth" / (config.image.stem + ".png")
+        depth_path = beside if beside.exists() else None
+    depth = read_depth_image(depth_path, depth_scale, camera) if depth_path is not None else None
+    return Observation(image, camera, depth), depth_path
+
+
+def jsonable(v):
+    """numpy arrays/scalars, tuples, Poses -> JSON types; anything else unknown -> None (dropped by the caller)."""
+    import numpy as np
+
+    from partpose.geometry.pose import Pose
+
+    if isinstance(v, (bool, int, float, str)) or v is None:
+        return v
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, Pose):
+        return v.to_list16()
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): x for k, x in ((k, jsonable(x)) for k, x in v.items()) if x is not None}
+    return None
+
+
+def poses_document(est, *, image, depth, camera, method: str, time_s: float, models, min_score: float) -> dict:
+    """The ``poses.json`` schema (every method): ``image``, ``depth`` (path or null), ``camera`` ({cam_K, width,
+    height, ...}), ``method`` (preset), ``models``, ``min_score``, ``time_s``, ``timings_s`` (per stage), ``poses``:
+    best first, each ``obj_id``, ``score``, ``cam_from_obj`` (16 numbers row-major, mm), ``R`` (9, row-major),
+    ``t_mm`` (3), ``source`` and ``extras`` (the stage's details, JSON types only)."""
+    order = sorted(range(len(est)), key=lambda i: -est.scores[i])
+    poses = []
+    for i in order:
+        p, e = est.poses[i], est.extras[i]
+        poses.append({"obj_id": int(est.obj_ids[i]), "score": float(est.scores[i]), "cam_from_obj": p.to_list16(),
+                      "R": p.R.reshape(-1).tolist(), "t_mm": p.t.tolist(), "source": str(e.get("source", "")),
+                      "extras": jsonable({k: v for k, v in e.items() if k != "source"})})
+    return {"image": str(image), "depth": None if depth is None else str(depth), "camera": camera.to_dict(),
+            "method": method, "models": None if models is None else str(models), "min_score": float(min_score),
+            "time_s": float(time_s), "timings_s": {k: float(v) for k, v in est.timings.items()}, "poses": poses}
+
+
+def draw_overlay(image, est, camera, catalog):
+    """The posed models filled (45 % opacity) on the image, their axes (x red, y green, z blue: half the diameter
+    long) and ``obj:score`` labels; a pose whose model is not in ``catalog`` gets the axes only (50 mm)."""
     import cv2
     import numpy as np
 
@@ -74,146 +200,109 @@ def _draw_overlay(image, est, camera, catalog, keypoints):
     palette = [(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48), (145, 30, 180),
                (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212)]
     layer = out.copy()
-    order = np.argsort(np.asarray(est.scores))
-    for i in order:
+    for i in np.argsort(np.asarray(est.scores, dtype=np.float64)):
         oid, pose, score = est.obj_ids[i], est.poses[i], est.scores[i]
         col = palette[oid % len(palette)]
+        length = 50.0
         if catalog is not None and oid in catalog:
             m = catalog[oid]
-            v = m.vertices
+            length = 0.5 * m.diameter
             f = m.faces
             if len(f) > 4000:
                 f = f[np.random.default_rng(0).choice(len(f), 4000, replace=False)]
-            z = pose.apply(v)[:, 2]
-            if np.all(z > 1):
-                uv = project_points(v, pose, camera)
-                tri = np.round(uv[f] * 4).astype(np.int32)
+            if np.all(pose.apply(m.vertices)[:, 2] > 1):
+                tri = np.round(project_points(m.vertices, pose, camera)[f] * 4).astype(np.int32)
                 for t in tri:
                     cv2.fillConvexPoly(layer, t, col, lineType=cv2.LINE_AA, shift=2)
-        kp = project_points(keypoints[oid], pose, camera)
-        for p in kp:
-            if np.all(np.isfinite(p)):
-                cv2.circle(out, (int(round(p[0])), int(round(p[1]))), 3, col, -1, lineType=cv2.LINE_AA)
-        c = kp[-1]
-        if np.all(np.isfinite(c)):
-            cv2.putText(out, f"{oid}:{score:.2f}", (int(c[0]) + 5, int(c[1]) - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                        (255, 255, 255), 1, cv2.LINE_AA)
+        if pose.t[2] <= 1:
+            continue
+        ax = project_points(np.array([[0, 0, 0], [length, 0, 0], [0, length, 0], [0, 0, length]]), pose, camera)
+        if not np.all(np.isfinite(ax)) or np.abs(ax).max() > 1e5:
+            continue
+        o = tuple(int(round(c)) for c in ax[0])
+        for k, c in ((1, (255, 0, 0)), (2, (0, 255, 0)), (3, (0, 0, 255))):
+            cv2.line(out, o, tuple(int(round(c_)) for c_ in ax[k]), c, 2, cv2.LINE_AA)
+        cv2.putText(out, f"{oid}:{score:.2f}", (o[0] + 5, o[1] - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (255, 255, 255), 1, cv2.LINE_AA)
     return cv2.addWeighted(layer, 0.45, out, 0.55, 0)
 
 
-def _bop_camera(image_path: Path, image):
-    import json
+def print_table(doc: dict) -> None:
+    poses = doc["poses"]
+    print(f"{doc['method']}: {len(poses)} poses in {doc['time_s']:.1f} s (score >= {doc['min_score']:g})")
+    if not poses:
+        print("no confident pose found")
+        return
+    print(f"  {'obj':>4} {'score':>6}  {'t_mm (x, y, z)':>26}  source")
+    for p in poses:
+        t = ", ".join(f"{v:7.1f}" for v in p["t_mm"])
+        print(f"  {p['obj_id']:>4} {p['score']:6.3f}  {t:>26}  {p['source']}")
 
-    from partpose.geometry.camera import Camera
 
-    p = image_path.resolve()
-    sc = p.parent.parent / "scene_camera.json"
-    if not sc.exists() or not p.stem.isdigit():
-        return None
-    entry = json.loads(sc.read_text()).get(str(int(p.stem)))
-    if entry is None:
-        return None
-    return Camera(entry["cam_K"], image.shape[1], image.shape[0])
+def _dataset(config: Config) -> int:
+    import numpy as np
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from partpose.data.bop import BopDataset
+    from partpose.data.results import write_results_csv
+    from partpose.errors import InputError
+    from partpose.estimators.pipeline import get_preset
+    from partpose.estimators.runner import predict_dataset
+
+    if config.out.suffix.lower() != ".csv":
+        raise InputError(f"{config.out}: with --dataset, --out must be a .csv file")
+    ds = BopDataset(config.dataset, config.split)
+    has_depth = any(ds.has_depth(t.scene_id, t.im_id) for t in ds.targets()[:1])
+    name = method_name(config, has_depth)
+    preset = get_preset(name)
+    models = find_models(config)
+    catalog = load_catalog(models, True, name)
+    est = make_estimator(name, config, catalog)
+    print(f"predict --method {name} on {config.dataset} ({preset.description})")
+    with Progress(TextColumn("predict"), BarColumn(), MofNCompleteColumn(), TextColumn("images"),
+                  TimeElapsedColumn(), transient=False) as bar:
+        task = bar.add_task("predict", total=None)
+        rows, times = predict_dataset(est, config.dataset, split=config.split, catalog=catalog,
+                                      needs_depth=preset.needs_depth,
+                                      progress=lambda d, t: bar.update(task, completed=d, total=t))
+    rows = [r for r in rows if r.score >= config.min_score]
+    write_results_csv(config.out, rows)
+    if times:
+        keys = [k for k in times[0] if "." not in k]
+        mean = {k: 1000 * float(np.mean([t.get(k, 0.0) for t in times])) for k in keys}
+        print("mean ms per image: " + ", ".join(f"{k} {v:.0f}" for k, v in mean.items()))
+    print(f"wrote {len(rows)} estimates for {len(times)} images to {config.out}")
+    return 0
 
 
 def main(config: Config) -> int:
-    import json
     import time
 
-    import numpy as np
-    import torch
-
-    from partpose.data.io import read_image, write_image_atomic, write_json_atomic
+    from partpose.data.io import write_image_atomic, write_json_atomic
     from partpose.errors import InputError
-    from partpose.estimators.keypoint import DEFAULT_WEIGHTS, KeypointPoseEstimator, VotingConfig
+    from partpose.estimators.pipeline import get_preset
 
-    if bool(config.dataset) == bool(config.image):
+    if (config.dataset is None) == (config.image is None):
         raise InputError("give exactly one of --dataset DIR or --image IMG")
-    if config.method == "registration":
-        return _registration(config)
-    torch.set_num_threads(max(int(config.threads), 1))
-    if config.method == "dense":
-        from partpose.estimators.dense import DEFAULT_DENSE_WEIGHTS, DenseConfig, DensePoseEstimator
-
-        weights = Path(config.weights) if config.weights else DEFAULT_DENSE_WEIGHTS
-        est = DensePoseEstimator.from_weights(weights, config.detector_weights or None,
-                                              DenseConfig(pose=config.dense_pose))
-        keypoints = est.detector.keypoints
-    else:
-        weights = Path(config.weights) if config.weights else DEFAULT_WEIGHTS
-        est = KeypointPoseEstimator.from_weights(weights, VotingConfig(pnp=config.pnp))
-        keypoints = est.keypoints
-
-    if config.dataset:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        from partpose.data.results import write_results_csv
-        from partpose.train.deveval import predict_dataset
-
-        out = Path(config.out)
-        if out.suffix.lower() != ".csv":
-            raise InputError(f"{out}: with --dataset, --out must be a .csv file")
-        with Progress(TextColumn("predict"), BarColumn(), MofNCompleteColumn(), TextColumn("images"),
-                      TimeElapsedColumn(), transient=False) as bar:
-            task = bar.add_task("predict", total=None)
-            rows, times = predict_dataset(est, config.dataset, split=config.split,
-                                          progress=lambda d, t: bar.update(task, completed=d, total=t))
-        rows = [r for r in rows if r.score >= config.min_score]
-        write_results_csv(out, rows)
-        if times:
-            mean = {k: 1000 * float(np.mean([t.get(k, 0.0) for t in times])) for k in times[0]}
-            print("mean ms per image: " + ", ".join(f"{k} {v:.0f}" for k, v in mean.items()))
-        print(f"wrote {len(rows)} estimates for {len(times)} images to {out}")
-        return 0
-
-    from partpose.data.catalog import Catalog
-    from partpose.estimators.base import Observation
-    from partpose.geometry.camera import Camera
-
-    image = read_image(config.image, "color")
-    if config.camera:
-        camera = Camera.from_json(config.camera)
-    else:  # an image inside a BOP scene folder: its scene_camera.json entry
-        camera = _bop_camera(Path(config.image), image)
-        if camera is None:
-            raise InputError("--image needs --camera CAMERA.json (or an image inside a BOP scene folder)")
-    if (camera.width, camera.height) != (image.shape[1], image.shape[0]):
-        sx, sy = image.shape[1] / camera.width, image.shape[0] / camera.height
-        if abs(sx - sy) > 1e-3:
-            raise InputError(f"{config.image} is {image.shape[1]}x{image.shape[0]} but the camera is "
-                             f"{camera.width}x{camera.height} (different aspect)")
-        camera = camera.scaled(sx, sy)
+    if config.dataset is not None:
+        return _dataset(config)
+    obs, depth_path = load_observation(config)
+    name = method_name(config, obs.has_depth)
+    preset = get_preset(name)
+    if preset.needs_depth and not obs.has_depth:
+        raise InputError(f"--method {name} needs depth: pass --depth DEPTH.png")
+    models = find_models(config)
+    catalog = load_catalog(models, preset.needs_depth, name)
+    est = make_estimator(name, config, catalog)
     t0 = time.perf_counter()
-    res = est.estimate(Observation(image, camera))
+    res = est.estimate(obs, catalog).filter(config.min_score)
     dt = time.perf_counter() - t0
-    keep = [i for i in range(len(res)) if res.scores[i] >= config.min_score]
-    for name in ("poses", "obj_ids", "scores", "extras"):
-        setattr(res, name, [getattr(res, name)[i] for i in keep])
-    out = Path(config.out)
+    out = config.out
     out.mkdir(parents=True, exist_ok=True)
-    catalog = None
-    models = Path(config.models) if config.models else None
-    if models is None:
-        for cand in (Path(config.image).resolve().parents[3] / "models" if len(Path(config.image).resolve().parents) > 3
-                     else None, Path(__file__).resolve().parents[4] / "shared" / "data" / "lmo" / "models"):
-            if cand is not None and cand.is_dir():
-                models = cand
-                break
-    if models is not None and models.is_dir():
-        try:
-            catalog = Catalog.from_dir(models)
-        except InputError:
-            catalog = None
-    doc = {"image": str(config.image), "camera": camera.to_dict(), "weights": str(weights), "time_s": dt,
-           "timings_s": res.timings,
-           "poses": [{"obj_id": int(o), "score": float(s), "cam_from_obj": p.to_list16(),
-                      "R": p.R.reshape(-1).tolist(), "t_mm": p.t.tolist(),
-                      **({"keypoints_2d": np.asarray(e["keypoints_2d"]).tolist()} if "keypoints_2d" in e else {}),
-                      **({"box": list(e["box"])} if "box" in e else {})}
-                     for o, p, s, e in zip(res.obj_ids, res.poses, res.scores, res.extras)]}
+    doc = poses_document(res, image=config.image, depth=depth_path, camera=obs.camera, method=name, time_s=dt,
+                         models=models, min_score=config.min_score)
     write_json_atomic(out / "poses.json", doc)
-    write_image_atomic(out / "overlay.png", _draw_overlay(image, res, camera, catalog, keypoints))
-    print(json.dumps({"n_poses": len(res), "time_ms": round(1000 * dt, 1), "out": str(out)}))
-    for o, p, s in sorted(zip(res.obj_ids, res.poses, res.scores), key=lambda x: -x[2]):
-        print(f"  obj {o:3d}  score {s:.3f}  t_mm {np.round(p.t, 1).tolist()}")
+    write_image_atomic(out / "overlay.png", draw_overlay(obs.image, res, obs.camera, catalog))
+    print_table(doc)
+    print(f"wrote {out / 'poses.json'} and {out / 'overlay.png'}")
     return 0

@@ -1,4 +1,5 @@
-"""OA-Pose-style dense-correspondence estimator (seed 003).
+"""Dense-correspondence estimator after OA-Pose ("Occlusion-aware amodal 6D object pose estimation") and
+GDR-Net's Patch-PnP ("GDR-Net: Geometry-Guided Direct Regression Network for Monocular 6D Object Pose Estimation").
 
 detections (the keypoint network's instance masks, or boxes given by the caller) -> square zoomed-in crops ->
 :class:`partpose.models.dense.DenseCorrNet` -> pose by either
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from partpose.estimators.base import Observation, PoseEstimates
+from partpose.estimators.base import Detection2D, Observation, PoseEstimates
 from partpose.geometry.pose import Pose
 
 #: Dense weights shipped beside the keypoint model (8 LM-O objects, trained on partpose renders only).
@@ -67,10 +68,13 @@ def dense_pnp(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, reproj_px: float, 
 
 
 class DensePoseEstimator:
-    """``estimate(observation, catalog=None, detections=None) -> PoseEstimates``.
+    """A ``PoseEstimator``: ``estimate(observation, catalog=None, detections=None) -> PoseEstimates``.
 
-    ``detector``: anything with ``detect(observation, catalog) -> [{"obj_id", "box", "score"}]`` (the keypoint
-    estimator); ``detections`` passed to :meth:`estimate` replace it (boxes from another detector or the user)."""
+    ``detector``: a ``base.Detector`` (``detect(observation, catalog) -> list[Detection2D]``, e.g. the keypoint
+    estimator); ``detections`` passed to :meth:`estimate` replace it (boxes from another detector or the user).
+    Each estimate's ``extras``: ``source`` ``"dense"``, ``box`` the square crop (cx, cy, side) px, ``det_box_xywh``."""
+
+    source = "dense"
 
     def __init__(self, model, detector=None, config: DenseConfig | None = None):
         self.model = model.eval()
@@ -101,44 +105,46 @@ class DensePoseEstimator:
         return torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).float()
 
     @torch.no_grad()
-    def network(self, image: np.ndarray, camera, dets: list[dict]) -> tuple[dict, torch.Tensor, torch.Tensor,
-                                                                             torch.Tensor]:
+    def network(self, image: np.ndarray, camera, dets: list[Detection2D]) -> tuple[dict, torch.Tensor, torch.Tensor,
+                                                                                  torch.Tensor]:
         m = self.model
-        boxes = [crop_box(d["box"], m.config.pad_scale) for d in dets]
+        boxes = [crop_box(d.box_xyxy, m.config.pad_scale) for d in dets]
         dev = self.device
         x = self.crops(image, boxes).to(dev)
-        oi = torch.tensor([m.index_of(d["obj_id"]) for d in dets], device=dev)
+        oi = torch.tensor([m.index_of(d.obj_id) for d in dets], device=dev)
         box = torch.tensor(boxes, dtype=torch.float32, device=dev)
         K = torch.as_tensor(np.asarray(camera.K, np.float32), device=dev).expand(len(dets), 3, 3)
         return m(x, oi, box, K), oi, box, K
 
     @torch.no_grad()
-    def estimate(self, observation: Observation, catalog=None, detections: list[dict] | None = None) -> PoseEstimates:
+    def estimate(self, observation: Observation, catalog=None,
+                 detections: list[Detection2D] | None = None) -> PoseEstimates:
         from partpose.models.dense import cell_pixels
 
         c = self.config
         t0 = time.perf_counter()
         cam = observation.camera
+        image = observation.require_rgb("the dense estimator")
         if detections is None:
             if self.detector is None:
                 from partpose.errors import InputError
 
-                raise InputError("the dense estimator needs a detector or detections=[{obj_id, box, score}]")
+                raise InputError("the dense estimator needs a detector or detections (a list of Detection2D)")
             detections = self.detector.detect(observation, catalog)
         known = set(self.model.obj_ids)
-        dets = [d for d in detections if int(d["obj_id"]) in known and (catalog is None or d["obj_id"] in catalog)]
+        dets = [d for d in detections if d.obj_id in known and (catalog is None or d.obj_id in catalog)]
         per: dict[int, int] = {}
         kept = []
-        for d in sorted(dets, key=lambda d: -float(d.get("score", 1.0))):
-            per[d["obj_id"]] = per.get(d["obj_id"], 0) + 1
-            if per[d["obj_id"]] <= c.max_detections:
+        for d in sorted(dets, key=lambda d: -d.score):
+            per[d.obj_id] = per.get(d.obj_id, 0) + 1
+            if per[d.obj_id] <= c.max_detections:
                 kept.append(d)
         res = PoseEstimates()
         t1 = time.perf_counter()
         if not kept:
             res.timings = {"detect": t1 - t0, "network": 0.0, "pose": 0.0, "total": t1 - t0}
             return res
-        out, oi, box, K = self.network(observation.image, cam, kept)
+        out, oi, box, K = self.network(image, cam, kept)
         t2 = time.perf_counter()
         m = self.model
         n = m.config.out_size
@@ -153,9 +159,10 @@ class DensePoseEstimator:
             sel = pa[b] > c.mask_thresh
             vis = pv[b] > c.mask_thresh
             mask_conf = float(pv[b][vis].mean()) if vis.any() else 0.0
-            det_score = float(d.get("score", 1.0))
-            extra = {"box": tuple(float(v) for v in box[b].tolist()), "n_cells": int(sel.sum()),
-                     "mask_conf": mask_conf, "det_score": det_score}
+            det_score = d.score
+            extra = {"source": self.source, "box": tuple(float(v) for v in box[b].tolist()),
+                     "det_box_xywh": d.box_xywh, "n_cells": int(sel.sum()), "mask_conf": mask_conf,
+                     "det_score": det_score}
             if c.pose == "patch":
                 pose = Pose(Rp[b].astype(np.float64), tp[b].astype(np.float64))
                 score = det_score * mask_conf
@@ -172,10 +179,7 @@ class DensePoseEstimator:
                 extra["pnp_inliers"] = int(len(inl))
             else:
                 raise ValueError(f"unknown pose mode {c.pose!r}: pnp or patch")
-            res.poses.append(pose)
-            res.obj_ids.append(int(d["obj_id"]))
-            res.scores.append(float(score))
-            res.extras.append(extra)
+            res.append(d.obj_id, pose, score, extra)
         res.timings = {"detect": t1 - t0, "network": t2 - t1, "pose": time.perf_counter() - t2,
                        "total": time.perf_counter() - t0}
         return res

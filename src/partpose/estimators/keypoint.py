@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from partpose.estimators.base import Observation, PoseEstimates
+from partpose.estimators.base import Detection2D, Observation, PoseEstimates
 from partpose.estimators.pnp import solve_pnp
 from partpose.estimators.voting import ransac_vote, separate_instances
 
@@ -32,6 +32,12 @@ class VotingConfig:
     seed: int = 0
 
 
+def object_generator(device, seed: int, obj_id: int, k: int = 0) -> torch.Generator:
+    """A torch generator seeded by (seed, obj_id, instance k): an object's result does not depend on which other
+    objects the catalog asks for."""
+    return torch.Generator(device=device).manual_seed(int(seed) * 1_000_003 + int(obj_id) * 101 + int(k))
+
+
 def preprocess(image: np.ndarray, scale: float, multiple: int = 32) -> tuple[torch.Tensor, tuple[int, int]]:
     """(H, W, 3) uint8 -> (1, 3, h', w') float tensor resized by ``scale`` and zero-padded; also (h, w) unpadded."""
     import cv2
@@ -47,11 +53,14 @@ def preprocess(image: np.ndarray, scale: float, multiple: int = 32) -> tuple[tor
 
 
 class KeypointPoseEstimator:
-    """``estimate(observation, catalog=None) -> PoseEstimates`` for every object the network knows.
+    """A ``PoseEstimator`` and a ``Detector``: ``estimate(observation, catalog=None, detections=None)`` for every
+    object the network knows; ``detect(observation, catalog=None) -> list[Detection2D]``.
 
-    The network's keypoints (stored in the weights) define the object frame; ``catalog`` is accepted for the
-    common interface and used to restrict the objects reported (ids not in the catalog are skipped).
+    The network's keypoints (stored in the weights) define the object frame; ``catalog`` restricts the objects
+    reported (ids not in the catalog are skipped). Each estimate's ``extras['source']`` is ``"keypoint"``.
     """
+
+    source = "keypoint"
 
     def __init__(self, model, keypoints: dict[int, np.ndarray], voting: VotingConfig | None = None,
                  num_threads: int | None = None):
@@ -89,7 +98,6 @@ class KeypointPoseEstimator:
         """Network outputs -> instances ``(class index, obj_id, pixels (N, 2) full-res, dirs (K, N, 2), probs (N,))``
         separated by their voted centres (at most ``max_instances`` per object)."""
         vc = self.voting
-        gen = torch.Generator(device=probs.device).manual_seed(vc.seed)
         stride = self.model.config.out_stride
         conf, label = probs.max(0)
         H, W = camera.height, camera.width
@@ -108,6 +116,7 @@ class KeypointPoseEstimator:
             pix = torch.stack([u, v], 1)[inside]
             d = vec[ci][:, :, ys, xs].permute(0, 2, 1)[:, inside]  # (K, N, 2)
             p = conf[ys, xs][inside]
+            gen = object_generator(probs.device, vc.seed, oid)
             groups = separate_instances(pix, d[-1], max_instances=vc.max_instances, min_pixels=vc.min_pixels,
                                         n_hyp=vc.n_hyp, cos_thresh=vc.cos_thresh, generator=gen)
             for g in groups:
@@ -117,15 +126,15 @@ class KeypointPoseEstimator:
         return found
 
     @torch.no_grad()
-    def detect(self, observation: Observation, catalog=None) -> list[dict]:
-        """2D detections from the instance masks: ``{"obj_id", "box": (x0, y0, x1, y1) px, "score", "n_pixels"}``.
+    def detect(self, observation: Observation, catalog=None) -> list[Detection2D]:
+        """2D detections from the instance masks (``extras['n_pixels']``: the blob's output cells).
 
         The class map on real images has scattered false-positive cells, so the box is that of the instance's
         8-connected blob (on the output grid, each cell ``stride / input_scale`` pixels wide) with the largest
         probability mass, not of all its pixels; score = that blob's mean probability."""
         import cv2
 
-        probs, vec, scale = self.network(observation.image)
+        probs, vec, scale = self.network(observation.require_rgb("the keypoint network"))
         cell = self.model.config.out_stride / scale
         cam = observation.camera
         gh, gw = int(np.ceil(cam.height / cell)), int(np.ceil(cam.width / cell))
@@ -143,27 +152,27 @@ class KeypointPoseEstimator:
             k = int(np.argmax(mass))
             sel = comp == k
             lo, hi = P[sel].min(0) - cell / 2, P[sel].max(0) + cell / 2
-            dets.append({"obj_id": int(oid), "box": (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),
-                         "score": float(pr[sel].mean()), "n_pixels": int(sel.sum())})
+            dets.append(Detection2D.from_xyxy(int(oid), (lo[0], lo[1], hi[0], hi[1]), float(pr[sel].mean()),
+                                              n_pixels=int(sel.sum()), source=self.source))
         return dets
 
-    def instances_in_boxes(self, probs, vec, scale: float, detections: list[dict]) -> list:
-        """Like :meth:`instances`, but one instance per given detection ``{"obj_id", "box": (x0, y0, x1, y1)}``:
-        the object's class pixels inside the box (boxes from another detector, or oracle boxes in ablations)."""
+    def instances_in_boxes(self, probs, vec, scale: float, detections: list[Detection2D]) -> list:
+        """Like :meth:`instances`, but one instance per given detection: the object's class pixels inside its box
+        (boxes from another detector, or oracle boxes in ablations)."""
         vc = self.voting
-        gen = torch.Generator(device=probs.device).manual_seed(vc.seed)
         stride = self.model.config.out_stride
         conf, label = probs.max(0)
         found = []
-        for d in detections:
-            oid = int(d["obj_id"])
+        for k, d in enumerate(detections):
+            oid = d.obj_id
+            gen = object_generator(probs.device, vc.seed, oid, k)
             if oid not in self.model.obj_ids:
                 continue
             ci = self.model.obj_ids.index(oid)
             ys, xs = ((label == ci + 1) & (conf >= vc.min_prob)).nonzero(as_tuple=True)
             u = ((xs.float() * stride + (stride - 1) / 2) + 0.5) / scale - 0.5
             v = ((ys.float() * stride + (stride - 1) / 2) + 0.5) / scale - 0.5
-            x0, y0, x1, y1 = (float(b) for b in d["box"])
+            x0, y0, x1, y1 = d.box_xyxy
             inside = (u >= x0) & (u <= x1) & (v >= y0) & (v <= y1)
             if int(inside.sum()) < vc.min_pixels:
                 continue
@@ -175,23 +184,26 @@ class KeypointPoseEstimator:
         return found
 
     @torch.no_grad()
-    def estimate(self, observation: Observation, catalog=None, detections: list[dict] | None = None) -> PoseEstimates:
-        """``detections`` (optional): boxes ``{"obj_id", "box"}`` replacing the network's instance separation."""
+    def estimate(self, observation: Observation, catalog=None,
+                 detections: list[Detection2D] | None = None) -> PoseEstimates:
+        """``detections`` (optional): boxes replacing the network's instance separation (one instance each)."""
         t0 = time.perf_counter()
-        probs, vec, scale = self.network(observation.image)
+        probs, vec, scale = self.network(observation.require_rgb("the keypoint estimator"))
         t1 = time.perf_counter()
         res = PoseEstimates()
         vc = self.voting
-        gen = torch.Generator(device=probs.device).manual_seed(vc.seed)
         cam = observation.camera
         if detections is None:
             found = self.instances(probs, vec, scale, cam, catalog)
         else:
             found = self.instances_in_boxes(probs, vec, scale, [d for d in detections if catalog is None
-                                                                or d["obj_id"] in catalog])
+                                                                or d.obj_id in catalog])
         t2 = time.perf_counter()
         t_vote = t_pnp = 0.0
+        seen: dict[int, int] = {}
         for _ci, oid, pix, d, p in found:
+            seen[oid] = seen.get(oid, -1) + 1
+            gen = object_generator(probs.device, vc.seed + 1, oid, seen[oid])
             ta = time.perf_counter()
             r = ransac_vote(pix, d, n_hyp=vc.n_hyp, cos_thresh=vc.cos_thresh, generator=gen)
             mean, cov = r.mean.cpu().numpy().astype(np.float64), r.cov.cpu().numpy().astype(np.float64)
@@ -206,12 +218,10 @@ class KeypointPoseEstimator:
             mask_conf = float(p.mean())
             n_inl = len(info["inliers"]) / len(mean)
             score = mask_conf * inlier_ratio * n_inl
-            res.poses.append(pose)
-            res.obj_ids.append(int(oid))
-            res.scores.append(float(score))
-            res.extras.append({"keypoints_2d": mean, "keypoint_cov": cov, "inlier_ratio": r.inlier_ratio.cpu().numpy(),
-                               "mask_conf": mask_conf, "n_pixels": int(pix.shape[0]), "pnp_inliers": info["inliers"],
-                               "reproj_px": info["reproj_px"]})
+            res.append(oid, pose, score, {"source": self.source, "keypoints_2d": mean, "keypoint_cov": cov,
+                                          "inlier_ratio": r.inlier_ratio.cpu().numpy(), "mask_conf": mask_conf,
+                                          "n_pixels": int(pix.shape[0]), "pnp_inliers": info["inliers"],
+                                          "reproj_px": info["reproj_px"]})
         res.timings = {"network": t1 - t0, "instances": t2 - t1, "voting": t_vote, "pnp": t_pnp,
                        "total": time.perf_counter() - t0}
         return res

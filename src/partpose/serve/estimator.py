@@ -1,13 +1,10 @@
-"""The small estimator protocol the service is written against, so that any estimator plugs in.
+"""What the service serves: a ``base.PoseEstimator`` (``estimate(observation, catalog, detections=None) ->
+PoseEstimates``), normally a preset pipeline.
 
-An estimator is any object with ``estimate(observation, catalog)`` returning something with ``poses``
-(list of ``Pose`` cam_from_obj, mm), ``obj_ids`` and ``scores`` (the ``PoseEstimates`` of
-``partpose.estimators``); ``extras`` is ignored here. Optional hooks: ``warmup(catalog)`` (called once at start
-instead of the default dummy call), ``make_observation(rgb, depth, camera)`` (when the estimator wants its own
-observation type) and ``name``.
-
-``load_estimator("package.module:Factory")`` or ``load_estimator("path/to/file.py:Factory")`` builds one from a
-spec; ``Factory`` is called with ``catalog=`` when it accepts it, else with no argument.
+``load_estimator(spec, catalog)``: ``spec`` is ``"auto"`` (as ``partpose predict``: ``rgbd-registration`` for a
+request with depth, ``rgb-dense`` without), a preset name (``partpose.estimators.pipeline.list_presets()``), or
+``"package.module:Factory"`` / ``"path/to/file.py:Factory"`` -- ``Factory`` is called with ``catalog=`` when it
+accepts it, else with no argument, and must return a ``PoseEstimator``.
 """
 
 from __future__ import annotations
@@ -15,99 +12,41 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import inspect
-import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
-
-import numpy as np
 
 from partpose.errors import InputError
-from partpose.geometry.camera import Camera
+from partpose.estimators.base import Detection2D, Observation, PoseEstimates, PoseEstimator
 from partpose.geometry.pose import Pose
-
-#: Tried in order by ``load_estimator("auto")``: the shipped monocular keypoint estimator.
-DEFAULT_ESTIMATOR_SPECS = ("partpose.estimators.keypoint:KeypointPoseEstimator.from_weights",)
-
-
-@dataclass(frozen=True, eq=False)
-class _FallbackObservation:
-    """Same fields as ``partpose.estimators.base.Observation``, used only where that module is missing."""
-
-    image: np.ndarray
-    camera: Camera
-    depth: np.ndarray | None = None
-
-
-def observation_type():
-    try:
-        from partpose.estimators.base import Observation
-
-        return Observation
-    except ImportError:
-        return _FallbackObservation
-
-
-@runtime_checkable
-class Estimator(Protocol):
-    def estimate(self, observation: Any, catalog: Any) -> Any: ...
 
 
 @dataclass(frozen=True, eq=False)
 class Detection:
+    """One pose in a service answer: ``obj_id``, ``score``, ``cam_from_obj`` (mm)."""
+
     obj_id: int
     score: float
     cam_from_obj: Pose
+
+
+class ByModality:
+    """A ``PoseEstimator`` that runs ``with_depth`` on observations with depth and ``rgb_only`` on the others."""
+
+    def __init__(self, with_depth: PoseEstimator, rgb_only: PoseEstimator, name: str = "auto"):
+        self.with_depth, self.rgb_only, self.name = with_depth, rgb_only, name
+
+    def estimate(self, observation: Observation, catalog=None,
+                 detections: list[Detection2D] | None = None) -> PoseEstimates:
+        est = self.with_depth if observation.has_depth else self.rgb_only
+        return est.estimate(observation, catalog, detections)
 
 
 def estimator_name(est) -> str:
     return str(getattr(est, "name", None) or type(est).__name__)
 
 
-def make_observation(est, rgb: np.ndarray, depth: np.ndarray | None, camera: Camera):
-    hook = getattr(est, "make_observation", None)
-    if callable(hook):
-        return hook(rgb, depth, camera)
-    return observation_type()(image=rgb, camera=camera, depth=depth)
-
-
-def normalize_estimates(result, catalog=None) -> list[Detection]:
-    """``PoseEstimates``-like (``poses``, ``obj_ids``, ``scores``) or a list of such per-detection objects ->
-    finite ``Detection`` list sorted by score (best first). Non-finite poses/scores are dropped."""
-    if result is None:
-        return []
-    if hasattr(result, "poses"):
-        poses = list(result.poses)
-        ids = list(getattr(result, "obj_ids", [0] * len(poses)))
-        scores = getattr(result, "scores", None)
-        scores = [1.0] * len(poses) if scores is None else list(np.asarray(scores, dtype=np.float64).reshape(-1))
-        items = zip(ids, scores, poses, strict=False)
-    else:  # iterable of objects/dicts with obj_id, score, cam_from_obj
-        items = []
-        for d in result:
-            get = d.get if isinstance(d, dict) else lambda k, _d=d: getattr(_d, k)
-            items.append((get("obj_id"), get("score"), get("cam_from_obj")))
-    out = []
-    for oid, score, pose in items:
-        if pose is None:
-            continue
-        if not isinstance(pose, Pose):
-            try:
-                pose = Pose.from_matrix(np.asarray(pose, dtype=np.float64))
-            except InputError:
-                continue
-        score = float(score)
-        if not math.isfinite(score):
-            continue
-        out.append(Detection(int(oid), score, pose))
-    out.sort(key=lambda d: -d.score)
-    return out
-
-
 def _load_attr(spec: str):
-    if ":" not in spec:
-        raise InputError(f"estimator spec {spec!r} must look like 'package.module:Name' or 'file.py:Name'")
     mod_name, attr = spec.rsplit(":", 1)
     if mod_name.endswith(".py"):
         path = Path(mod_name)
@@ -132,18 +71,21 @@ def _load_attr(spec: str):
     return obj
 
 
-def load_estimator(spec: str = "auto", catalog=None):
-    """Build the estimator named by ``spec`` (see module doc); ``"auto"`` = the shipped keypoint estimator."""
+def load_estimator(spec: str = "auto", catalog=None, threads: int | None = None) -> PoseEstimator:
+    """Build the estimator named by ``spec`` (see the module doc)."""
+    from partpose.estimators.pipeline import default_preset, list_presets, make_pipeline
+
     if spec == "auto":
-        errors = []
-        for s in DEFAULT_ESTIMATOR_SPECS:
-            try:
-                return load_estimator(s, catalog)
-            except Exception as e:  # missing module or weights: report them all
-                errors.append(f"{s}: {type(e).__name__}: {e}")
-        raise InputError("no default estimator available (" + "; ".join(errors) + "); pass --estimator MODULE:NAME")
+        return ByModality(make_pipeline(default_preset(True), catalog, threads=threads),
+                          make_pipeline(default_preset(False), catalog, threads=threads),
+                          name=f"auto ({default_preset(True)} with depth, else {default_preset(False)})")
+    if ":" not in spec:
+        if spec in list_presets():
+            return make_pipeline(spec, catalog, threads=threads)
+        raise InputError(f"estimator {spec!r}: not a preset ({', '.join(list_presets())}) nor "
+                         "'package.module:Name' / 'file.py:Name'")
     factory = _load_attr(spec)
-    if not callable(factory):
+    if not callable(factory) or isinstance(factory, PoseEstimator):
         est = factory
     else:
         try:
@@ -151,6 +93,6 @@ def load_estimator(spec: str = "auto", catalog=None):
         except (TypeError, ValueError):
             params = {}
         est = factory(catalog=catalog) if "catalog" in params else factory()
-    if not callable(getattr(est, "estimate", None)):
-        raise InputError(f"{spec}: {type(est).__name__} has no estimate(observation, catalog) method")
+    if not isinstance(est, PoseEstimator):
+        raise InputError(f"{spec}: {type(est).__name__} has no estimate(observation, catalog, detections=None) method")
     return est

@@ -15,9 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from partpose.errors import InputError
+from partpose.estimators.base import Observation, PoseEstimates, PoseEstimator
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
-from partpose.serve.estimator import Detection, estimator_name, make_observation, normalize_estimates
+from partpose.serve.estimator import Detection, estimator_name
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8\xff"
@@ -157,12 +158,21 @@ def decode_depth(data: bytes, limits: Limits, scale: float) -> np.ndarray:
     return d.astype(np.float32) * np.float32(scale)
 
 
+def answer_poses(est: PoseEstimates, max_poses: int) -> list[Detection]:
+    """The estimates with a finite pose and score, best first, at most ``max_poses``."""
+    if not isinstance(est, PoseEstimates):
+        raise TypeError(f"the estimator returned {type(est).__name__}, not base.PoseEstimates")
+    ok = [i for i in range(len(est)) if math.isfinite(est.scores[i]) and np.isfinite(est.poses[i].matrix).all()]
+    ok.sort(key=lambda i: -est.scores[i])
+    return [Detection(est.obj_ids[i], float(est.scores[i]), est.poses[i]) for i in ok[:max_poses]]
+
+
 # ------------------------------------------------------------------------------------------------ service
 @dataclass
 class PoseService:
-    """Holds the estimator (loaded once), the catalog and the optional robot cell."""
+    """Holds the estimator (a ``base.PoseEstimator``, loaded once), the catalog and the optional robot cell."""
 
-    estimator: object
+    estimator: PoseEstimator
     catalog: object
     cell: object | None = None
     limits: Limits = field(default_factory=Limits)
@@ -173,20 +183,19 @@ class PoseService:
     def name(self) -> str:
         return estimator_name(self.estimator)
 
+    def __post_init__(self):
+        if not isinstance(self.estimator, PoseEstimator):
+            raise TypeError(f"{type(self.estimator).__name__} is not a base.PoseEstimator (no estimate method)")
+
     def warmup(self) -> float:
-        """Run the estimator once (its own ``warmup`` hook if any) so the first request pays no lazy-load cost."""
+        """Run the estimator once on a blank RGB frame so the first request pays no lazy-load cost (weights)."""
         with self._warm_lock:
             t0 = time.perf_counter()
-            hook = getattr(self.estimator, "warmup", None)
-            if callable(hook):
-                hook(self.catalog)
-            else:
-                cam = Camera(np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]]), 640, 480)
-                rgb = np.full((480, 640, 3), 127, np.uint8)
-                try:
-                    self.estimator.estimate(make_observation(self.estimator, rgb, None, cam), self.catalog)
-                except InputError:
-                    pass  # an estimator may refuse a blank image; the weights are loaded all the same
+            cam = Camera(np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]]), 640, 480)
+            try:
+                self.estimator.estimate(Observation(np.full((480, 640, 3), 127, np.uint8), cam), self.catalog)
+            except InputError:
+                pass  # an estimator may refuse a blank image (or one without depth); its weights are loaded
             self.warm = True
             return (time.perf_counter() - t0) * 1000
 
@@ -212,14 +221,14 @@ class PoseService:
             if depth_mm.shape != (h, w):
                 raise RequestError(f"depth is {depth_mm.shape[1]}x{depth_mm.shape[0]} but the image is {w}x{h}", 422)
         t1 = time.perf_counter()
-        obs = make_observation(self.estimator, rgb, depth_mm, camera)
         try:
-            raw = self.estimator.estimate(obs, self.catalog)
+            obs = Observation(rgb, camera, depth_mm)
+            est = self.estimator.estimate(obs, self.catalog)
         except RequestError:
             raise
         except InputError as e:
             raise RequestError(f"estimator refused the input: {e}", 422) from None
-        dets = normalize_estimates(raw)[: self.limits.max_detections]
+        dets = answer_poses(est, self.limits.max_detections)
         t2 = time.perf_counter()
         grasps = None
         if self.cell is not None:

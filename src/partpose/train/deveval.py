@@ -1,27 +1,19 @@
 """Development evaluation used during training: ADD(-S) recall at 0.1 d on a BOP dataset (e.g. the 40 LM-O test
-images). Simple and self-contained (the official BOP scores come from ``partpose eval``). Never trains on it."""
+images). Images run through the one dataset runner (``estimators.runner.predict_dataset``, re-exported here); errors come
+from ``eval.pose_error``; the official BOP scores come from ``partpose eval``. Never trains on it."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from partpose.estimators.base import Detection2D
+from partpose.estimators.runner import predict_dataset
 from partpose.geometry.pose import Pose
 
-
-def add_error(pose_est: Pose, pose_gt: Pose, pts: np.ndarray) -> float:
-    return float(np.linalg.norm(pose_est.apply(pts) - pose_gt.apply(pts), axis=1).mean())
+__all__ = ["add_recall", "gt_detections", "pose_error", "predict_dataset", "proj2d_error"]
 
 
-def adi_error(pose_est: Pose, pose_gt: Pose, pts: np.ndarray) -> float:
-    from scipy.spatial import cKDTree
-
-    e = pose_est.apply(pts)
-    g = pose_gt.apply(pts)
-    d, _ = cKDTree(e).query(g, k=1)
-    return float(d.mean())
-
-
-def gt_detections(ds, scene_id: int, im_id: int, min_visib: float = 0.1) -> list[dict]:
+def gt_detections(ds, scene_id: int, im_id: int, min_visib: float = 0.1) -> list[Detection2D]:
     """Oracle 2D detections from the GT: the visible box (``bbox_visib``) of every instance with ``visib_fract >=
     min_visib``, score 1. For ablations that isolate the pose stage from detection (never for reported results
     without saying so)."""
@@ -30,43 +22,17 @@ def gt_detections(ds, scene_id: int, im_id: int, min_visib: float = 0.1) -> list
         info = g.info or {}
         x, y, w, h = info.get("bbox_visib", (0, 0, 0, 0))
         if w > 0 and h > 0 and float(info.get("visib_fract", 1.0)) >= min_visib:
-            out.append({"obj_id": g.obj_id, "box": (x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5), "score": 1.0})
+            out.append(Detection2D(g.obj_id, (x - 0.5, y - 0.5, w, h), 1.0, extras={"source": "gt"}))
     return out
 
 
-def predict_dataset(estimator, root, split: str = "test", targets_only: bool = True, progress=None,
-                    detections=None):
-    """Run ``estimator`` on every image with a target -> list of ``PoseResult`` (BOP CSV rows) and timings.
-    ``detections``: optional ``f(dataset, scene_id, im_id) -> [{obj_id, box, score}]`` passed to the estimator."""
-    import time
+def pose_error(pose_est: Pose, pose_gt: Pose, pts: np.ndarray, symmetric: bool) -> float:
+    """ADD (or ADD-S / ADI for a symmetric object) of two poses over model points ``pts`` (N, 3) mm -> mm
+    (``eval.pose_error``, Hinterstoisser et al., "Model based training, detection and pose estimation of
+    texture-less 3D objects in heavily cluttered scenes")."""
+    from partpose.eval.pose_error import add, adi
 
-    from partpose.data.bop import BopDataset
-    from partpose.data.results import PoseResult
-    from partpose.estimators.base import Observation
-
-    ds = BopDataset(root, split)
-    targets = ds.targets()
-    wanted: dict[tuple[int, int], dict[int, int]] = {}
-    for t in targets:
-        wanted.setdefault((t.scene_id, t.im_id), {})[t.obj_id] = t.inst_count
-    rows = []
-    times = []
-    for n, (sid, im) in enumerate(sorted(wanted)):
-        obs = Observation(ds.rgb(sid, im), ds.camera(sid, im))
-        t0 = time.perf_counter()
-        est = estimator.estimate(obs) if detections is None else estimator.estimate(
-            obs, detections=detections(ds, sid, im))
-        dt = time.perf_counter() - t0
-        times.append(est.timings)
-        order = np.argsort(-np.asarray(est.scores)) if len(est) else []
-        for i in order:
-            oid = est.obj_ids[i]
-            if targets_only and oid not in wanted[(sid, im)]:
-                continue
-            rows.append(PoseResult(sid, im, oid, float(est.scores[i]), est.poses[i], dt))
-        if progress is not None:
-            progress(n + 1, len(wanted))
-    return rows, times
+    return (adi if symmetric else add)(pose_est.R, pose_est.t, pose_gt.R, pose_gt.t, pts)
 
 
 def add_recall(rows, root, split: str = "test", threshold: float = 0.1, n_points: int = 2000) -> dict:
@@ -102,7 +68,7 @@ def add_recall(rows, root, split: str = "test", threshold: float = 0.1, n_points
                 proj.setdefault(oid, []).append(float("inf"))
                 adds.setdefault(oid, []).append(float("inf"))
                 continue
-            err = min((adi_error if sym else add_error)(e.cam_from_obj, g.cam_from_obj, pts[oid]) for e in ests)
+            err = min(pose_error(e.cam_from_obj, g.cam_from_obj, pts[oid], sym) for e in ests)
             hits.setdefault(oid, []).append(err < threshold * diam)
             adds.setdefault(oid, []).append(err / diam)
             proj.setdefault(oid, []).append(min(proj2d_error(e.cam_from_obj, g.cam_from_obj, pts[oid][:300], cam)

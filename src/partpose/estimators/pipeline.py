@@ -1,0 +1,145 @@
+"""One pipeline for every method: detect -> coarse pose -> refine -> verify, itself a ``base.PoseEstimator``; and
+the registry of named presets (``make_pipeline("rgbd-registration", catalog)``).
+
+Every stage is a small strategy object with its own frozen config, written against the protocols of
+``partpose.estimators.base`` (``Detector``, ``PoseEstimator``, ``Refiner``, ``Verifier``); the pipeline only chains
+them and times them. Presets are factories ``factory(catalog, weights=None, **overrides) -> Pipeline`` registered
+with :func:`register_preset`; the built-in ones live in ``partpose.estimators.presets``, other modules add theirs by
+calling :func:`register_preset` at import and being listed in :data:`PRESET_MODULES`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from partpose.errors import InputError
+from partpose.estimators.base import Detection2D, Detector, Observation, PoseEstimates, PoseEstimator, Refiner, Verifier
+
+#: Stage timings every pipeline reports in ``PoseEstimates.timings`` (seconds; 0.0 for an absent stage). The coarse
+#: stage's own timings follow as ``coarse.<name>``.
+STAGES = ("detect", "coarse", "refine", "verify", "total")
+
+
+class Pipeline:
+    """``detector`` (optional: without it the coarse stage finds its own objects) -> ``coarse`` -> each of
+    ``refiners`` -> ``verifier`` (optional). ``estimate`` follows the ``PoseEstimator`` protocol; detections passed
+    to it replace the detector's. Each estimate keeps the ``extras['source']`` of the stage that made it."""
+
+    def __init__(self, coarse: PoseEstimator, detector: Detector | None = None, refiners: Sequence[Refiner] = (),
+                 verifier: Verifier | None = None, name: str = "pipeline"):
+        for what, obj, proto in (("coarse", coarse, PoseEstimator), ("detector", detector, Detector),
+                                 ("verifier", verifier, Verifier), *(("refiner", r, Refiner) for r in refiners)):
+            if obj is not None and not isinstance(obj, proto):
+                raise TypeError(f"pipeline {name}: {what} {type(obj).__name__} does not follow base.{proto.__name__}")
+        self.coarse = coarse
+        self.detector = detector
+        self.refiners = tuple(refiners)
+        self.verifier = verifier
+        self.name = name
+
+    def __repr__(self) -> str:
+        parts = [type(s).__name__ for s in (self.detector, self.coarse, *self.refiners, self.verifier) if s is not None]
+        return f"Pipeline({self.name}: {' -> '.join(parts)})"
+
+    def estimate(self, observation: Observation, catalog=None,
+                 detections: list[Detection2D] | None = None) -> PoseEstimates:
+        t = {k: 0.0 for k in STAGES}
+        t0 = time.perf_counter()
+        if detections is None and self.detector is not None:
+            detections = self.detector.detect(observation, catalog)
+        t1 = time.perf_counter()
+        t["detect"] = t1 - t0
+        est = self.coarse.estimate(observation, catalog, detections)
+        t2 = time.perf_counter()
+        t["coarse"] = t2 - t1
+        inner = {f"coarse.{k}": float(v) for k, v in est.timings.items()}
+        for r in self.refiners:
+            est = r.refine(observation, catalog, est)
+        t3 = time.perf_counter()
+        t["refine"] = t3 - t2
+        if self.verifier is not None:
+            est = self.verifier.verify(observation, catalog, est)
+        t4 = time.perf_counter()
+        t["verify"] = t4 - t3
+        t["total"] = t4 - t0
+        est.timings = {**t, **inner}
+        return est
+
+
+# ---------------------------------------------------------------------------------------------- preset registry
+@dataclass(frozen=True)
+class Preset:
+    """A named pipeline. ``factory(catalog, weights=None, **overrides) -> Pipeline``; ``needs_depth`` /
+    ``needs_rgb``: what the observation must carry; ``known_answer``: the preset whose conformance-test fixture
+    (tests/estimators/test_pipeline.py) this one is checked with (itself when empty), e.g. ``"rgb-dense"`` for a
+    refined dense preset whose factory forwards the overrides (``network=``...) to the dense factory."""
+
+    name: str
+    factory: Callable[..., Pipeline]
+    description: str
+    needs_depth: bool = False
+    needs_rgb: bool = True
+    known_answer: str = ""
+
+
+#: Modules imported (once) by the registry functions; each registers its presets at import.
+PRESET_MODULES: list[str] = ["partpose.estimators.presets"]
+_PRESETS: dict[str, Preset] = {}
+_loaded: set[str] = set()
+
+
+def register_preset(name: str, factory: Callable[..., Pipeline], description: str, *, needs_depth: bool = False,
+                    needs_rgb: bool = True, known_answer: str = "", replace: bool = False) -> Preset:
+    """Add a preset (``replace=True`` to overwrite one of the same name)."""
+    if name in _PRESETS and not replace:
+        raise ValueError(f"preset {name!r} is already registered")
+    p = Preset(name, factory, description, needs_depth, needs_rgb, known_answer)
+    _PRESETS[name] = p
+    return p
+
+
+def _load() -> None:
+    for mod in PRESET_MODULES:
+        if mod not in _loaded:
+            _loaded.add(mod)
+            importlib.import_module(mod)
+
+
+def list_presets() -> list[str]:
+    """Names of every registered preset, sorted."""
+    _load()
+    return sorted(_PRESETS)
+
+
+def get_preset(name: str) -> Preset:
+    _load()
+    if name not in _PRESETS:
+        raise InputError(f"unknown method {name!r}; the presets are: {', '.join(sorted(_PRESETS))}")
+    return _PRESETS[name]
+
+
+def default_preset(has_depth: bool) -> str:
+    """The best measured preset on the bundled LM-O frame for an observation with / without depth (README)."""
+    return "rgbd-registration" if has_depth else "rgb-dense"
+
+
+def set_threads(threads: int | None) -> None:
+    """CPU threads of torch and OpenCV (None or 0: leave the libraries' defaults)."""
+    if threads:
+        import cv2
+        import torch
+
+        torch.set_num_threads(int(threads))
+        cv2.setNumThreads(int(threads))
+
+
+def make_pipeline(name: str, catalog, weights=None, threads: int | None = None, **overrides) -> Pipeline:
+    """The preset ``name`` built for ``catalog`` (weights load on first use); ``overrides`` go to its factory."""
+    p = get_preset(name)
+    set_threads(threads)
+    pipe = p.factory(catalog, weights=weights, **overrides)
+    pipe.name = name
+    return pipe

@@ -1,0 +1,165 @@
+"""The built-in presets and their stages: ``rgb-keypoint``, ``rgb-dense``, ``rgbd-registration``.
+
+Each stage is a small strategy object with a frozen config that builds its estimator on first use (weights are
+read then, not when the pipeline is made), so that listing or making a pipeline is cheap.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+from partpose.estimators.base import Detection2D, Observation, PoseEstimates
+from partpose.estimators.pipeline import Pipeline, register_preset
+
+
+class _Lazy:
+    """Builds ``self._build()`` once, thread-safe (the service runs several workers)."""
+
+    def __init__(self):
+        self._obj = None
+        self._lock = threading.Lock()
+
+    def get(self):
+        if self._obj is None:
+            with self._lock:
+                if self._obj is None:
+                    self._obj = self._build()
+        return self._obj
+
+    def _build(self):
+        raise NotImplementedError
+
+
+# ------------------------------------------------------------------------------------------------- RGB stages
+@dataclass(frozen=True)
+class KeypointStageConfig:
+    """``weights``: keypoint-network file (None: the shipped LM-O model); ``voting``: RANSAC voting and PnP."""
+
+    weights: Path | None = None
+    voting: object = None  # keypoint.VotingConfig (None: its defaults); typed loosely to keep torch imports lazy
+
+
+class KeypointStage(_Lazy):
+    """Coarse stage and detector: the keypoint-voting network (PVNet, "PVNet: Pixel-wise Voting Network for 6DoF
+    Pose Estimation"). ``network`` + ``keypoints`` (obj_id -> (K, 3) mm): a ready model instead of weights."""
+
+    def __init__(self, config: KeypointStageConfig = KeypointStageConfig(), network=None, keypoints=None):
+        super().__init__()
+        self.config = config
+        self._network, self._keypoints = network, keypoints
+
+    def _build(self):
+        from partpose.estimators.keypoint import KeypointPoseEstimator, VotingConfig
+
+        voting = self.config.voting or VotingConfig()
+        if self._network is not None:
+            return KeypointPoseEstimator(self._network, self._keypoints or {}, voting)
+        return KeypointPoseEstimator.from_weights(self.config.weights, voting)
+
+    @property
+    def estimator(self):
+        return self.get()
+
+    def detect(self, observation: Observation, catalog=None) -> list[Detection2D]:
+        return self.get().detect(observation, catalog)
+
+    def estimate(self, observation: Observation, catalog=None,
+                 detections: list[Detection2D] | None = None) -> PoseEstimates:
+        return self.get().estimate(observation, catalog, detections)
+
+
+@dataclass(frozen=True)
+class DenseStageConfig:
+    """``weights``: dense-network file (None: the shipped LM-O model); ``dense``: ``dense.DenseConfig``."""
+
+    weights: Path | None = None
+    dense: object = None
+
+
+class DenseStage(_Lazy):
+    """Coarse stage: dense correspondences on detector crops (``dense.DensePoseEstimator``, no detector of its own:
+    the pipeline's detector gives the boxes). ``network``: a ready model instead of weights."""
+
+    def __init__(self, config: DenseStageConfig = DenseStageConfig(), network=None):
+        super().__init__()
+        self.config = config
+        self._network = network
+
+    def _build(self):
+        from partpose.estimators.dense import DenseConfig, DensePoseEstimator
+
+        cfg = self.config.dense or DenseConfig()
+        if self._network is not None:
+            return DensePoseEstimator(self._network, None, cfg)
+        from partpose.estimators.dense import DEFAULT_DENSE_WEIGHTS
+        from partpose.models.dense import load_dense_weights
+
+        model, _ = load_dense_weights(self.config.weights or DEFAULT_DENSE_WEIGHTS)
+        return DensePoseEstimator(model, None, cfg)
+
+    def estimate(self, observation: Observation, catalog=None,
+                 detections: list[Detection2D] | None = None) -> PoseEstimates:
+        return self.get().estimate(observation, catalog, detections)
+
+
+# ----------------------------------------------------------------------------------------------- depth stage
+@dataclass(frozen=True)
+class RegistrationStageConfig:
+    """``registration``: ``registration.RegistrationConfig`` (None: its defaults)."""
+
+    registration: object = None
+
+
+class RegistrationStage(_Lazy):
+    """Coarse stage from depth: CAD-model registration (mask-free PPF + ICP, or per detection mask when the
+    detections carry masks), built for the preset's catalog; the catalog given to ``estimate`` restricts it."""
+
+    def __init__(self, catalog, config: RegistrationStageConfig = RegistrationStageConfig()):
+        super().__init__()
+        self.catalog = catalog
+        self.config = config
+
+    def _build(self):
+        from partpose.estimators.registration import RegistrationConfig, RegistrationEstimator
+
+        return RegistrationEstimator(self.catalog, self.config.registration or RegistrationConfig())
+
+    def estimate(self, observation: Observation, catalog=None,
+                 detections: list[Detection2D] | None = None) -> PoseEstimates:
+        observation.require_depth("the registration estimator")
+        return self.get().estimate(observation, catalog if catalog is not None else self.catalog, detections)
+
+
+# ------------------------------------------------------------------------------------------------- factories
+def rgb_keypoint(catalog, weights=None, network=None, keypoints=None, voting=None) -> Pipeline:
+    """Keypoint voting + PnP from RGB. ``network``/``keypoints``: a ready model (tests); ``voting``: VotingConfig."""
+    stage = KeypointStage(KeypointStageConfig(_path(weights), voting), network, keypoints)
+    return Pipeline(stage, name="rgb-keypoint")
+
+
+def rgb_dense(catalog, weights=None, detector_weights=None, network=None, detector=None, dense=None) -> Pipeline:
+    """Keypoint-network boxes -> dense correspondences -> Patch-PnP (or PnP-RANSAC with ``dense.pose='pnp'``).
+    ``detector``: any ``base.Detector`` replacing the keypoint network's boxes; ``network``: a ready dense model."""
+    det = detector if detector is not None else KeypointStage(KeypointStageConfig(_path(detector_weights)))
+    return Pipeline(DenseStage(DenseStageConfig(_path(weights), dense), network), detector=det, name="rgb-dense")
+
+
+def rgbd_registration(catalog, weights=None, registration=None) -> Pipeline:
+    """CAD registration on depth (no network; ``weights`` must be None); ``registration``: RegistrationConfig."""
+    if weights is not None:
+        from partpose.errors import InputError
+
+        raise InputError("rgbd-registration uses no network weights: drop --weights")
+    return Pipeline(RegistrationStage(catalog, RegistrationStageConfig(registration)), name="rgbd-registration")
+
+
+def _path(p) -> Path | None:
+    return None if p in (None, "") else Path(p)
+
+
+register_preset("rgb-keypoint", rgb_keypoint, "RGB: keypoint-voting network + PnP (shipped LM-O weights)")
+register_preset("rgb-dense", rgb_dense, "RGB: keypoint-network boxes + dense-correspondence network (Patch-PnP)")
+register_preset("rgbd-registration", rgbd_registration, "RGB-D: CAD-model registration on depth (PPF + ICP), no "
+                "network", needs_depth=True, needs_rgb=False)

@@ -1,0 +1,157 @@
+"""Known-answer cases of the conformance suite (test_pipeline.py): networks replaced by fakes whose outputs are
+computed from a ground-truth pose (no trained weights), and a rendered depth scene for registration.
+
+A case is ``case(name) -> Case``: the preset's factory overrides (the fake networks), the observation, the catalog
+and the ground-truth pose the pipeline must find. A preset is checked with the case of its ``known_answer`` name
+(``Preset.known_answer``, default itself)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from partpose.estimators.base import Observation
+from partpose.geometry.camera import Camera, project_points
+from partpose.geometry.pose import Pose
+from partpose.geometry.rotations import axis_angle_to_rotmat
+
+K_LMO = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]])
+CAMERA = Camera(K_LMO, 640, 480)
+GT = Pose(axis_angle_to_rotmat([0.3, -0.5, 0.2]), np.array([10.0, -5.0, 600.0]))
+OBJ = 1
+
+
+@dataclass
+class Case:
+    overrides: dict
+    observation: Observation
+    catalog: object
+    obj_id: int
+    gt: Pose
+    tol_mm: float  # ADD of the estimate against ``gt``
+    bare: object = None  # the same known answer for the bare estimator (no pipeline)
+    extras: dict = field(default_factory=dict)
+
+
+class FakeKeypointNet(torch.nn.Module):
+    """The keypoint network's output for one object at ``pose``: its class inside a 30 px disc around the projected
+    centre, unit vectors pointing at the projected keypoints (stride 4)."""
+
+    class config:  # noqa: N801
+        input_scale = 1.0
+        out_stride = 4
+
+    def __init__(self, obj_id: int, kp3d: np.ndarray, pose: Pose, camera: Camera):
+        super().__init__()
+        self.obj_ids = [obj_id]
+        self.uv = project_points(kp3d, pose, camera)
+        self.p = torch.nn.Parameter(torch.zeros(1))
+
+    def forward(self, x):
+        h, w = x.shape[-2] // 4, x.shape[-1] // 4
+        ys, xs = np.mgrid[0:h, 0:w]
+        u, v = xs * 4 + 1.5, ys * 4 + 1.5
+        m = np.hypot(u - self.uv[-1, 0], v - self.uv[-1, 1]) < 30
+        seg = torch.full((1, 2, h, w), -10.0)
+        seg[0, 0][torch.tensor(~m)] = 10.0
+        seg[0, 1][torch.tensor(m)] = 10.0
+        d = np.stack([self.uv[:, 0, None, None] - u, self.uv[:, 1, None, None] - v], 1)
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        return {"seg": seg, "vec": torch.tensor(d, dtype=torch.float32).view(1, 1, len(self.uv), 2, h, w)}
+
+
+class FakeDenseNet(torch.nn.Module):
+    """The dense network's output for a ball of radius 40 mm (centred at the object origin) at ``pose``: each output
+    cell of the crop it is given gets the object coordinates where its pixel ray first meets the ball (amodal
+    mask = the ball's silhouette)."""
+
+    def __init__(self, obj_id: int, pose: Pose, K: np.ndarray):
+        super().__init__()
+        from types import SimpleNamespace
+
+        self.config = SimpleNamespace(input_size=64, out_size=16, pad_scale=1.5)
+        self.obj_ids = [obj_id]
+        self.pose, self.K = pose, K
+        self.p = torch.nn.Parameter(torch.zeros(1))
+
+    def index_of(self, obj_id: int) -> int:
+        return self.obj_ids.index(obj_id)
+
+    def denormalise_xyz(self, xyz, obj_idx):
+        return xyz
+
+    def decode_pose(self, out, obj_idx, box, K):  # the Patch-PnP head: not used with pose="pnp" (a wrong answer)
+        B = len(obj_idx)
+        return torch.eye(3).expand(B, 3, 3), torch.tensor([[0.0, 0.0, 1000.0]]).expand(B, 3)
+
+    def forward(self, x, oi, box, K):
+        from partpose.models.dense import cell_pixels
+
+        n = self.config.out_size
+        pix = cell_pixels(box.double(), n).numpy()  # (B, 2, n, n)
+        ray = np.linalg.inv(self.K) @ np.stack([pix[:, 0], pix[:, 1], np.ones_like(pix[:, 0])], 1).reshape(
+            len(box), 3, -1)  # (B, 3, n*n) camera-frame directions
+        c = self.pose.t  # |s ray - c| = r: a s^2 - 2 b s + (c.c - r^2) = 0, the nearer root
+        a, b = (ray * ray).sum(1), np.einsum("i,bin->bn", c, ray)
+        disc = b * b - a * (c @ c - 40.0**2)
+        inside = disc > 0
+        s = (b - np.sqrt(np.maximum(disc, 0))) / a
+        X = np.einsum("ji,bjn->bin", self.pose.R, s[:, None] * ray - c[None, :, None])  # object frame
+        logit = torch.tensor(np.where(inside, 10.0, -10.0).reshape(-1, n, n), dtype=torch.float32)
+        return {"mask_vis": logit, "mask_amo": logit.clone(),
+                "xyz_amo": torch.tensor(X.reshape(-1, 3, n, n), dtype=torch.float32)}
+
+
+def _rgb_catalog():
+    from reg_helpers import DictCatalog, l_part
+
+    return DictCatalog({OBJ: l_part(OBJ)})
+
+
+def case_rgb_keypoint() -> Case:
+    from partpose.estimators.keypoint import KeypointPoseEstimator
+
+    cat = _rgb_catalog()
+    kp = np.asarray(cat[OBJ].keypoints, np.float64)
+    net = FakeKeypointNet(OBJ, kp, GT, CAMERA)
+    obs = Observation(np.zeros((480, 640, 3), np.uint8), CAMERA)
+    return Case({"network": net, "keypoints": {OBJ: kp}}, obs, cat, OBJ, GT, 3.0,
+                bare=KeypointPoseEstimator(net, {OBJ: kp}))
+
+
+def case_rgb_dense() -> Case:
+    from partpose.estimators.dense import DenseConfig, DensePoseEstimator
+    from partpose.estimators.keypoint import KeypointPoseEstimator
+
+    cat = _rgb_catalog()
+    kp = np.asarray(cat[OBJ].keypoints, np.float64)
+    detector = KeypointPoseEstimator(FakeKeypointNet(OBJ, kp, GT, CAMERA), {OBJ: kp})
+    net = FakeDenseNet(OBJ, GT, K_LMO)
+    cfg = DenseConfig(pose="pnp", pnp_reproj_px=1.0)
+    obs = Observation(np.zeros((480, 640, 3), np.uint8), CAMERA)
+    return Case({"network": net, "detector": detector, "dense": cfg}, obs, cat, OBJ, GT, 0.5,
+                bare=DensePoseEstimator(net, detector, cfg))
+
+
+def case_rgbd_registration() -> Case:
+    from reg_helpers import DictCatalog, l_part
+
+    from partpose.estimators.registration import RegistrationEstimator
+    from partpose.synth.depth_scenes import NoiseConfig, make_scene
+
+    part = l_part(OBJ, rgb=(200, 60, 40))
+    sc = make_scene([part], np.random.default_rng(11), n_objects=1, distance_mm=600, spread_mm=40,
+                    noise=NoiseConfig(sigma_mm=1.0))
+    rgb = np.zeros(sc.depth.shape + (3,), np.uint8)
+    rgb[...] = (40, 60, 200)
+    rgb[sc.masks[0]] = (200, 60, 40)
+    cat = DictCatalog({OBJ: part})
+    return Case({}, Observation(rgb, sc.camera, sc.depth), cat, OBJ, sc.poses[0], 0.1 * part.diameter,
+                bare=RegistrationEstimator(cat))
+
+
+#: preset name -> its known-answer case. A new preset either names one of these in ``Preset.known_answer`` or
+#: adds its own here.
+CASES = {"rgb-keypoint": case_rgb_keypoint, "rgb-dense": case_rgb_dense, "rgbd-registration": case_rgbd_registration}
