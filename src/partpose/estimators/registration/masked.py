@@ -20,9 +20,9 @@ import numpy as np
 from partpose.errors import InputError
 from partpose.estimators.base import Detection2D, Observation, PoseEstimates
 from partpose.estimators.depth import CloudConfig, check_mask, depth_to_cloud
-from partpose.estimators.registration.models import ModelStore
+from partpose.estimators.registration.models import ModelStore, Pipeline
 from partpose.estimators.registration.points import FeatureConfig, make_point_set, remove_outliers
-from partpose.estimators.registration.scoring import DepthScoreConfig, DepthScorer, masked_confidence, score_extras
+from partpose.estimators.registration.scoring import DepthScoreConfig, masked_confidence, score_extras
 from partpose.estimators.registration.strategies import FpfhRansac, FpfhRansacConfig, IcpConfig
 from partpose.estimators.registration.views import ViewSelectionConfig, ViewSelector
 from partpose.geometry.pose import Pose
@@ -101,14 +101,11 @@ def flips(pose: Pose, model) -> list[Pose]:
     return out
 
 
-class MaskedPipeline:
+class MaskedPipeline(Pipeline):
     """``estimate(observation, detections)``: Shape-NMS per object, then ``estimate_one`` per kept mask."""
 
     def __init__(self, models: ModelStore, config: MaskedConfig = MaskedConfig(), cloud: CloudConfig = CloudConfig()):
-        self.models = models
-        self.config = config
-        self.cloud = cloud
-        self.scorer = DepthScorer(models.renderer, config.score)
+        super().__init__(models, config, cloud)
         self.views = ViewSelector(models.renderer, config.views)
 
     def estimate(self, observation: Observation, detections: list[Detection2D]) -> PoseEstimates:

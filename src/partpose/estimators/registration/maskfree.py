@@ -17,14 +17,13 @@ import numpy as np
 
 from partpose.estimators.base import Observation, PoseEstimates
 from partpose.estimators.depth import CloudConfig, depth_to_cloud
-from partpose.estimators.registration.models import ModelStore
+from partpose.estimators.registration.models import ModelStore, Pipeline
 from partpose.estimators.registration.points import PointSet, cloud, subset
 from partpose.estimators.registration.ppf import PpfConfig, PpfModel, cluster_poses
 from partpose.estimators.registration.scoring import (
     ColourScorer,
     DepthScore,
     DepthScoreConfig,
-    DepthScorer,
     observed_normals,
     score_extras,
 )
@@ -95,14 +94,11 @@ class Scene:
         return self._voxels[key]
 
 
-class MaskFreePipeline:
+class MaskFreePipeline(Pipeline):
     """``estimate(observation, obj_ids)``: the best pose of each object in one table scene."""
 
     def __init__(self, models: ModelStore, config: MaskFreeConfig = MaskFreeConfig(), cloud: CloudConfig = CloudConfig()):
-        self.models = models
-        self.config = config
-        self.cloud = cloud
-        self.scorer = DepthScorer(models.renderer, config.score)
+        super().__init__(models, config, cloud)
         self.colour = ColourScorer(models.renderer, config.score, config.colour_tol)
         self._ppf: dict[int, PpfModel] = {}
 

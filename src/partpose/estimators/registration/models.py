@@ -7,7 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from partpose.estimators.depth import CloudConfig
 from partpose.estimators.registration.points import FeatureConfig, PointSet, cloud, make_point_set
+from partpose.estimators.registration.scoring import DepthScorer
 from partpose.estimators.registration.strategies import Icp, IcpConfig
 from partpose.geometry.camera import Camera, project
 from partpose.geometry.pose import Pose
@@ -110,3 +112,14 @@ class ModelStore:
                 break
             pose = run.run(src, target, pose, voxel).transformation
         return pose
+
+
+class Pipeline:
+    """What the masked and mask-free pipelines share: the ``models`` store, their ``config`` (with a ``score``
+    DepthScoreConfig), the depth back-projection config ``cloud`` and a ``scorer`` (DepthScorer)."""
+
+    def __init__(self, models: ModelStore, config, cloud: CloudConfig = CloudConfig()):
+        self.models = models
+        self.config = config
+        self.cloud = cloud
+        self.scorer = DepthScorer(models.renderer, config.score)
