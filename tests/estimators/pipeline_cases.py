@@ -155,3 +155,41 @@ def case_rgbd_registration() -> Case:
 #: preset name -> its known-answer case. A new preset either names one of these in ``Preset.known_answer`` or
 #: adds its own here.
 CASES = {"rgb-keypoint": case_rgb_keypoint, "rgb-dense": case_rgb_dense, "rgbd-registration": case_rgbd_registration}
+
+
+def write_depth_dataset(root, n_images: int = 2, seed: int = 11):
+    """A BOP test set of ``n_images`` rendered RGB-D table scenes of the L part (obj 1; 1 mm depth noise), with
+    models, scene_camera/scene_gt and test targets -> (root, [GT Pose per image])."""
+    from pathlib import Path
+
+    import trimesh
+    from reg_helpers import l_part
+
+    from partpose.data.bop import BopSceneWriter
+    from partpose.data.io import write_depth_atomic, write_image_atomic, write_json_atomic
+    from partpose.synth.depth_scenes import NoiseConfig, make_scene
+
+    root = Path(root)
+    part = l_part(OBJ, rgb=(200, 60, 40))
+    (root / "models").mkdir(parents=True, exist_ok=True)
+    trimesh.Trimesh(part.vertices, part.faces, process=False).export(root / "models" / "obj_000001.ply")
+    write_json_atomic(root / "models" / "models_info.json", {"1": part.info})
+    writer = BopSceneWriter(root / "test", 0)
+    (writer.dir / "rgb").mkdir(parents=True, exist_ok=True)
+    (writer.dir / "depth").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    gts, targets = [], []
+    for im in range(n_images):
+        sc = make_scene([part], rng, n_objects=1, distance_mm=600, spread_mm=40, noise=NoiseConfig(sigma_mm=1.0))
+        rgb = np.zeros(sc.depth.shape + (3,), np.uint8)
+        rgb[...] = (40, 60, 200)
+        rgb[sc.masks[0]] = (200, 60, 40)
+        write_image_atomic(writer.dir / "rgb" / f"{im:06d}.png", rgb)
+        write_depth_atomic(writer.dir / "depth" / f"{im:06d}.png", sc.depth, 0.1)
+        writer.add_image(im, sc.camera, [(OBJ, sc.poses[0])], depth_scale=0.1)
+        targets.append({"scene_id": 0, "im_id": im, "obj_id": OBJ, "inst_count": 1})
+        gts.append(sc.poses[0])
+    writer.flush()
+    write_json_atomic(root / "test_targets_bop19.json", targets)
+    write_json_atomic(root / "camera.json", {**sc.camera.to_dict(), "depth_scale": 0.1})
+    return root, gts, part

@@ -1,127 +1,169 @@
+"""``partpose predict``: one poses.json schema and an overlay for every method, dataset CSVs with real rows, the
+registration preset through the CLI (known answer on rendered RGB-D), --min-score, bad input."""
+
 import json
 
 import numpy as np
 import pytest
+from pipeline_cases import write_depth_dataset
 
 from partpose.train.fixture import make_fixture
+
+POSE_KEYS = {"obj_id", "score", "cam_from_obj", "R", "t_mm", "source", "extras"}
+DOC_KEYS = {"image", "depth", "camera", "method", "models", "min_score", "time_s", "timings_s", "poses"}
 
 
 @pytest.fixture(scope="module")
 def tiny_weights(tmp_path_factory):
+    """A fixture dataset (RGB) + untrained keypoint and dense weights for its objects; the keypoint network's class
+    head is set to say "object 1" everywhere, so that both methods find (meaningless) instances."""
+    import torch
+
     from partpose.data.catalog import Catalog
     from partpose.models import KeypointNet, save_weights
+    from partpose.models.dense import DenseCorrNet, get_dense_preset, object_table, save_dense_weights
     from partpose.models.pvnet import PRESETS
 
     root = tmp_path_factory.mktemp("pred")
     make_fixture(root, n_images=2, split="test", seed=3, with_targets=True)
     cat = Catalog.from_dir(root / "models")
+    torch_seed()
     model = KeypointNet(PRESETS["lite0"].replace(pretrained=False, input_scale=1.0), cat.obj_ids)
+    with torch.no_grad():
+        model.seg_out.weight.zero_()
+        model.seg_out.bias.copy_(torch.tensor([0.0, 6.0, 0.0]))
     w = root / "w.pt"
     save_weights(w, model, {o: cat[o].keypoints for o in cat.obj_ids})
-    return root, w
+    cfg = get_dense_preset("dense_lite0").replace(pretrained=False, input_size=64)
+    dw = root / "dense.pt"
+    save_dense_weights(dw, DenseCorrNet(cfg, cat.obj_ids, object_table(cat, cfg)))
+    return root, w, dw
 
 
-def test_predict_dataset_writes_valid_csv(tiny_weights, tmp_path):
+def torch_seed():
+    import torch
+
+    torch.manual_seed(0)
+
+
+@pytest.fixture(scope="module")
+def rgbd(tmp_path_factory):
+    return write_depth_dataset(tmp_path_factory.mktemp("rgbd_cli"), n_images=2)
+
+
+def _check_doc(out, method):
+    doc = json.loads((out / "poses.json").read_text())
+    assert set(doc) == DOC_KEYS and doc["method"] == method
+    assert {"detect", "coarse", "refine", "verify", "total"} <= set(doc["timings_s"])
+    assert len(doc["camera"]["cam_K"]) == 9 and doc["time_s"] > 0
+    for p in doc["poses"]:
+        assert set(p) == POSE_KEYS
+        T = np.reshape(p["cam_from_obj"], (4, 4))
+        assert np.allclose(T[:3, :3].reshape(-1), p["R"]) and np.allclose(T[:3, 3], p["t_mm"])
+    assert [p["score"] for p in doc["poses"]] == sorted((p["score"] for p in doc["poses"]), reverse=True)
+    assert (out / "overlay.png").stat().st_size > 0
+    return doc
+
+
+@pytest.mark.parametrize("method", ["rgb-keypoint", "rgb-dense", "rgbd-registration"])
+def test_predict_image_same_schema_and_overlay_for_every_method(tiny_weights, rgbd, tmp_path, method):
+    from partpose.cli.main import main
+
+    root, w, dw = tiny_weights
+    if method == "rgbd-registration":
+        img = rgbd[0] / "test" / "000000" / "rgb" / "000000.png"
+        args = ["--depth", str(rgbd[0] / "test" / "000000" / "depth" / "000000.png"),
+                "--camera", str(rgbd[0] / "camera.json")]
+    else:
+        img = root / "test" / "000000" / "rgb" / "000000.png"
+        args = ["--camera", str(root / "camera.json"), "--weights", str(w if method == "rgb-keypoint" else dw)]
+        args += ["--detector-weights", str(w)] if method == "rgb-dense" else []
+    out = tmp_path / "o"
+    assert main(["predict", "--method", method, "--image", str(img), "--out", str(out), *args]) == 0
+    doc = _check_doc(out, method)
+    if method == "rgbd-registration":  # the known answer: the rendered part's GT pose, ADD < 0.05 d
+        from partpose.eval.pose_error import add
+
+        gt, part = rgbd[1][0], rgbd[2]
+        p = doc["poses"][0]
+        err = add(np.reshape(p["R"], (3, 3)), p["t_mm"], gt.R, gt.t, part.vertices.astype(np.float64))
+        assert len(doc["poses"]) == 1 and err < 0.05 * part.diameter
+        assert doc["depth"].endswith("000000.png") and p["source"] == "registration"
+
+
+def test_predict_registration_alias_default_and_min_score(rgbd, tmp_path, capsys):
+    """--method registration (the old name), the default method with depth beside a BOP image, --min-score."""
+    from partpose.cli.main import main
+
+    root = rgbd[0]
+    img = root / "test" / "000000" / "rgb" / "000001.png"
+    out = tmp_path / "a"
+    assert main(["predict", "--method", "registration", "--image", str(img), "--out", str(out)]) == 0
+    doc = _check_doc(out, "rgbd-registration")
+    assert doc["depth"].endswith("depth/000001.png")  # found beside the image; camera from scene_camera.json
+    score = doc["poses"][0]["score"]
+    out2 = tmp_path / "b"
+    capsys.readouterr()
+    assert main(["predict", "--image", str(img), "--out", str(out2), "--min-score", str(score + 0.01)]) == 0
+    text = capsys.readouterr().out
+    assert "rgbd-registration" in text and "no confident pose found" in text
+    assert json.loads((out2 / "poses.json").read_text())["poses"] == []
+
+
+def test_predict_dataset_registration_csv_rows_are_right(rgbd, tmp_path):
+    from partpose.cli.main import main
+    from partpose.data.results import read_results_csv
+    from partpose.eval.pose_error import add
+
+    root, gts, part = rgbd
+    out = tmp_path / "r.csv"
+    assert main(["predict", "--dataset", str(root), "--out", str(out), "--method", "rgbd-registration"]) == 0
+    rows = read_results_csv(out)
+    assert [(r.scene_id, r.im_id, r.obj_id) for r in rows] == [(0, 0, 1), (0, 1, 1)]
+    for r, gt in zip(rows, gts):
+        assert add(r.cam_from_obj.R, r.cam_from_obj.t, gt.R, gt.t, part.vertices.astype(np.float64)) < 5.0
+        assert 0.3 < r.score <= 1 and r.time > 0
+
+
+@pytest.mark.parametrize("method", ["rgb-keypoint", "rgb-dense"])
+def test_predict_dataset_rgb_csv_rows(tiny_weights, tmp_path, method):
+    """Untrained weights: the rows must still be valid BOP rows of the targets, in front of the camera, and the
+    same as predicting the images one by one (the runner and --image agree)."""
     from partpose.cli.main import main
     from partpose.data.results import read_results_csv
 
-    root, w = tiny_weights
-    out = tmp_path / "results.csv"
-    assert main(["predict", "--dataset", str(root), "--out", str(out), "--weights", str(w)]) == 0
-    rows = read_results_csv(out)  # raises on any malformed line
+    root, w, dw = tiny_weights
+    args = ["--method", method, "--weights", str(w if method == "rgb-keypoint" else dw)]
+    args += ["--detector-weights", str(w)] if method == "rgb-dense" else []
+    out = tmp_path / "r.csv"
+    assert main(["predict", "--dataset", str(root), "--out", str(out), *args]) == 0
     assert out.read_text().splitlines()[0] == "scene_id,im_id,obj_id,score,R,t,time"
+    rows = read_results_csv(out)
+    assert rows, "no rows: the untrained fixture network found nothing"
     for r in rows:
-        assert r.obj_id in (1, 2) and 0 <= r.score <= 1
+        assert r.obj_id in (1, 2) and 0 <= r.score <= 1 and np.isfinite(r.cam_from_obj.t).all()
         assert np.allclose(r.cam_from_obj.R @ r.cam_from_obj.R.T, np.eye(3), atol=1e-5)
-
-
-def test_predict_image_writes_json_and_overlay(tiny_weights, tmp_path):
-    from partpose.cli.main import main
-
-    root, w = tiny_weights
-    out = tmp_path / "o"
-    img = root / "test" / "000000" / "rgb" / "000000.png"
-    assert main(["predict", "--image", str(img), "--camera", str(root / "camera.json"), "--out", str(out),
-                 "--weights", str(w), "--models", str(root / "models")]) == 0
-    doc = json.loads((out / "poses.json").read_text())
-    assert "poses" in doc and (out / "overlay.png").stat().st_size > 0
+    one = tmp_path / "one"
+    img = root / "test" / "000000" / "rgb" / f"{rows[0].im_id:06d}.png"
+    assert main(["predict", "--image", str(img), "--camera", str(root / "camera.json"), "--out", str(one),
+                 *args]) == 0
+    doc = json.loads((one / "poses.json").read_text())
+    mine = sorted((r.obj_id, round(r.score, 5)) for r in rows if r.im_id == rows[0].im_id)
+    assert sorted((p["obj_id"], round(p["score"], 5)) for p in doc["poses"]) == mine
 
 
 def test_predict_bad_input_is_one_line_error(tmp_path, capsys):
     from partpose.cli.main import main
 
     assert main(["predict", "--image", str(tmp_path / "missing.png"), "--camera", "x.json", "--out",
-                 str(tmp_path / "o"), "--weights", str(tmp_path / "none.pt")]) == 2
+                 str(tmp_path / "o")]) == 2
     assert "error" in capsys.readouterr().err
+    img = tmp_path / "i.png"
+    from partpose.data.io import write_image_atomic
 
-
-def test_estimator_on_synthetic_field_recovers_pose():
-    """End to end without a trained network: a fake network output built from the GT gives the GT pose."""
-    import torch
-
-    from partpose.estimators.base import Observation
-    from partpose.estimators.keypoint import KeypointPoseEstimator
-    from partpose.geometry.camera import Camera, project_points
-    from partpose.geometry.pose import Pose
-    from partpose.geometry.rotations import axis_angle_to_rotmat, rotation_angle_deg
-
-    K = np.array([[500.0, 0, 159.5], [0, 500.0, 127.5], [0, 0, 1]])
-    cam = Camera(K, 320, 256)
-    kp3d = np.random.default_rng(0).uniform(-40, 40, (9, 3))
-    kp3d[-1] = 0
-    pose = Pose(axis_angle_to_rotmat([0.3, -0.5, 0.2]), np.array([10.0, -5.0, 500.0]))
-    uv = project_points(kp3d, pose, cam)
-
-    class FakeNet(torch.nn.Module):
-        obj_ids = [7]
-
-        class config:  # noqa: N801
-            input_scale = 1.0
-            out_stride = 4
-
-        def __init__(self):
-            super().__init__()
-            self.p = torch.nn.Parameter(torch.zeros(1))
-
-        def forward(self, x):
-            h, w = x.shape[-2] // 4, x.shape[-1] // 4
-            ys, xs = np.mgrid[0:h, 0:w]
-            u, v = xs * 4 + 1.5, ys * 4 + 1.5
-            m = (np.hypot(u - uv[-1, 0], v - uv[-1, 1]) < 30)
-            seg = torch.full((1, 2, h, w), -10.0)
-            seg[0, 0][torch.tensor(~m)] = 10.0
-            seg[0, 1][torch.tensor(m)] = 10.0
-            d = np.stack([uv[:, 0, None, None] - u, uv[:, 1, None, None] - v], 1)
-            d = d / np.linalg.norm(d, axis=1, keepdims=True)
-            return {"seg": seg, "vec": torch.tensor(d, dtype=torch.float32).view(1, 1, 9, 2, h, w)}
-
-    est = KeypointPoseEstimator(FakeNet(), {7: kp3d})
-    res = est.estimate(Observation(np.zeros((256, 320, 3), np.uint8), cam))
-    assert res.obj_ids == [7]
-    assert rotation_angle_deg(res.poses[0].R, pose.R) < 0.5 and np.linalg.norm(res.poses[0].t - pose.t) < 3.0
-    assert 0.5 < res.scores[0] <= 1.0
-
-
-@pytest.mark.parametrize("pose", ["pnp", "patch"])
-def test_predict_dense_dataset_and_image(tiny_weights, tmp_path, pose):
-    """``--method dense``: boxes from the keypoint weights, dense weights on the crops -> valid CSV / JSON."""
-    from partpose.cli.main import main
-    from partpose.data.catalog import Catalog
-    from partpose.data.results import read_results_csv
-    from partpose.models.dense import DenseCorrNet, get_dense_preset, object_table, save_dense_weights
-
-    root, w = tiny_weights
-    cat = Catalog.from_dir(root / "models")
-    cfg = get_dense_preset("dense_lite0").replace(pretrained=False, input_size=64)
-    dw = tmp_path / "dense.pt"
-    save_dense_weights(dw, DenseCorrNet(cfg, cat.obj_ids, object_table(cat, cfg)))
-    out = tmp_path / "dense.csv"
-    args = ["--method", "dense", "--weights", str(dw), "--detector-weights", str(w), "--dense-pose", pose]
-    assert main(["predict", "--dataset", str(root), "--out", str(out), *args]) == 0
-    for r in read_results_csv(out):
-        assert r.obj_id in cat.obj_ids and 0 <= r.score <= 1
-    img = next((root / "test").glob("*/rgb/*"))
-    assert main(["predict", "--image", str(img), "--out", str(tmp_path / "one"), *args]) == 0
-    doc = json.loads((tmp_path / "one" / "poses.json").read_text())
-    assert all(len(p["box"]) == 3 for p in doc["poses"])
-    assert (tmp_path / "one" / "overlay.png").exists()
+    write_image_atomic(img, np.zeros((48, 64, 3), np.uint8))
+    cam = tmp_path / "c.json"
+    cam.write_text(json.dumps({"fx": 50, "fy": 50, "cx": 31.5, "cy": 23.5, "width": 64, "height": 48}))
+    assert main(["predict", "--method", "rgbd-registration", "--image", str(img), "--camera", str(cam),
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "needs depth" in capsys.readouterr().err
