@@ -174,3 +174,21 @@ def test_maskfree_refines_the_heaviest_clusters_plus_the_best_prescored(part_est
         monkeypatch.setattr(e.models, "refine", counting)
         e.maskfree.candidates(frame, 1, e.maskfree.scene(frame, 200.0))
         assert len(calls) == expected
+
+
+def test_a_catalog_subset_restricts_the_search_and_keeps_the_caches(part_est):
+    part, est = part_est
+    sc = make_scene([part], np.random.default_rng(11), n_objects=1, distance_mm=600, spread_mm=40,
+                    noise=NoiseConfig(sigma_mm=1.0))
+    obs = Observation(None, sc.camera, sc.depth)
+    two = RegistrationEstimator(DictCatalog({1: part, 2: l_part(2)}), est.config)
+    store = two.models
+    res = two.estimate(obs, catalog=DictCatalog({1: part}))
+    assert res.obj_ids == [1] and two.models is store and 2 not in store._data
+    assert add_error(res.poses[0], sc.poses[0], part.vertices) < 0.1 * part.diameter
+    with pytest.raises(InputError, match="unknown obj_id 2"):
+        two.estimate(obs, catalog=DictCatalog({1: part}), detections=[Detection2D(2, (0, 0, 1, 1))])
+    other = DictCatalog({3: l_part(3)})  # not a subset: replaces the catalog and its caches
+    res3 = two.estimate(obs, catalog=other)
+    assert res3.obj_ids == [3] and two.catalog is other and two.models is not store
+    assert add_error(res3.poses[0], sc.poses[0], part.vertices) < 0.1 * part.diameter

@@ -50,31 +50,41 @@ class RegistrationEstimator:
     def estimate(self, observation: Observation, catalog=None, detections: list[Detection2D] | None = None) -> PoseEstimates:
         """Every pose found in ``observation`` (needs depth; RGB adds the mask-free colour term).
 
-        ``catalog``: the objects searched (default: the one given at construction; another catalog object replaces
-        it and its caches). ``detections``: None -> mask-free search of every catalog object, one instance each;
+        ``catalog``: the objects searched. None: the one given at construction; one whose obj_ids are all in it
+        (a subset, e.g. a frame's targets): only those, with the per-model caches kept; any other catalog replaces
+        it (and its caches). ``detections``: None -> mask-free search of every object searched, one instance each;
         detections with ``mask`` -> Shape-NMS per object, then one masked registration per kept mask (the
         detection's score orders the NMS and is kept in ``extras['detection_score']``); detections without a mask
-        -> mask-free search of their obj_ids (boxes are not used); an empty list -> no estimates. Every estimate
-        has ``extras`` ``source`` ("registration"), ``mode`` ("masked" / "maskfree"), ``hypothesis`` (the
-        generator that won: ransac, view, flip, ppf), ``fit``, ``coverage``, ``time``."""
+        -> mask-free search of their obj_ids (boxes are not used); an empty list -> no estimates. A detection of an
+        object not searched is an InputError. Every estimate has ``extras`` ``source`` ("registration"), ``mode``
+        ("masked" / "maskfree"), ``hypothesis`` (the generator that won: ransac, view, flip, ppf), ``fit``,
+        ``coverage``, ``time`` (s)."""
         t0 = time.perf_counter()
         if not isinstance(observation, Observation):
             raise InputError(f"the registration estimator takes an Observation, got {type(observation).__name__}")
         observation.require_depth("the registration estimator")
-        if catalog is not None and catalog is not self.catalog:
-            self._bind(catalog)
-        if self.catalog is None:
-            raise InputError("the registration estimator needs a catalog (at construction or in estimate)")
+        ids = self._searched(catalog)
         out = PoseEstimates()
         if detections is None:
-            out.extend(self.maskfree.estimate(observation, list(self.catalog.obj_ids)))
+            out.extend(self.maskfree.estimate(observation, ids))
         else:
             for d in detections:
-                if d.obj_id not in self.catalog:
-                    raise InputError(f"unknown obj_id {d.obj_id}; the catalog has {list(self.catalog.obj_ids)}")
+                if d.obj_id not in ids:
+                    raise InputError(f"detection of unknown obj_id {d.obj_id}; the catalog has {ids}")
             with_mask = [d for d in detections if d.mask is not None]
             if with_mask:
                 out.extend(self.masked.estimate(observation, with_mask))
             out.extend(self.maskfree.estimate(observation, sorted({d.obj_id for d in detections if d.mask is None})))
         out.timings["total"] = time.perf_counter() - t0
         return out
+
+    def _searched(self, catalog) -> list[int]:
+        """The obj_ids searched with ``catalog`` (see ``estimate``), rebinding to it unless it is a subset."""
+        if catalog is not None and catalog is not self.catalog:
+            ids = [int(o) for o in catalog.obj_ids]
+            if self.catalog is None or not all(o in self.catalog for o in ids):
+                self._bind(catalog)
+            return ids
+        if self.catalog is None:
+            raise InputError("the registration estimator needs a catalog (at construction or in estimate)")
+        return [int(o) for o in self.catalog.obj_ids]
