@@ -33,17 +33,19 @@ def main() -> int:
 
     from partpose.data.bop import BopDataset
     from partpose.estimators.base import Observation
-    from partpose.estimators.dense import DenseConfig, DensePoseEstimator
-    from partpose.estimators.keypoint import KeypointPoseEstimator
+    from partpose.estimators.dense import DEFAULT_DENSE_WEIGHTS, DenseConfig
+    from partpose.estimators.pipeline import make_pipeline
     from partpose.models.dense import load_dense_weights
 
-    torch.set_num_threads(args.threads)
-    kp = KeypointPoseEstimator.from_weights(args.keypoint or None)
-    dense_model = load_dense_weights(args.dense)[0] if args.dense else DensePoseEstimator.from_weights().model
-    dense_model = dense_model.to(memory_format=torch.channels_last)
-    estimators = {"keypoint": kp,
-                  "dense_pnp": DensePoseEstimator(dense_model, kp, DenseConfig(pose="pnp")),
-                  "dense_patch": DensePoseEstimator(dense_model, kp, DenseConfig(pose="patch"))}
+    kp_pipe = make_pipeline("rgb-keypoint", None, weights=args.keypoint or None, threads=args.threads)
+    kp = kp_pipe.coarse.estimator
+    dense_model = load_dense_weights(args.dense or DEFAULT_DENSE_WEIGHTS)[0].to(memory_format=torch.channels_last)
+    # the preset pipelines, sharing one keypoint network (the dense presets' detector) and one dense model
+    estimators = {"keypoint": kp_pipe,
+                  "dense_pnp": make_pipeline("rgb-dense", None, network=dense_model, detector=kp_pipe.coarse,
+                                             dense=DenseConfig(pose="pnp")),
+                  "dense_patch": make_pipeline("rgb-dense", None, network=dense_model, detector=kp_pipe.coarse,
+                                               dense=DenseConfig(pose="patch"))}
     ds = BopDataset(args.dataset, "test")
     sid = ds.scene_ids()[0]
     obs = [Observation(ds.rgb(sid, i), ds.camera(sid, i)) for i in ds.image_ids(sid)[: args.images]]

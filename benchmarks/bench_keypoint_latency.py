@@ -1,5 +1,6 @@
-"""CPU latency of the keypoint-voting estimator on one 640x480 LM-O image (all 8 objects):
-network, instance separation, RANSAC voting, PnP, total. Target: <= 300 ms on the 2-core dev machine.
+"""CPU latency of the ``rgb-keypoint`` preset pipeline on one 640x480 LM-O image (all 8 objects): the keypoint
+stage's network, instance separation, RANSAC voting, PnP, and the pipeline total. Target: <= 300 ms on the 2-core
+dev machine.
 
     .venv/bin/python benchmarks/bench_keypoint_latency.py [--weights W] [--threads 2] [--repeats 10]
 """
@@ -32,32 +33,32 @@ def main() -> int:
 
     from partpose.data.bop import BopDataset
     from partpose.estimators.base import Observation
-    from partpose.estimators.keypoint import DEFAULT_WEIGHTS, KeypointPoseEstimator
+    from partpose.estimators.pipeline import make_pipeline
 
-    torch.set_num_threads(args.threads)
-    est = KeypointPoseEstimator.from_weights(args.weights or DEFAULT_WEIGHTS)
+    pipe = make_pipeline("rgb-keypoint", None, weights=args.weights or None, threads=args.threads)
+    est = pipe.coarse.estimator  # the keypoint estimator (weights loaded here)
     ds = BopDataset(args.dataset, "test")
     sid = ds.scene_ids()[0]
     ims = ds.image_ids(sid)[: args.images]
     obs = [Observation(ds.rgb(sid, i), ds.camera(sid, i)) for i in ims]
     for o in obs:  # warm-up
-        est.estimate(o)
+        pipe.estimate(o)
     rec = {k: [] for k in ("network", "instances", "voting", "pnp", "total")}
     n_est, cpu = [], []
     for r in range(args.repeats):
         o = obs[r % len(obs)]
         t0 = time.perf_counter()
         c0 = time.process_time()
-        res = est.estimate(o)
+        res = pipe.estimate(o)
         wall = time.perf_counter() - t0
         cpu.append(1000 * (time.process_time() - c0))
         for k in rec:
-            rec[k].append(1000 * (res.timings[k] if k != "total" else wall))
+            rec[k].append(1000 * (res.timings[f"coarse.{k}"] if k != "total" else wall))
         n_est.append(len(res))
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     h, w = obs[0].image.shape[:2]
     cfg = est.model.config
-    print(f"keypoint estimator latency, {w}x{h} image, network input {round(w * cfg.input_scale)}x"
+    print(f"rgb-keypoint pipeline latency, {w}x{h} image, network input {round(w * cfg.input_scale)}x"
           f"{round(h * cfg.input_scale)} ({cfg.name}), {est.model.n_obj} objects, torch {torch.__version__}, "
           f"{args.threads} threads, {platform.processor() or platform.machine()}, load avg {load:.1f}")
     print(f"{'stage':<10} {'median ms':>10} {'p90 ms':>8}")

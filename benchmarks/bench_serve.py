@@ -4,7 +4,8 @@ Prints throughput, p50/p99 latency of the 200s, the count of every status, and t
 Fails (exit 1) on any 5xx other than 503, on a connection error, or when the server's memory keeps growing
 (RSS of the last quarter more than --max-growth-mb above the RSS after the first quarter).
 
-    .venv/bin/python benchmarks/bench_serve.py                       # 8 clients, 30 s, keypoint estimator
+    .venv/bin/python benchmarks/bench_serve.py                       # 8 clients, 30 s, rgb-dense preset
+    .venv/bin/python benchmarks/bench_serve.py --estimator rgb-keypoint  # any preset (partpose predict --help)
     .venv/bin/python benchmarks/bench_serve.py --estimator tests/serve/blob_estimator.py:BlobEstimator
 """
 
@@ -50,7 +51,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--duration", type=float, default=30.0)
-    ap.add_argument("--estimator", default="auto")
+    ap.add_argument("--estimator", default="rgb-dense", help="preset, 'auto' (rgbd-registration for --depth "
+                    "requests, else rgb-dense) or MODULE:FACTORY")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--queue", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2, help="torch threads in the server")
