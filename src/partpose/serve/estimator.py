@@ -85,14 +85,14 @@ def load_estimator(spec: str = "auto", catalog=None, threads: int | None = None)
         raise InputError(f"estimator {spec!r}: not a preset ({', '.join(list_presets())}) nor "
                          "'package.module:Name' / 'file.py:Name'")
     factory = _load_attr(spec)
-    if not callable(factory) or isinstance(factory, PoseEstimator):
-        est = factory
+    if not inspect.isclass(factory) and (not callable(factory) or isinstance(factory, PoseEstimator)):
+        est = factory  # an estimator object itself
     else:
         try:
             params = inspect.signature(factory).parameters
         except (TypeError, ValueError):
             params = {}
         est = factory(catalog=catalog) if "catalog" in params else factory()
-    if not isinstance(est, PoseEstimator):
+    if inspect.isclass(est) or not isinstance(est, PoseEstimator):
         raise InputError(f"{spec}: {type(est).__name__} has no estimate(observation, catalog, detections=None) method")
     return est
