@@ -1,5 +1,5 @@
-"""RANSAC keypoint voting in plain, vectorised torch (PVNet; seeds 001, 002). No custom CUDA op; runs where the
-tensors are (CPU or GPU).
+"""RANSAC keypoint voting in plain, vectorised torch ("PVNet: Pixel-wise Voting Network for 6DoF Pose
+Estimation"). No custom CUDA op; runs where the tensors are (CPU or GPU).
 
 Every object pixel p with predicted unit vector d votes for the line p + a d. A hypothesis is the intersection of
 two pixels' lines; its score is the number of pixels whose vector points at it (cosine > ``cos_thresh``). The best

@@ -1,6 +1,7 @@
 """What the training loop trains: one small task object per network family, so that one loop (checkpoints,
-resume, LR schedule, DDP, dev curve) serves the keypoint network (seeds 001/002) and the dense-correspondence
-network (seed 003). A preset name picks the family: ``lite0`` ... are keypoint presets, ``dense_*`` dense ones."""
+resume, LR schedule, DDP, dev curve) serves the keypoint-voting network (PVNet) and the dense-correspondence
+network (OA-Pose / GDR-Net Patch-PnP). A preset name picks the family: ``lite0`` ... are keypoint presets,
+``dense_*`` dense ones."""
 
 from __future__ import annotations
 
