@@ -252,7 +252,7 @@ def _dataset(config: Config) -> int:
     if config.out.suffix.lower() != ".csv":
         raise InputError(f"{config.out}: with --dataset, --out must be a .csv file")
     ds = BopDataset(config.dataset, config.split)
-    has_depth = any(ds.has_depth(t.scene_id, t.im_id) for t in ds.targets()[:1])
+    has_depth = any(ds.has_depth(t.scene_id, t.im_id) for t in ds.targets())
     name = method_name(config, has_depth)
     preset = get_preset(name)
     models = find_models(config)
