@@ -114,9 +114,8 @@ class RegistrationStageConfig:
 
 class RegistrationStage(_Lazy):
     """Coarse stage from depth: CAD-model registration (``registration.RegistrationEstimator``: mask-free PPF + ICP,
-    or per detection mask when the detections carry masks), built for the preset's catalog. A catalog given to
-    ``estimate`` that is a subset of it (e.g. the runner's per-image targets) restricts the search to its objects
-    and keeps the per-model caches; any other catalog replaces the preset's."""
+    or per detection mask when the detections carry masks), built for the preset's catalog; a catalog given to
+    ``estimate`` that is a subset of it (e.g. a frame's targets) restricts the search and keeps the caches."""
 
     def __init__(self, catalog, config: RegistrationStageConfig = RegistrationStageConfig()):
         super().__init__()
@@ -131,19 +130,7 @@ class RegistrationStage(_Lazy):
     def estimate(self, observation: Observation, catalog=None,
                  detections: list[Detection2D] | None = None) -> PoseEstimates:
         observation.require_depth("the registration estimator")
-        est = self.get()
-        if catalog is None or catalog is est.catalog:
-            return est.estimate(observation, est.catalog, detections)
-        ids = list(catalog.obj_ids)
-        if est.catalog is None or not all(o in est.catalog for o in ids):
-            return est.estimate(observation, catalog, detections)
-        if detections is None:  # mask-free search of the subset's objects (boxes are not used)
-            cam = observation.camera
-            detections = [Detection2D(o, (0.0, 0.0, cam.width, cam.height), extras={"source": "catalog"})
-                          for o in ids]
-        else:
-            detections = [d for d in detections if d.obj_id in catalog]
-        return est.estimate(observation, est.catalog, detections)
+        return self.get().estimate(observation, catalog, detections)
 
 
 # ------------------------------------------------------------------------------------------------- factories
