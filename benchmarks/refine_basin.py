@@ -1,0 +1,162 @@
+"""Convergence basin of the refiner on a BOP dataset (default: ../shared/data/lmo, RGB only unless --depth).
+
+GT poses perturbed by a known amount (rotation about a random axis through the model centre, a shift perpendicular
+to the viewing ray, a shift along the ray as a fraction of the distance), refined; ADD(-S) 0.1 d, AR_MSSD and
+AR_MSPD (BOP19 thresholds, per-instance recall averaged) before and after, per level; a table and a plot.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/refine_basin.py [--data DIR] [--images N] [--depth] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+LEVELS = ((5, 5, 0.01), (10, 10, 0.03), (15, 20, 0.03), (20, 30, 0.05))  # deg, mm, fraction of the distance
+
+
+def perturb(pose, centre, deg, shift_mm, along_frac, rng):
+    """The perturbation of the basin protocol (object frame centre ``centre``)."""
+    import cv2
+
+    from partpose.geometry.pose import Pose
+
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    dR = cv2.Rodrigues(axis * np.radians(deg))[0]
+    c = pose.apply(centre[None])[0]
+    ray = c / np.linalg.norm(c)
+    perp = rng.normal(size=3)
+    perp -= perp.dot(ray) * ray
+    perp /= np.linalg.norm(perp)
+    sign = rng.choice([-1.0, 1.0])
+    t_new = c + shift_mm * perp + sign * along_frac * np.linalg.norm(c) * ray
+    R = dR @ pose.R
+    return Pose(R, t_new - R @ centre)
+
+
+def pose_metrics(est, gt, md, K):
+    """ADD(-S) / d, MSSD / d, MSPD px of one estimate."""
+    from partpose.eval import pose_error as pe
+
+    f = pe.adi if md["symmetric"] else pe.add
+    add = f(est.R, est.t, gt.R, gt.t, md["pts"]) / md["d"]
+    mssd = pe.mssd(est.R, est.t, gt.R, gt.t, md["pts"], md["syms"]) / md["d"]
+    mspd = pe.mspd(est.R, est.t, gt.R, gt.t, K, md["pts"], md["syms"])
+    return add, mssd, mspd
+
+
+def summarize(rows):
+    from partpose.eval.bop19 import MSPD_THS, MSSD_THS
+
+    a = np.array([r[0] for r in rows])
+    s = np.array([r[1] for r in rows])
+    p = np.array([r[2] for r in rows])
+    return {"add_s_0.1d": float(np.mean(a < 0.1)), "ar_mssd": float(np.mean([np.mean(s < t) for t in MSSD_THS])),
+            "ar_mspd": float(np.mean([np.mean(p < t) for t in MSPD_THS])), "n": len(rows)}
+
+
+def model_data(catalog, eval_catalog, oid, n=1000):
+    from partpose.geometry.symmetry import symmetry_transforms
+
+    m = eval_catalog[oid]
+    info = catalog.info(oid)
+    return {"pts": m.sample_points(n, seed=0), "d": float(m.diameter), "syms": symmetry_transforms(info),
+            "symmetric": bool(m.symmetric)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "lmo")
+    ap.add_argument("--images", type=int, default=40)
+    ap.add_argument("--min-visib", type=float, default=0.1)
+    ap.add_argument("--depth", action="store_true", help="use the depth images where the dataset has them")
+    ap.add_argument("--levels", type=str, default="", help="e.g. 15,20,0.03;5,5,0.01 (default: the four levels)")
+    ap.add_argument("--flips", action="store_true")
+    ap.add_argument("--no-rgb", action="store_true", help="with --depth: refine on depth alone")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--config", type=str, default="{}", help='RefineConfig overrides as JSON, e.g. {"reg_rot": 1e4}')
+    ap.add_argument("--out", type=Path, default=None, help="folder for basin.json + basin.png")
+    a = ap.parse_args(argv)
+
+    from partpose.data.bop import BopDataset
+    from partpose.data.catalog import Catalog
+    from partpose.estimators.base import Observation, PoseEstimates
+    from partpose.estimators.refine import RefineConfig, RegionRefiner
+
+    levels = LEVELS if not a.levels else tuple(tuple(float(x) for x in lv.split(",")) for lv in a.levels.split(";"))
+    ds = BopDataset(a.data)
+    cat = Catalog.from_dir(ds.models_dir)
+    ecat = Catalog.from_dir(ds.models_eval_dir) if ds.models_eval_dir.is_dir() else cat
+    over = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.config).items()}
+    refiner = RegionRefiner(RefineConfig(flips=a.flips, **over), log=lambda m: print(m, file=sys.stderr))
+    mds = {}
+    ims = sorted({(t.scene_id, t.im_id) for t in ds.targets()})[: a.images]
+    rng = np.random.default_rng(a.seed)
+    res = {lv: {"before": [], "after": []} for lv in levels}
+    t_ref, n_ref = 0.0, 0
+    for sid, im in ims:
+        cam = ds.camera(sid, im)
+        depth = ds.depth(sid, im) if a.depth and ds.has_depth(sid, im) else None
+        obs = Observation(None if (a.no_rgb and depth is not None) else ds.rgb(sid, im), cam, depth)
+        for g in ds.gt(sid, im):
+            if g.info is None or g.info.get("visib_fract", 1.0) < a.min_visib or g.obj_id not in cat:
+                continue
+            if g.obj_id not in mds:
+                mds[g.obj_id] = model_data(cat, ecat, g.obj_id)
+                refiner.viewpoint_model(cat, g.obj_id)
+            vm = refiner.viewpoint_model(cat, g.obj_id)
+            for lv in levels:
+                p0 = perturb(g.cam_from_obj, vm.centre.astype(np.float64), *lv, rng)
+                est = PoseEstimates()
+                est.append(g.obj_id, p0, 1.0)
+                t0 = time.perf_counter()
+                out = refiner.refine(obs, cat, est)
+                t_ref += time.perf_counter() - t0
+                n_ref += 1
+                p1 = out.poses[0] if len(out) else p0
+                res[lv]["before"].append(pose_metrics(p0, g.cam_from_obj, mds[g.obj_id], cam.K))
+                res[lv]["after"].append(pose_metrics(p1, g.cam_from_obj, mds[g.obj_id], cam.K))
+    table = []
+    print(f"{len(ims)} images, {n_ref // max(len(levels), 1)} instances, depth={a.depth}, "
+          f"{1000 * t_ref / max(n_ref, 1):.0f} ms per hypothesis (refine)")
+    print("| perturbation | ADD(-S) 0.1d before | after | AR_MSSD before | after | AR_MSPD before | after |")
+    print("|---|---|---|---|---|---|---|")
+    for lv in levels:
+        b, f = summarize(res[lv]["before"]), summarize(res[lv]["after"])
+        table.append({"level": lv, "before": b, "after": f})
+        print(f"| {lv[0]:g} deg / {lv[1]:g} mm / {100 * lv[2]:g} % | {b['add_s_0.1d']:.3f} | {f['add_s_0.1d']:.3f} | "
+              f"{b['ar_mssd']:.3f} | {f['ar_mssd']:.3f} | {b['ar_mspd']:.3f} | {f['ar_mspd']:.3f} |")
+    if a.out:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        a.out.mkdir(parents=True, exist_ok=True)
+        (a.out / "basin.json").write_text(json.dumps({"depth": a.depth, "images": len(ims), "table": table,
+                                                      "ms_per_hypothesis": 1000 * t_ref / max(n_ref, 1)}, indent=1))
+        fig, axs = plt.subplots(1, 3, figsize=(12, 3.4))
+        x = np.arange(len(levels))
+        names = [f"{lv[0]:g}°/{lv[1]:g}mm/{100 * lv[2]:g}%" for lv in levels]
+        for ax, key, title in zip(axs, ("add_s_0.1d", "ar_mssd", "ar_mspd"), ("ADD(-S) 0.1 d", "AR_MSSD", "AR_MSPD")):
+            ax.bar(x - 0.2, [t["before"][key] for t in table], 0.4, label="perturbed")
+            ax.bar(x + 0.2, [t["after"][key] for t in table], 0.4, label="refined")
+            ax.set_xticks(x, names, rotation=20, fontsize=8)
+            ax.set_ylim(0, 1)
+            ax.set_title(title)
+        axs[0].legend()
+        fig.suptitle(f"refiner basin on {a.data.name} ({len(ims)} images, {'RGB-D' if a.depth else 'RGB'})")
+        fig.tight_layout()
+        fig.savefig(a.out / "basin.png", dpi=110)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,209 @@
+"""Training-free pose refinement: a CAD model aligned to one image (and its depth when present).
+
+``RegionRefiner`` is the refine stage (``Refiner`` protocol): per estimate, a few hypotheses (the estimate and,
+optionally, its 180-degree flips about the model axes) are optimised by Gauss-Newton on
+
+- the region term of "SRT3D: A Sparse Region-Based 3D Object Tracking Approach for the Real World" (Stoiber et
+  al., IJCV 2022): correspondence lines across the projected contour of a sparse viewpoint model
+  (``partpose.render.viewpoints``), colour histograms from the lines, a distribution over the contour position per
+  line; coarse to fine (line step 8 -> 1 px);
+- the depth term of "Iterative Corresponding Geometry" (Stoiber et al., CVPR 2022) when the observation has
+  depth: point-to-plane distances of the visible model points, occluded points left out.
+
+Hypotheses of one input estimate share ``extras['group']``; the verifier keeps the best of each group.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from partpose.estimators.base import Observation, PoseEstimates, PoseHypothesis
+from partpose.estimators.contour import LineConfig, colour_histogram, depth_system, measure_lines, region_system
+from partpose.geometry.pose import Pose
+from partpose.render.viewpoints import SparseViewpointModel, ViewpointConfig, load_or_build
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Coarse to fine: ``iterations[k]`` Gauss-Newton steps with line step ``scales_px[k]``. Each step is damped
+    Levenberg-Marquardt style (``damping`` x diag(H)) plus small Tikhonov terms ``reg_rot`` (per rad^2) and
+    ``reg_trans_mm`` (per mm^2). The depth term's correspondence
+    radius shrinks with the scale: ``depth_radius_frac_d[k]`` x the diameter."""
+
+    scales_px: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
+    iterations: tuple[int, ...] = (4, 4, 4, 3)
+    lines: LineConfig = field(default_factory=LineConfig)
+    damping: float = 0.5  # Levenberg-Marquardt: H + damping diag(H), each direction damped by its own information
+    reg_rot: float = 1.0
+    reg_trans_mm: float = 1e-4
+    huber_px: float = 4.0  # robust region residual (occluders, clutter)
+    use_depth: bool = True
+    depth_sigma_mm: float = 2.0  # weight of the depth term relative to the region term (1 px^2 variance)
+    depth_radius_frac_d: tuple[float, ...] = (0.15, 0.08, 0.04, 0.03)
+    model_colour_weight: float = 0.0  # mix the CAD model's colour histogram into the foreground (measured worse on LM-O: off)
+    flips: bool = False  # also refine the 180-degree flips about the three model axes
+    max_step_mm: float = 50.0  # larger steps are clipped (a diverging hypothesis)
+    viewpoints: ViewpointConfig = field(default_factory=ViewpointConfig)
+
+
+def flips_of(pose: Pose, centre: np.ndarray) -> list[Pose]:
+    """``pose`` turned by 180 degrees about each object axis through ``centre`` (object frame, mm)."""
+    out = []
+    for F in (np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])):
+        R = pose.R @ F
+        out.append(Pose(R, pose.t + pose.R @ centre - R @ centre))
+    return out
+
+
+def ray_basis(centre_c: np.ndarray) -> np.ndarray:
+    """(3, 3) orthonormal columns: two directions perpendicular to the viewing ray through ``centre_c``, then the
+    ray itself."""
+    r = centre_c / max(np.linalg.norm(centre_c), 1e-9)
+    a = np.array([1.0, 0.0, 0.0]) if abs(r[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(r, a)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(r, e1), r], axis=1)
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(w, np.float64).reshape(3, 1))[0]
+
+
+def projected_contour(vm: SparseViewpointModel, pose: Pose, K: np.ndarray):
+    """Contour of the closest view at ``pose``: camera-frame points (N, 3), pixels (N, 2), outward image normals
+    (N, 2), the continuous foreground / background lengths (N,) px and the view index."""
+    v = vm.closest_view(pose)
+    X = pose.apply(vm.contour_pts[v].astype(np.float64))
+    n3 = vm.contour_normals[v].astype(np.float64) @ pose.R.T
+    z = np.maximum(X[:, 2], 1e-6)
+    fx, fy = K[0, 0], K[1, 1]
+    uv = np.stack([X[:, 0] / z * fx + K[0, 2], X[:, 1] / z * fy + K[1, 2]], axis=1)
+    # image direction of the 3D normal at X (derivative of the projection)
+    dn = np.stack([fx * (n3[:, 0] * z - X[:, 0] * n3[:, 2]), fy * (n3[:, 1] * z - X[:, 1] * n3[:, 2])], axis=1)
+    dn /= np.maximum(np.linalg.norm(dn, axis=1, keepdims=True), 1e-9)
+    px_per_mm = fx / z
+    return X, uv, dn, vm.fg_dist_mm[v] * px_per_mm, vm.bg_dist_mm[v] * px_per_mm, v
+
+
+class RegionRefiner:
+    """The refine stage. Viewpoint models are built on first use per object and cached on disk
+    (``partpose.render.viewpoints.load_or_build``)."""
+
+    name = "region"
+
+    def __init__(self, config: RefineConfig = RefineConfig(), log=None):
+        self.config = config
+        self.log = log
+        self._vms: dict[int, SparseViewpointModel] = {}
+        self._colour_hist: dict[int, np.ndarray | None] = {}
+
+    def model_colours(self, catalog, obj_id: int) -> np.ndarray | None:
+        """The CAD model's colour histogram (``contour.colour_histogram``), None without vertex colours."""
+        if obj_id not in self._colour_hist:
+            sc = catalog[obj_id].sample_surface_colors(20000, seed=0)
+            self._colour_hist[obj_id] = None if sc is None else colour_histogram(sc[1])
+        return self._colour_hist[obj_id]
+
+    def viewpoint_model(self, catalog, obj_id: int) -> SparseViewpointModel:
+        if obj_id not in self._vms:
+            self._vms[obj_id] = load_or_build(catalog[obj_id], self.config.viewpoints, log=self.log)
+        return self._vms[obj_id]
+
+    # ---- one hypothesis ------------------------------------------------------------------------------------
+    def refine_pose(self, observation: Observation, vm: SparseViewpointModel, pose: Pose,
+                    fg_prior: np.ndarray | None = None) -> tuple[Pose, dict]:
+        """Gauss-Newton from ``pose``; -> refined pose and details (``iterations``, ``lines``, ``depth_inliers``,
+        ``reason`` when it had to stop)."""
+        c = self.config
+        image = observation.image
+        depth = observation.depth if (c.use_depth and observation.has_depth) else None
+        K = observation.camera.K
+        h, w = observation.camera.height, observation.camera.width
+        info: dict = {"iterations": 0}
+        for k, (scale, iters) in enumerate(zip(c.scales_px, c.iterations)):
+            for _ in range(iters):
+                if pose.t[2] <= 0:
+                    info["reason"] = "behind the camera"
+                    return pose, info
+                centre_c = pose.apply(vm.centre[None].astype(np.float64))[0]
+                H = np.zeros((6, 6))
+                b = np.zeros(6)
+                n_lines = 0
+                if image is not None:
+                    X, uv, n2, fg_len, bg_len, _ = projected_contour(vm, pose, K)
+                    inimg = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h) & (X[:, 2] > 0)
+                    if inimg.sum() >= 10:
+                        meas = measure_lines(image, uv[inimg], n2[inimg], scale, c.lines, fg_len_px=fg_len[inimg],
+                                             bg_len_px=bg_len[inimg], fg_prior=fg_prior,
+                                             fg_prior_weight=c.model_colour_weight)
+                        Hr, br, n_lines = region_system(X[inimg], n2[inimg], meas, centre_c, K[0, 0], K[1, 1], scale,
+                                                        huber_px=c.huber_px * scale)
+                        H += Hr
+                        b += br
+                n_depth = 0
+                if depth is not None:
+                    v = vm.closest_view(pose)
+                    Xs = pose.apply(vm.surface_pts[v].astype(np.float64))
+                    ns = vm.surface_normals[v].astype(np.float64) @ pose.R.T
+                    radius = c.depth_radius_frac_d[min(k, len(c.depth_radius_frac_d) - 1)] * vm.diameter_mm
+                    Hd, bd, n_depth, frac = depth_system(Xs, ns, depth, K, centre_c, radius, c.depth_sigma_mm)
+                    H += Hd
+                    b += bd
+                    info["depth_inliers"] = frac
+                if n_lines == 0 and n_depth == 0:
+                    info["reason"] = "no contour or depth measurement (the projection misses the image)"
+                    return pose, info
+                # damp in a ray-aligned translation basis: the weak direction (along the viewing ray) is then one
+                # coordinate, not a mix of x, y, z that diagonal damping would freeze
+                T = np.eye(6)
+                T[3:, 3:] = ray_basis(centre_c)
+                H, b = T.T @ H @ T, T.T @ b
+                H += np.diag(np.diag(H)) * c.damping
+                H[:3, :3] += np.eye(3) * c.reg_rot
+                H[3:, 3:] += np.eye(3) * c.reg_trans_mm
+                try:
+                    delta = T @ np.linalg.solve(H, b)
+                except np.linalg.LinAlgError:
+                    info["reason"] = "singular system"
+                    return pose, info
+                step = np.linalg.norm(delta[3:])
+                if step > c.max_step_mm:
+                    delta *= c.max_step_mm / step
+                dR = _exp_so3(delta[:3])
+                pose = Pose(dR @ pose.R, dR @ (pose.t - centre_c) + centre_c + delta[3:])
+                info["iterations"] += 1
+                info["lines"] = n_lines
+        return pose, info
+
+    # ---- the stage ----------------------------------------------------------------------------------------
+    def refine(self, observation: Observation, catalog, estimates: PoseEstimates) -> PoseEstimates:
+        t0 = time.perf_counter()
+        if not observation.has_rgb and not (self.config.use_depth and observation.has_depth):
+            from partpose.errors import InputError
+
+            raise InputError("the region refiner needs an RGB image or depth")
+        out = PoseEstimates(timings=dict(estimates.timings))
+        out.dropped = list(estimates.dropped)
+        for g, (oid, pose, score, ex) in enumerate(estimates):
+            if oid not in catalog:
+                out.dropped.append(PoseHypothesis(oid, pose, score, self.name, {**ex, "reason": "not in the catalog"}))
+                continue
+            vm = self.viewpoint_model(catalog, oid)
+            starts = [("coarse", pose)]
+            if self.config.flips:
+                starts += [(f"flip{i}", p) for i, p in enumerate(flips_of(pose, vm.centre))]
+            for tag, p0 in starts:
+                p, info = self.refine_pose(observation, vm, p0, self.model_colours(catalog, oid))
+                extras = {**ex, "group": int(ex.get("group", g)), "coarse_score": float(score),
+                          "hypothesis": tag, "refine": info}
+                if "reason" in info and info["iterations"] == 0:
+                    out.dropped.append(PoseHypothesis(oid, p, 0.0, self.name, {**extras, "reason": info["reason"]}))
+                    continue
+                out.append(oid, p, score, extras)
+        out.timings["refine"] = out.timings.get("refine", 0.0) + time.perf_counter() - t0
+        return out
