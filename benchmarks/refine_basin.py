@@ -120,7 +120,8 @@ def main(argv=None) -> int:
                 out = refiner.refine(obs, cat, est)
                 t_ref += time.perf_counter() - t0
                 n_ref += 1
-                p1 = out.poses[0] if len(out) else p0
+                refined = [p for p, e in zip(out.poses, out.extras) if e.get("hypothesis") == "refined"]
+                p1 = refined[0] if refined else p0
                 res[lv]["before"].append(pose_metrics(p0, g.cam_from_obj, mds[g.obj_id], cam.K))
                 res[lv]["after"].append(pose_metrics(p1, g.cam_from_obj, mds[g.obj_id], cam.K))
     table = []

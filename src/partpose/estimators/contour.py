@@ -198,3 +198,20 @@ def depth_system(X_c: np.ndarray, n_c: np.ndarray, depth: np.ndarray, K: np.ndar
     H = (J * wgt[:, None]).T @ J
     b = -(J * wgt[:, None]).T @ r
     return H, b, int(ok.sum()), float(ok.mean())
+
+
+def projected_contour(vm, pose, K: np.ndarray):
+    """Contour of ``vm`` (a ``render.viewpoints.SparseViewpointModel``) from its view closest to ``pose``
+    (cam_from_obj): camera-frame points (N, 3), pixels (N, 2), outward image normals
+    (N, 2), the continuous foreground / background lengths (N,) px and the view index."""
+    v = vm.closest_view(pose)
+    X = pose.apply(vm.contour_pts[v].astype(np.float64))
+    n3 = vm.contour_normals[v].astype(np.float64) @ pose.R.T
+    z = np.maximum(X[:, 2], 1e-6)
+    fx, fy = K[0, 0], K[1, 1]
+    uv = np.stack([X[:, 0] / z * fx + K[0, 2], X[:, 1] / z * fy + K[1, 2]], axis=1)
+    # image direction of the 3D normal at X (derivative of the projection)
+    dn = np.stack([fx * (n3[:, 0] * z - X[:, 0] * n3[:, 2]), fy * (n3[:, 1] * z - X[:, 1] * n3[:, 2])], axis=1)
+    dn /= np.maximum(np.linalg.norm(dn, axis=1, keepdims=True), 1e-9)
+    px_per_mm = fx / z
+    return X, uv, dn, vm.fg_dist_mm[v] * px_per_mm, vm.bg_dist_mm[v] * px_per_mm, v

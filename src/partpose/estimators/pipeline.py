@@ -40,6 +40,11 @@ class Pipeline:
         self.verifier = verifier
         self.name = name
 
+    @property
+    def min_score(self) -> float:
+        """The confidence below which a pose is not confident: the verifier's threshold (0 without a verifier)."""
+        return float(getattr(self.verifier, "threshold", 0.0)) if self.verifier is not None else 0.0
+
     def __repr__(self) -> str:
         parts = [type(s).__name__ for s in (self.detector, self.coarse, *self.refiners, self.verifier) if s is not None]
         return f"Pipeline({self.name}: {' -> '.join(parts)})"

@@ -7,6 +7,7 @@ read then, not when the pipeline is made), so that listing or making a pipeline 
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -164,3 +165,29 @@ register_preset("rgb-keypoint", rgb_keypoint, "RGB: keypoint-voting network + Pn
 register_preset("rgb-dense", rgb_dense, "RGB: keypoint-network boxes + dense-correspondence network (Patch-PnP)")
 register_preset("rgbd-registration", rgbd_registration, "RGB-D: CAD-model registration on depth (PPF + ICP), no "
                 "network", needs_depth=True, needs_rgb=False)
+
+
+# ------------------------------------------------------------------------------------------- refined presets
+def refined(base: Callable[..., Pipeline]) -> Callable[..., Pipeline]:
+    """``base``'s pipeline followed by the region/depth refiner and the verifier. Extra overrides: ``refine``
+    (RefineConfig), ``verify`` (VerifyConfig); the rest go to ``base``."""
+
+    def factory(catalog, weights=None, refine=None, verify=None, **overrides) -> Pipeline:
+        from partpose.estimators.refine import RefineConfig, RegionRefiner
+        from partpose.estimators.verify import PoseVerifier, VerifyConfig
+
+        pipe = base(catalog, weights=weights, **overrides)
+        pipe.refiners = (*pipe.refiners, RegionRefiner(refine or RefineConfig()))
+        pipe.verifier = PoseVerifier(verify or VerifyConfig())
+        return pipe
+
+    factory.__doc__ = f"{base.__name__} + RegionRefiner + PoseVerifier."
+    return factory
+
+
+register_preset("rgb-keypoint+refine", refined(rgb_keypoint), "rgb-keypoint, then region refinement and "
+                "verification", known_answer="rgb-keypoint")
+register_preset("rgb-dense+refine", refined(rgb_dense), "rgb-dense, then region refinement and verification",
+                known_answer="rgb-dense")
+register_preset("rgbd-registration+refine", refined(rgbd_registration), "rgbd-registration, then region + depth "
+                "refinement and verification", needs_depth=True, needs_rgb=False, known_answer="rgbd-registration")

@@ -21,9 +21,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from partpose.estimators.base import Observation, PoseEstimates, PoseHypothesis
-from partpose.estimators.contour import LineConfig, colour_histogram, depth_system, measure_lines, region_system
+from partpose.estimators.contour import (
+    LineConfig,
+    colour_histogram,
+    depth_system,
+    measure_lines,
+    projected_contour,
+    region_system,
+)
 from partpose.geometry.pose import Pose
-from partpose.render.viewpoints import SparseViewpointModel, ViewpointConfig, load_or_build
+from partpose.render.viewpoints import SparseViewpointModel, ViewpointCache, ViewpointConfig
 
 
 @dataclass(frozen=True)
@@ -44,6 +51,7 @@ class RefineConfig:
     depth_sigma_mm: float = 2.0  # weight of the depth term relative to the region term (1 px^2 variance)
     depth_radius_frac_d: tuple[float, ...] = (0.15, 0.08, 0.04, 0.03)
     model_colour_weight: float = 0.0  # mix the CAD model's colour histogram into the foreground (measured worse on LM-O: off)
+    keep_start: bool = True  # the unrefined pose stays a hypothesis: the verifier can prefer it to a diverged one
     flips: bool = False  # also refine the 180-degree flips about the three model axes
     max_step_mm: float = 50.0  # larger steps are clipped (a diverging hypothesis)
     viewpoints: ViewpointConfig = field(default_factory=ViewpointConfig)
@@ -74,22 +82,6 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
     return cv2.Rodrigues(np.asarray(w, np.float64).reshape(3, 1))[0]
 
 
-def projected_contour(vm: SparseViewpointModel, pose: Pose, K: np.ndarray):
-    """Contour of the closest view at ``pose``: camera-frame points (N, 3), pixels (N, 2), outward image normals
-    (N, 2), the continuous foreground / background lengths (N,) px and the view index."""
-    v = vm.closest_view(pose)
-    X = pose.apply(vm.contour_pts[v].astype(np.float64))
-    n3 = vm.contour_normals[v].astype(np.float64) @ pose.R.T
-    z = np.maximum(X[:, 2], 1e-6)
-    fx, fy = K[0, 0], K[1, 1]
-    uv = np.stack([X[:, 0] / z * fx + K[0, 2], X[:, 1] / z * fy + K[1, 2]], axis=1)
-    # image direction of the 3D normal at X (derivative of the projection)
-    dn = np.stack([fx * (n3[:, 0] * z - X[:, 0] * n3[:, 2]), fy * (n3[:, 1] * z - X[:, 1] * n3[:, 2])], axis=1)
-    dn /= np.maximum(np.linalg.norm(dn, axis=1, keepdims=True), 1e-9)
-    px_per_mm = fx / z
-    return X, uv, dn, vm.fg_dist_mm[v] * px_per_mm, vm.bg_dist_mm[v] * px_per_mm, v
-
-
 class RegionRefiner:
     """The refine stage. Viewpoint models are built on first use per object and cached on disk
     (``partpose.render.viewpoints.load_or_build``)."""
@@ -99,7 +91,7 @@ class RegionRefiner:
     def __init__(self, config: RefineConfig = RefineConfig(), log=None):
         self.config = config
         self.log = log
-        self._vms: dict[int, SparseViewpointModel] = {}
+        self.views = ViewpointCache(config.viewpoints, log=log)
         self._colour_hist: dict[int, np.ndarray | None] = {}
 
     def model_colours(self, catalog, obj_id: int) -> np.ndarray | None:
@@ -110,9 +102,7 @@ class RegionRefiner:
         return self._colour_hist[obj_id]
 
     def viewpoint_model(self, catalog, obj_id: int) -> SparseViewpointModel:
-        if obj_id not in self._vms:
-            self._vms[obj_id] = load_or_build(catalog[obj_id], self.config.viewpoints, log=self.log)
-        return self._vms[obj_id]
+        return self.views.get(catalog[obj_id])
 
     # ---- one hypothesis ------------------------------------------------------------------------------------
     def refine_pose(self, observation: Observation, vm: SparseViewpointModel, pose: Pose,
@@ -194,9 +184,12 @@ class RegionRefiner:
                 out.dropped.append(PoseHypothesis(oid, pose, score, self.name, {**ex, "reason": "not in the catalog"}))
                 continue
             vm = self.viewpoint_model(catalog, oid)
-            starts = [("coarse", pose)]
+            starts = [("refined", pose)]
             if self.config.flips:
                 starts += [(f"flip{i}", p) for i, p in enumerate(flips_of(pose, vm.centre))]
+            if self.config.keep_start:
+                out.append(oid, pose, score, {**ex, "group": int(ex.get("group", g)), "coarse_score": float(score),
+                                              "hypothesis": "start"})
             for tag, p0 in starts:
                 p, info = self.refine_pose(observation, vm, p0, self.model_colours(catalog, oid))
                 extras = {**ex, "group": int(ex.get("group", g)), "coarse_score": float(score),

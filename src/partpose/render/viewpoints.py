@@ -255,3 +255,18 @@ def load_or_build(model, config: ViewpointConfig = ViewpointConfig(), renderer=N
     if log is not None:
         log(f"built the viewpoint model of obj {model.obj_id} ({config.n_views} views) in {vm.build_s:.1f} s")
     return vm
+
+
+class ViewpointCache:
+    """Viewpoint models by object, loaded or built on first use (``load_or_build``), kept in memory."""
+
+    def __init__(self, config: ViewpointConfig = ViewpointConfig(), log=None):
+        self.config = config
+        self.log = log
+        self._models: dict = {}
+
+    def get(self, model) -> SparseViewpointModel:
+        key = (int(model.obj_id), id(model))
+        if key not in self._models:
+            self._models[key] = load_or_build(model, self.config, log=self.log)
+        return self._models[key]

@@ -1,0 +1,151 @@
+"""Fit the verifier's confidence (a logistic model of its terms) on synthetic renders and write
+``src/partpose/assets/verifier.json``.
+
+Per GT instance of a synthetic BOP dataset (``partpose synth``; never real images): poses near the GT (small
+perturbations, refined) and far from it (large perturbations, refined or not). Label 1 when ADD(-S) < 0.1 d, 0 when
+> 0.3 d (in between: left out). One model per term set (RGB, RGB-D, depth only); the threshold is the lowest
+RGB confidence at which ``--precision`` of the accepted calibration poses are right.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/calibrate_verifier.py --data /tmp/synth_cal --split train_synth
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50) -> tuple[np.ndarray, float]:
+    """L2-regularised logistic regression by Newton's method; -> weights, bias."""
+    A = np.concatenate([X, np.ones((len(X), 1))], axis=1)
+    w = np.zeros(A.shape[1])
+    R = np.eye(A.shape[1]) * l2
+    R[-1, -1] = 0.0
+    for _ in range(iters):
+        p = 1.0 / (1.0 + np.exp(-A @ w))
+        g = A.T @ (p - y) + R @ w
+        H = (A * (p * (1 - p))[:, None]).T @ A + R
+        step = np.linalg.solve(H, g)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return w[:-1], float(w[-1])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--split", default="train_synth")
+    ap.add_argument("--images", type=int, default=60)
+    ap.add_argument("--precision", type=float, default=0.95)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=REPO / "src" / "partpose" / "assets" / "verifier.json")
+    a = ap.parse_args(argv)
+
+    from refine_basin import model_data, perturb, pose_metrics
+
+    from partpose.data.bop import BopDataset
+    from partpose.data.catalog import Catalog
+    from partpose.data.io import write_json_atomic
+    from partpose.estimators.base import Observation, PoseEstimates
+    from partpose.estimators.refine import RefineConfig, RegionRefiner
+    from partpose.estimators.verify import DEPTH_TERMS, RGB_TERMS, PoseVerifier, VerifyConfig
+
+    ds = BopDataset(a.data, a.split)
+    cat = Catalog.from_dir(ds.models_dir)
+    refiner = RegionRefiner(RefineConfig(keep_start=False))
+    # terms only: a placeholder calibration so that the verifier loads before one exists
+    ver = PoseVerifier.__new__(PoseVerifier)
+    ver.config = VerifyConfig()
+    from partpose.render.viewpoints import ViewpointCache
+
+    ver.views = ViewpointCache(ver.config.viewpoints)
+    import cv2
+
+    rng = np.random.default_rng(a.seed)
+    levels = ((1, 1, 0.003, False), (3, 3, 0.01, True), (10, 10, 0.03, True), (20, 30, 0.05, True),
+              (40, 60, 0.1, False), (90, 40, 0.05, False))
+    rows = []
+    t0 = time.perf_counter()
+    ims = [(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)][: a.images]
+    mds = {}
+    for n_im, (sid, im) in enumerate(ims):
+        cam = ds.camera(sid, im)
+        rgb = ds.rgb(sid, im)
+        depth = ds.depth(sid, im) if ds.has_depth(sid, im) else None
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        grad = (cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3) / 8.0)
+        obs_rgb = Observation(rgb, cam)
+        obs_rgbd = Observation(rgb, cam, depth) if depth is not None else None
+        for g in ds.gt(sid, im):
+            if g.info is None or g.info.get("visib_fract", 0) < 0.1:
+                continue
+            if g.obj_id not in mds:
+                mds[g.obj_id] = model_data(cat, cat, g.obj_id)
+            vm = ver.views.get(cat[g.obj_id])
+            for deg, mm, frac, refine in levels:
+                p = perturb(g.cam_from_obj, vm.centre.astype(np.float64), deg, mm, frac, rng)
+                if refine:
+                    e = PoseEstimates()
+                    e.append(g.obj_id, p, 1.0)
+                    r = refiner.refine(obs_rgb, cat, e)
+                    p = r.poses[0] if len(r) else p
+                add = pose_metrics(p, g.cam_from_obj, mds[g.obj_id], cam.K)[0]
+                if 0.1 <= add <= 0.3:
+                    continue
+                terms, reason = ver.terms(obs_rgb, vm, p, grad)
+                if reason is not None:
+                    continue
+                if obs_rgbd is not None:
+                    terms.update({k: v for k, v in ver.terms(obs_rgbd, vm, p, grad)[0].items() if k in DEPTH_TERMS})
+                rows.append((terms, int(add < 0.1), g.info.get("visib_fract", 1.0)))
+        print(f"\r{n_im + 1}/{len(ims)} images, {len(rows)} samples, {time.perf_counter() - t0:.0f} s", end="",
+              file=sys.stderr)
+    print(file=sys.stderr)
+    y = np.array([r[1] for r in rows], float)
+    models = {}
+    for names in (RGB_TERMS, RGB_TERMS + DEPTH_TERMS, DEPTH_TERMS):
+        sel = [i for i, r in enumerate(rows) if all(k in r[0] for k in names)]
+        if not sel:
+            continue
+        X = np.array([[rows[i][0][k] for k in names] for i in sel])
+        w, b = fit_logistic(X, y[sel])
+        p = 1.0 / (1.0 + np.exp(-(X @ w + b)))
+        models["+".join(names)] = {"terms": list(names), "w": w.tolist(), "b": b, "n": len(sel),
+                                   "n_right": int(y[sel].sum()),
+                                   "accuracy_at_0.5": float(np.mean((p >= 0.5) == (y[sel] > 0.5)))}
+        print(f"{'+'.join(names)}: n={len(sel)} right={int(y[sel].sum())} w={np.round(w, 2).tolist()} b={b:.2f} "
+              f"acc@0.5={models['+'.join(names)]['accuracy_at_0.5']:.3f}")
+    # threshold: the lowest RGB confidence with the requested precision among the accepted
+    names = RGB_TERMS
+    X = np.array([[r[0][k] for k in names] for r in rows])
+    m = models["+".join(names)]
+    p = 1.0 / (1.0 + np.exp(-(X @ np.array(m["w"]) + m["b"])))
+    thr = 0.5
+    for t in np.linspace(0.05, 0.95, 91):
+        acc = p >= t
+        if acc.any() and y[acc].mean() >= a.precision:
+            thr = float(t)
+            break
+    acc = p >= thr
+    print(f"threshold {thr:.2f}: precision {y[acc].mean():.3f}, recall {acc[y > 0.5].mean():.3f} (calibration set)")
+    write_json_atomic(a.out, {"models": models, "threshold": round(thr, 3),
+                              "command": "OMP_NUM_THREADS=1 .venv/bin/python benchmarks/calibrate_verifier.py "
+                                         + " ".join(argv if argv is not None else sys.argv[1:]),
+                              "data": "partpose synth --models LM-O models --scene table --depth-noise --seed 7 "
+                                      "--images 60 (renders only, no real image)",
+                              "samples": len(rows)})
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,183 @@
+"""Pose verification: a calibrated confidence in [0, 1] for each pose, from the image (and depth), and the poses
+that cannot be right refused with a reason.
+
+Terms (``extras['verify']``), all from the pose's projected contour (a sparse viewpoint model,
+``partpose.render.viewpoints``) and visible surface points:
+
+- ``contour``: fraction of correspondence lines whose most likely contour (region posteriors from colour
+  histograms, as in "SRT3D: A Sparse Region-Based 3D Object Tracking Approach for the Real World", Stoiber et al.,
+  IJCV 2022) lies within 1.5 px of the projected contour with a confident distribution;
+- ``separation``: mean foreground posterior inside minus outside the contour (how well colour separates the part
+  from its surroundings at this pose);
+- ``edge``: oriented-gradient agreement along the contour, the similarity measure of shape-based matching
+  ("Recognition and pose estimation of 3D objects", Ulrich, Wiedemann & Steger, the HALCON method): mean
+  ``|n . g| / |g|`` of image gradients above a threshold within 2 px of the contour;
+- ``depth_fit``, ``depth_violation`` (with depth): visible model points whose observed depth agrees within
+  ``depth_tau_frac_d`` x the diameter, and those with the observed surface behind the model (free space).
+
+The confidence is a logistic model of these terms fitted on synthetic renders (``benchmarks/calibrate_verifier.py``
+writes ``assets/verifier.json``); ``threshold`` is the default below which nothing counts as confident. Poses behind
+or too near/far from the camera (``min_depth_mm`` .. ``max_depth_mm``), or whose contour misses the image, are
+dropped (``PoseEstimates.dropped``, ``extras['reason']``). Hypotheses of one ``extras['group']`` (the refiner's
+multi-hypothesis) are reduced to the best one.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from partpose.estimators.base import Observation, PoseEstimates, PoseHypothesis
+from partpose.estimators.contour import LineConfig, measure_lines, projected_contour
+from partpose.render.viewpoints import ViewpointCache, ViewpointConfig
+
+#: The shipped calibration (fitted on renders of the LM-O CAD models; see the file's "command").
+DEFAULT_CALIBRATION = Path(__file__).resolve().parents[1] / "assets" / "verifier.json"
+RGB_TERMS = ("contour", "separation", "edge")
+DEPTH_TERMS = ("depth_fit", "depth_violation")
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    min_depth_mm: float = 100.0  # working range of the camera: closer or farther poses are refused
+    max_depth_mm: float = 3000.0
+    min_in_image: float = 0.3  # fraction of the contour that must project inside the image
+    line_step_px: float = 1.0
+    contour_tol_px: float = 1.5
+    contour_max_sd_px: float = 2.0
+    edge_min_grad: float = 12.0  # gradient magnitude (0..255 grey, Sobel / 8) that counts as an edge
+    edge_search_px: int = 2
+    depth_tau_frac_d: float = 0.05
+    calibration: Path | None = None  # None: the shipped assets/verifier.json
+    threshold: float | None = None  # None: the calibration's threshold
+    keep_best_per_group: bool = True
+    viewpoints: ViewpointConfig = field(default_factory=ViewpointConfig)
+
+
+def load_calibration(path: Path | None = None) -> dict:
+    """``{"rgb": {"w": [...], "b": x}, "rgbd": {...}, "threshold": x}`` (logistic weights per term)."""
+    p = Path(path) if path is not None else DEFAULT_CALIBRATION
+    if not p.exists():
+        from partpose.errors import InputError
+
+        raise InputError(f"{p}: verifier calibration missing (run benchmarks/calibrate_verifier.py)")
+    return json.loads(p.read_text())
+
+
+def edge_agreement(gray_grad: tuple[np.ndarray, np.ndarray], uv: np.ndarray, n2: np.ndarray, min_grad: float,
+                   search_px: int) -> float:
+    """Mean over contour points of the best ``|n . g| / |g|`` (gradients above ``min_grad``, else 0) within
+    ``search_px`` along the normal; ``gray_grad`` the (gx, gy) Sobel images."""
+    gx, gy = gray_grad
+    h, w = gx.shape
+    best = np.zeros(len(uv))
+    for s in range(-search_px, search_px + 1):
+        p = np.round(uv + s * n2).astype(np.int64)
+        ok = (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
+        px, py = np.clip(p[:, 0], 0, w - 1), np.clip(p[:, 1], 0, h - 1)
+        ex, ey = gx[py, px], gy[py, px]
+        mag = np.hypot(ex, ey)
+        score = np.where(ok & (mag > min_grad), np.abs(ex * n2[:, 0] + ey * n2[:, 1]) / np.maximum(mag, 1e-9), 0.0)
+        best = np.maximum(best, score)
+    return float(best.mean()) if len(best) else 0.0
+
+
+class PoseVerifier:
+    """The verify stage (``Verifier`` protocol)."""
+
+    name = "verify"
+
+    def __init__(self, config: VerifyConfig = VerifyConfig(), log=None):
+        self.config = config
+        self.calibration = load_calibration(config.calibration)
+        self.threshold = float(config.threshold if config.threshold is not None else self.calibration["threshold"])
+        self.views = ViewpointCache(config.viewpoints, log=log)
+
+    def terms(self, observation: Observation, vm, pose, grad=None) -> tuple[dict, str | None]:
+        """The verification terms of one pose, or a reason why it cannot be right."""
+        c = self.config
+        cam = observation.camera
+        centre_c = pose.apply(vm.centre[None].astype(np.float64))[0]
+        if not (c.min_depth_mm <= centre_c[2] <= c.max_depth_mm):
+            return {}, (f"distance {centre_c[2]:.0f} mm outside the working range "
+                        f"{c.min_depth_mm:g}-{c.max_depth_mm:g} mm")
+        X, uv, n2, fg_len, bg_len, v = projected_contour(vm, pose, cam.K)
+        inimg = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height) & (X[:, 2] > 0)
+        if inimg.mean() < c.min_in_image:
+            return {}, f"projection misses the image ({100 * inimg.mean():.0f} % of the contour inside)"
+        t: dict = {"in_image": float(inimg.mean())}
+        if observation.has_rgb:
+            meas = measure_lines(observation.image, uv[inimg], n2[inimg], c.line_step_px, LineConfig(),
+                                 fg_len_px=fg_len[inimg], bg_len_px=bg_len[inimg])
+            if not meas.valid.any():
+                return {}, "empty contour: no correspondence line can be measured"
+            good = meas.valid & (np.abs(meas.mean_px) < c.contour_tol_px) & (np.sqrt(meas.var_px2) < c.contour_max_sd_px)
+            t["contour"] = float(good.sum() / len(uv))
+            t["separation"] = float(meas.sep)
+            t["edge"] = edge_agreement(grad, uv[inimg], n2[inimg], c.edge_min_grad, c.edge_search_px) * t["in_image"]
+        if observation.has_depth:
+            Xs = pose.apply(vm.surface_pts[v].astype(np.float64))
+            z = Xs[:, 2]
+            K = cam.K
+            u = np.round(Xs[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
+            w_ = np.round(Xs[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
+            ok = (u >= 0) & (u < cam.width) & (w_ >= 0) & (w_ < cam.height)
+            d = np.zeros(len(z))
+            d[ok] = observation.depth[w_[ok], u[ok]]
+            tau = c.depth_tau_frac_d * vm.diameter_mm
+            meas_ok = d > 0
+            n = max(int(meas_ok.sum()), 1)
+            t["depth_fit"] = float(np.sum(meas_ok & (np.abs(d - z) < tau)) / n)
+            t["depth_violation"] = float(np.sum(meas_ok & (d > z + tau)) / n)
+        return t, None
+
+    def confidence(self, terms: dict, has_depth: bool) -> float:
+        names = RGB_TERMS + DEPTH_TERMS if has_depth else RGB_TERMS
+        if not all(k in terms for k in names):  # depth-only observation: the depth model alone
+            names = tuple(k for k in DEPTH_TERMS if k in terms)
+        key = "+".join(names)
+        model = self.calibration["models"].get(key)
+        if model is None:
+            from partpose.errors import InputError
+
+            raise InputError(f"verifier calibration has no model for terms {key}")
+        x = np.array([terms[k] for k in names])
+        return float(1.0 / (1.0 + np.exp(-(np.dot(model["w"], x) + model["b"]))))
+
+    def verify(self, observation: Observation, catalog, estimates: PoseEstimates) -> PoseEstimates:
+        import cv2
+
+        t0 = time.perf_counter()
+        grad = None
+        if observation.has_rgb:
+            gray = cv2.cvtColor(observation.image, cv2.COLOR_RGB2GRAY).astype(np.float32)
+            grad = (cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3) / 8.0)
+        out = PoseEstimates(timings=dict(estimates.timings), dropped=list(estimates.dropped))
+        best: dict = {}
+        for i, (oid, pose, score, ex) in enumerate(estimates):
+            if oid not in catalog:
+                out.dropped.append(PoseHypothesis(oid, pose, score, self.name, {**ex, "reason": "not in the catalog"}))
+                continue
+            vm = self.views.get(catalog[oid])
+            terms, reason = self.terms(observation, vm, pose, grad)
+            if reason is not None:
+                out.dropped.append(PoseHypothesis(oid, pose, 0.0, self.name, {**ex, "reason": reason}))
+                continue
+            conf = self.confidence(terms, observation.has_depth)
+            extras = {**ex, "verify": terms, "prior_score": float(score)}
+            key = ("g", ex["group"]) if (self.config.keep_best_per_group and "group" in ex) else ("i", i)
+            if key not in best or conf > best[key][2]:
+                if key in best:
+                    o, p, s, e = best[key]
+                    out.dropped.append(PoseHypothesis(o, p, s, self.name, {**e, "reason": "a better hypothesis"}))
+                best[key] = (oid, pose, conf, extras)
+            else:
+                out.dropped.append(PoseHypothesis(oid, pose, conf, self.name, {**extras, "reason": "a better hypothesis"}))
+        for oid, pose, conf, extras in best.values():
+            out.append(oid, pose, conf, {**extras, "confident": bool(conf >= self.threshold)})
+        out.timings["verify"] = out.timings.get("verify", 0.0) + time.perf_counter() - t0
+        return out
