@@ -24,6 +24,7 @@ OPTIONAL_VERBS: dict[str, str] = {
     "synth": "partpose.cli.synth",
     "train": "partpose.cli.train",
     "predict": "partpose.cli.predict",
+    "refine": "partpose.cli.refine",
     "calibrate": "partpose.cli.calibrate",
     "grasp": "partpose.cli.grasp",
     "serve": "partpose.cli.serve",

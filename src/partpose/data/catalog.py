@@ -212,6 +212,7 @@ class Catalog:
         self._infos = {int(k): v for k, v in (infos or {}).items()}
         self._models: dict[int, ObjectModel] = {}
         self.units = units
+        self.parent: Catalog | None = None
 
     @classmethod
     def from_dir(cls, models_dir, units: str = "mm") -> Catalog:
@@ -269,3 +270,14 @@ class Catalog:
 
     def models_info(self) -> dict[int, dict]:
         return {oid: self.info(oid) for oid in self.obj_ids}
+
+    def subset(self, obj_ids) -> Catalog:
+        """The objects ``obj_ids`` of this catalog (ids it does not hold are left out) as a ``Catalog`` that shares
+        the loaded meshes with this one: a model loads once, in whichever of the two asks first. ``parent`` is this
+        catalog."""
+        ids = {int(o) for o in obj_ids} & set(self._paths)
+        sub = Catalog({o: self._paths[o] for o in ids}, {o: v for o, v in self._infos.items() if o in ids},
+                      units=self.units)
+        sub._models = self._models
+        sub.parent = self
+        return sub

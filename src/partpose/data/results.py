@@ -6,7 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +16,9 @@ from partpose.errors import FormatError, InputError
 from partpose.geometry.pose import Pose
 
 HEADER = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
+#: Largest ``|R R^T - I|`` entry (and ``|det R - 1|``) of a rotation read from a CSV: tools write R with 4-8
+#: decimals; a scaled, sheared or mirrored matrix is refused.
+ROTATION_TOL = 1e-2
 
 
 @dataclass(frozen=True)
@@ -26,22 +29,38 @@ class PoseResult:
     score: float
     cam_from_obj: Pose
     time: float = -1.0
+    line: int = field(default=0, compare=False)  # line of the CSV it was read from (0: not read from a file)
 
 
 def read_results_csv(path) -> list[PoseResult]:
-    """Parse a BOP results CSV; every problem is reported as ``path:line: what``."""
+    """Parse a BOP results CSV; every problem is reported as ``path:line: what`` (FormatError), with the line as
+    an editor counts it. Each row keeps its ``line``. R must be a rotation (``ROTATION_TOL``)."""
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: results file not found")
-    text = path.read_text()
-    rows = list(csv.reader(io.StringIO(text)))
-    if not rows:
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise FormatError(path, "not a text file (expected a BOP results CSV)") from None
+    reader = csv.reader(io.StringIO(text))
+    try:
+        first = next(reader, None)
+    except csv.Error as e:
+        raise FormatError(path, f"not CSV ({e})", line=reader.line_num) from None
+    if first is None:
         raise FormatError(path, "empty results file (expected the header " + ",".join(HEADER) + ")", line=1)
-    header = [h.strip() for h in rows[0]]
+    header = [h.strip() for h in first]
     if header != HEADER:
         raise FormatError(path, f"header must be {','.join(HEADER)}, got {','.join(header)}", line=1)
     out = []
-    for lineno, row in enumerate(rows[1:], start=2):
+    while True:
+        try:
+            row = next(reader, None)
+        except csv.Error as e:
+            raise FormatError(path, f"not CSV ({e})", line=reader.line_num) from None
+        if row is None:
+            break
+        lineno = reader.line_num
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) != 7:
@@ -60,7 +79,13 @@ def read_results_csv(path) -> list[PoseResult]:
             raise FormatError(path, f"t must have 3 numbers, got {t.size}", line=lineno)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and math.isfinite(score)):
             raise FormatError(path, "NaN or inf in score, R or t", line=lineno)
-        out.append(PoseResult(scene_id, im_id, obj_id, score, Pose(R.reshape(3, 3), t), time))
+        R = R.reshape(3, 3)
+        ortho = float(np.abs(R @ R.T - np.eye(3)).max())
+        det = float(np.linalg.det(R))
+        if ortho > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
+            raise FormatError(path, f"R is not a rotation (|R R^T - I| up to {ortho:.3g}, det {det:.3g}; expected "
+                              "an orthonormal matrix with det +1, row-major)", line=lineno)
+        out.append(PoseResult(scene_id, im_id, obj_id, score, Pose(R, t), time, lineno))
     return out
 
 

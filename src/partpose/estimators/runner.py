@@ -12,41 +12,9 @@ from partpose.errors import InputError
 from partpose.estimators.base import Detection2D, Observation
 
 
-class CatalogSubset:
-    """The objects ``obj_ids`` of ``catalog`` (a view: models load once, in the parent). Same reading interface as
-    ``data.catalog.Catalog``; an id outside the subset is an ``InputError`` as in the parent."""
-
-    def __init__(self, catalog, obj_ids):
-        self.parent = catalog
-        self._ids = sorted({int(o) for o in obj_ids if o in catalog})
-        self.units = getattr(catalog, "units", "mm")
-
-    @property
-    def obj_ids(self) -> list[int]:
-        return list(self._ids)
-
-    def __contains__(self, obj_id) -> bool:
-        return int(obj_id) in self._ids
-
-    def __len__(self) -> int:
-        return len(self._ids)
-
-    def __iter__(self):
-        return iter(self.obj_ids)
-
-    def _check(self, obj_id) -> int:
-        if int(obj_id) not in self._ids:
-            raise InputError(f"unknown obj_id {int(obj_id)}; the catalog has {self._ids}")
-        return int(obj_id)
-
-    def __getitem__(self, obj_id):
-        return self.parent[self._check(obj_id)]
-
-    def info(self, obj_id) -> dict:
-        return self.parent.info(self._check(obj_id))
-
-    def models_info(self) -> dict[int, dict]:
-        return {o: self.parent.info(o) for o in self._ids}
+def CatalogSubset(catalog, obj_ids):  # noqa: N802 -- the name of earlier releases
+    """``catalog.subset(obj_ids)`` (``data.catalog.Catalog.subset``), kept for callers of earlier releases."""
+    return catalog.subset(obj_ids)
 
 
 def dataset_catalog(ds, models_dir=None):
@@ -71,8 +39,8 @@ def predict_dataset(estimator, dataset_dir, split: str = "test", targets_only: b
 
     Each image's observation carries depth when the dataset has it. The catalog passed to the estimator is the
     dataset's (``catalog`` or ``DATASET/models``) restricted, with ``targets_only``, to the image's target objects
-    (rows of other objects are dropped as well). ``detections``: optional ``f(dataset, scene_id, im_id) ->
-    list[Detection2D]`` given to the estimator (oracle boxes in ablations). ``needs_depth``: skip images without a
+    (``Catalog.subset``; rows of other objects are dropped as well). ``detections``: optional ``f(dataset,
+    scene_id, im_id) -> list[Detection2D]`` given to the estimator (oracle boxes in ablations). ``needs_depth``: skip images without a
     depth file (an ``InputError`` when none has one). ``progress(done, total)`` after each image."""
     from partpose.data.bop import BopDataset
     from partpose.data.results import PoseResult
@@ -90,7 +58,7 @@ def predict_dataset(estimator, dataset_dir, split: str = "test", targets_only: b
     rows, times = [], []
     for n, (sid, im) in enumerate(images):
         obs = dataset_observation(ds, sid, im)
-        sub = CatalogSubset(cat, wanted[(sid, im)]) if targets_only else cat
+        sub = cat.subset(wanted[(sid, im)]) if targets_only else cat
         dets = None if detections is None else detections(ds, sid, im)
         t0 = time.perf_counter()
         est = estimator.estimate(obs, sub, dets)
