@@ -1,7 +1,5 @@
 """Per-model data of the registration estimator: surface sampling, voxel size, visible points, ICP rounds; and the
-legacy ``predict_frame`` glue on a rendered frame."""
-
-import json
+masked registration of a rendered frame through the dataset runner."""
 
 import numpy as np
 import pytest
@@ -75,19 +73,35 @@ def test_refine_converges_from_a_perturbed_pose():
     assert add_error(est, gt, part.vertices) < 1.0
 
 
-def test_predict_frame_with_a_mask_image(tmp_path):
-    from partpose.data.io import write_depth_atomic, write_image_atomic
-    from partpose.estimators.registration import predict_frame
+def test_runner_with_mask_detections_registers_the_masked_part(tmp_path):
+    """A BOP set of one rendered depth frame through the dataset runner, with the instance mask as the detection
+    (the masked registration path): the row is the part's pose within 0.1 d."""
+    from partpose.data.bop import BopSceneWriter
+    from partpose.data.catalog import Catalog
+    from partpose.data.io import write_depth_atomic, write_json_atomic
+    from partpose.estimators.registration import RegistrationEstimator, mask_detections
+    from partpose.estimators.runner import predict_dataset
     from partpose.synth.depth_scenes import NoiseConfig, make_scene
 
-    part = l_part()
-    trimesh.Trimesh(part.vertices, part.faces).export(tmp_path / "obj_000003.ply")
+    part = l_part(3)
+    (tmp_path / "models").mkdir()
+    trimesh.Trimesh(part.vertices, part.faces).export(tmp_path / "models" / "obj_000003.ply")
     sc = make_scene([part], np.random.default_rng(3), n_objects=1, distance_mm=600, spread_mm=40,
                     noise=NoiseConfig(sigma_mm=1.0))
-    write_depth_atomic(tmp_path / "depth.png", sc.depth, depth_scale=0.1)
-    (tmp_path / "cam.json").write_text(json.dumps({**sc.camera.to_dict(), "depth_scale": 0.1}))
-    write_image_atomic(tmp_path / "mask.png", (sc.masks[0] * 7).astype(np.uint8))
-    res = predict_frame(tmp_path / "depth.png", tmp_path / "cam.json", tmp_path, obj_ids=[3],
-                        mask_path=tmp_path / "mask.png")
-    assert res.obj_ids == [3] and res.extras[0]["mode"] == "masked"
-    assert add_error(res.poses[0], sc.poses[0], part.vertices) < 0.1 * part.diameter
+    w = BopSceneWriter(tmp_path / "test", 0)
+    (w.dir / "depth").mkdir(parents=True)
+    write_depth_atomic(w.dir / "depth" / "000000.png", sc.depth, depth_scale=0.1)
+    w.add_image(0, sc.camera, [(3, sc.poses[0])], depth_scale=0.1)
+    w.flush()
+    write_json_atomic(tmp_path / "camera.json", sc.camera.to_dict())
+    cat = Catalog.from_dir(tmp_path / "models")
+    given = []
+
+    def masks(ds, sid, im):
+        given.append(mask_detections([sc.masks[0]], [3]))
+        return given[-1]
+
+    est = RegistrationEstimator(cat)
+    rows, _ = predict_dataset(est, tmp_path, detections=masks, catalog=cat, needs_depth=True)
+    assert [(r.im_id, r.obj_id) for r in rows] == [(0, 3)] and given[0][0].mask is not None
+    assert add_error(rows[0].cam_from_obj, sc.poses[0], part.vertices) < 0.1 * part.diameter

@@ -4,12 +4,11 @@ registration; mask-free search by point-pair features). See docs/registration.md
 
 Modules: ``points`` (point sets), ``strategies`` (FPFH-RANSAC, ICP), ``scoring`` (depth/colour agreement),
 ``views`` (view selection), ``models`` (per-model data, visible points, ICP rounds), ``masked`` / ``maskfree``
-(the two pipelines), ``ppf`` (point-pair-feature voting), ``estimator`` (``RegistrationEstimator``),
-``legacy_cli`` (``partpose predict --method registration``).
+(the two pipelines), ``ppf`` (point-pair-feature voting), ``estimator`` (``RegistrationEstimator``). Datasets run
+through ``partpose.estimators.runner.predict_dataset`` as every estimator does.
 """
 
 from partpose.estimators.registration.estimator import RegistrationConfig, RegistrationEstimator
-from partpose.estimators.registration.legacy_cli import predict_dataset, predict_frame
 from partpose.estimators.registration.masked import MaskedConfig, MaskedPipeline, mask_detections, shape_nms
 from partpose.estimators.registration.maskfree import MaskFreeConfig, MaskFreePipeline
 from partpose.estimators.registration.models import ModelConfig, ModelStore
@@ -30,5 +29,5 @@ __all__ = [
     "IcpConfig", "MaskFreeConfig", "MaskFreePipeline", "MaskedConfig", "MaskedPipeline", "ModelConfig",
     "ModelStore", "NormalMapDescriptor", "PointSet", "PpfConfig", "RegistrationConfig", "RegistrationEstimator",
     "RegistrationResult", "ViewSelectionConfig", "ViewSelector", "make_point_set", "mask_detections",
-    "masked_confidence", "predict_dataset", "predict_frame", "shape_nms", "subset",
+    "masked_confidence", "shape_nms", "subset",
 ]
