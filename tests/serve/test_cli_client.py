@@ -60,3 +60,18 @@ def test_cli_rejects_bad_options(capsys):
     assert "--workers must be >= 1" in capsys.readouterr().err
     assert main(["serve", "--estimator", "no.such.module:X", "--no-twin"]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_cli_timeout_defaults_per_estimator_and_min_score():
+    """Registration takes ~24 s a frame: auto and rgbd-* get 90 s, the others 20 s; --timeout-s and --min-score
+    reach the app and the service."""
+    from serve_helpers import MINI
+
+    from partpose.cli.serve import Config, build
+
+    blob = str(REPO / "tests" / "serve" / "blob_estimator.py") + ":BlobEstimator"
+    for spec, expect in (("auto", 90.0), ("rgbd-registration", 90.0), ("rgb-dense", 20.0), (blob, 20.0)):
+        app, svc, _ = build(Config(estimator=spec, models=MINI / "models", twin=False))
+        assert app.state.settings.timeout_s == expect and svc.min_score is None
+    app, svc, _ = build(Config(estimator=blob, models=MINI / "models", twin=False, timeout_s=5.0, min_score=0.3))
+    assert app.state.settings.timeout_s == 5.0 and svc.min_score == 0.3

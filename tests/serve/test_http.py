@@ -286,3 +286,55 @@ def test_cell_adds_base_poses_and_grasps(mini_catalog, lmo_image_bytes, lmo_dept
         assert np.allclose(np.reshape(p["base_from_obj"], (4, 4)), expect, atol=1e-6)
     for g in body["grasps"]:
         assert 0 <= g["instance"] < len(body["poses"]) and len(g["base_from_gripper"]) == 16
+
+
+class FixedPoses:
+    """A PoseEstimator that answers two fixed poses (the LM-O frame's GT of obj 5 with score 0.9, of obj 1 with
+    0.2) and, as a verified pipeline, has a confidence threshold ``min_score`` of 0.5."""
+
+    name = "fixed"
+    min_score = 0.5
+
+    def __init__(self, gts):
+        self.gts = gts
+
+    def estimate(self, observation, catalog, detections=None):
+        from partpose.estimators.base import PoseEstimates
+
+        out = PoseEstimates()
+        for (oid, pose), score in zip(self.gts, (0.9, 0.2)):
+            out.append(oid, pose, score, {"source": "fixed"})
+        return out
+
+
+def test_cell_plans_grasps_only_for_confident_poses(mini_catalog, lmo_image_bytes, camera_json, tmp_path):
+    """Below the estimator's threshold a pose is answered with confident: false and gets no grasp, with the
+    reason; --min-score (PoseService.min_score) overrides the threshold."""
+    from lmo_cell import write_lmo_cell
+    from serve_helpers import MINI, REPO, LiveServer
+
+    from partpose.data.bop import BopDataset
+    from partpose.serve.app import ServeSettings, create_app
+    from partpose.serve.cell import CellAdapter
+    from partpose.serve.service import PoseService
+
+    gt = {g.obj_id: g.cam_from_obj for g in BopDataset(MINI, "test").gt(2, 3)}
+    est = FixedPoses([(5, gt[5]), (1, gt[1])])
+    cell_path = write_lmo_cell(tmp_path / "cell.json", MINI / "models", REPO / "examples" / "camera_lmo.json",
+                               MINI / "test" / "000002" / "depth" / "000003.png")
+    cell = CellAdapter.from_json(cell_path, max_grasps=50)
+    svc = PoseService(est, mini_catalog, cell=cell)
+    with LiveServer(create_app(svc, ServeSettings(warmup=False))) as s:
+        body = post(s, lmo_image_bytes, camera_json).json()
+    assert body["min_score"] == 0.5
+    assert [(p["obj_id"], p["confident"]) for p in body["poses"]] == [(5, True), (1, False)]
+    assert body["grasps"] and {g["instance"] for g in body["grasps"]} == {0}
+    assert "no_grasp" not in body["poses"][0]
+    assert body["poses"][1]["no_grasp"].startswith("not confident (score 0.200 < min_score 0.5)")
+    # a lower threshold: both poses are confident and both get grasps
+    low = PoseService(est, mini_catalog, cell=cell, min_score=0.1).run(lmo_image_bytes, camera_json).to_json()
+    assert [p["confident"] for p in low["poses"]] == [True, True] and low["min_score"] == 0.1
+    assert {g["instance"] for g in low["grasps"]} == {0, 1} and all("no_grasp" not in p for p in low["poses"])
+    # without a cell the poses are still marked, and no grasp field is sent
+    plain = PoseService(est, mini_catalog).run(lmo_image_bytes, camera_json).to_json()
+    assert [p["confident"] for p in plain["poses"]] == [True, False] and "grasps" not in plain

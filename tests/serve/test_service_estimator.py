@@ -59,3 +59,27 @@ def test_auto_service_registers_the_bundled_rgbd_frame(mini_catalog, lmo_image_b
             np.asarray(cat[g.obj_id].vertices, np.float64))
         ok += err < 0.1 * info["diameter"]
     assert ok >= 6
+
+
+def test_confidence_threshold_is_the_verifier_threshold_of_the_pipeline_that_runs():
+    from partpose.estimators.base import Observation
+    from partpose.estimators.verify import PoseVerifier, VerifyConfig
+    from partpose.geometry.camera import Camera
+    from partpose.serve.estimator import confidence_threshold
+
+    class Nothing:
+        def estimate(self, observation, catalog, detections=None):
+            from partpose.estimators.base import PoseEstimates
+
+            return PoseEstimates()
+
+    verified = Pipeline(Nothing(), verifier=PoseVerifier(VerifyConfig(threshold=0.7)))
+    bare = Pipeline(Nothing())
+    assert confidence_threshold(verified) == 0.7 and confidence_threshold(bare) == 0.0
+    assert confidence_threshold(Nothing()) == 0.0
+    cam = Camera(np.array([[100.0, 0, 15.5], [0, 100.0, 11.5], [0, 0, 1]]), 32, 24)
+    rgb = np.zeros((24, 32, 3), np.uint8)
+    auto = ByModality(verified, bare)
+    assert confidence_threshold(auto, Observation(rgb, cam, np.full((24, 32), 500.0))) == 0.7
+    assert confidence_threshold(auto, Observation(rgb, cam)) == 0.0
+    assert confidence_threshold(auto) == 0.7  # no observation: the stricter

@@ -13,6 +13,13 @@ HELP = ("HTTP pose service: POST /v1/estimate (image + camera [+ depth]) -> pose
 #: Tried when neither --models nor the estimator gives a catalog: the LM-O parts of a partpose checkout, relative
 #: to the current folder (the package ships no meshes, so an installed package needs --models or such an estimator).
 CHECKOUT_MODELS = Path("examples/lmo_mini/models")
+#: Default per-request time limits (s): estimators that may register depth (``auto``, ``rgbd-*``) / the others.
+DEPTH_TIMEOUT_S = 90.0
+RGB_TIMEOUT_S = 20.0
+
+
+def default_timeout_s(spec: str) -> float:
+    return DEPTH_TIMEOUT_S if spec == "auto" or spec.startswith("rgbd-") else RGB_TIMEOUT_S
 
 
 @dataclass(frozen=True)
@@ -23,11 +30,16 @@ class Config:
     port: int = arg(8080, help="HTTP port")
     models: Path | None = arg(None, help="models folder of the parts (default: the estimator's catalog, else "
                               f"./{CHECKOUT_MODELS}, the LM-O parts of a partpose checkout)")
-    estimator: str = arg("auto", help="estimator to serve: 'auto' (the shipped keypoint estimator), "
+    estimator: str = arg("auto", help="estimator to serve: 'auto' (rgbd-registration for requests with depth, "
+                         "rgb-dense without), a preset (partpose predict --help lists them), "
                          "'package.module:Factory' or 'file.py:Factory'")
     workers: int = arg(1, help="inference threads")
     queue: int = arg(2, help="admitted requests that may wait for a worker; beyond workers+queue -> 503")
-    timeout_s: float = arg(20.0, help="per-request time limit (504 when passed)")
+    timeout_s: float | None = arg(None, help="per-request time limit, s (504 when passed; default: "
+                                  f"{DEPTH_TIMEOUT_S:g} for auto and the rgbd-* presets -- registration takes ~24 s "
+                                  f"a frame on 2 busy cores -- else {RGB_TIMEOUT_S:g})")
+    min_score: float | None = arg(None, help="poses scoring below this are answered with confident: false and get no "
+                                  "grasp (default: the estimator's verifier threshold, 0 without a verifier)")
     max_upload_mb: float = arg(32.0, help="request body limit (413 above)")
     max_image_mpx: float = arg(16.8, help="largest accepted image, megapixels (413 above)")
     twin: bool = arg(True, help="serve the viser digital twin (on --twin-port) and embed it at GET /")
@@ -47,7 +59,8 @@ def build(config: Config):
     for name, v in (("--workers", config.workers), ("--port", config.port), ("--twin-port", config.twin_port)):
         if v < 1:
             raise InputError(f"{name} must be >= 1, got {v}")
-    if config.queue < 0 or not config.timeout_s > 0 or not config.max_upload_mb > 0 or not config.max_image_mpx > 0:
+    timeout_s = config.timeout_s if config.timeout_s is not None else default_timeout_s(config.estimator)
+    if config.queue < 0 or not timeout_s > 0 or not config.max_upload_mb > 0 or not config.max_image_mpx > 0:
         raise InputError("--queue must be >= 0 and --timeout-s, --max-upload-mb, --max-image-mpx positive")
     if config.threads > 0:
         import torch
@@ -69,13 +82,13 @@ def build(config: Config):
         cell = CellAdapter.from_json(config.cell)
     limits = Limits(max_body_bytes=int(config.max_upload_mb * 1024 * 1024),
                     max_image_pixels=int(config.max_image_mpx * 1e6))
-    service = PoseService(estimator, catalog, cell=cell, limits=limits)
+    service = PoseService(estimator, catalog, cell=cell, limits=limits, min_score=config.min_score)
     twin = None
     if config.twin:
         from partpose.viewer.twin import DigitalTwin
 
         twin = DigitalTwin(catalog, cell=cell, host=config.host, port=config.twin_port)
-    app = create_app(service, ServeSettings(workers=config.workers, queue=config.queue, timeout_s=config.timeout_s),
+    app = create_app(service, ServeSettings(workers=config.workers, queue=config.queue, timeout_s=timeout_s),
                      twin=twin)
     return app, service, twin
 
@@ -85,7 +98,10 @@ def main(config: Config) -> int:
 
     app, service, twin = build(config)
     where = f"http://{config.host}:{config.port}"
-    print(f"partpose serve: {service.name} on {where} (API docs {where}/docs"
+    from partpose.serve.estimator import confidence_threshold
+
+    thr = service.min_score if service.min_score is not None else confidence_threshold(service.estimator)
+    print(f"partpose serve: {service.name} on {where}, min_score {thr:g} (API docs {where}/docs"
           + (f", digital twin {where}/ -> viser on port {twin.port}" if twin else "") + ")", flush=True)
     try:
         uvicorn.run(app, host=config.host, port=config.port, log_level=config.log_level, timeout_keep_alive=5)

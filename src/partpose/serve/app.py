@@ -36,7 +36,7 @@ CAMERA_EXAMPLE = '{"fx": 572.4114, "fy": 573.57043, "cx": 325.2611, "cy": 242.04
 class ServeSettings:
     workers: int = 1  # inference threads
     queue: int = 2  # admitted requests waiting for a worker; more -> 503
-    timeout_s: float = 20.0  # per request, decode + estimate + grasps
+    timeout_s: float = 20.0  # per request, decode + estimate + grasps (partpose serve: 90 s for depth presets)
     warmup: bool = True
 
 
@@ -159,14 +159,18 @@ class Error(BaseModel):
 class PoseOut(BaseModel):
     obj_id: int
     score: float
+    confident: bool = Field(True, description="score >= min_score; only confident poses get grasps")
     cam_from_obj: list[float] = Field(..., min_length=16, max_length=16,
                                       description="camera_from_object, 4x4 row-major, mm")
     base_from_obj: list[float] | None = Field(None, min_length=16, max_length=16,
                                               description="robot base_from_object (when a cell is configured)")
+    no_grasp: str | None = Field(None, description="with a cell: why this pose got no grasp")
 
 
 class EstimateResponse(BaseModel):
     poses: list[PoseOut]
+    min_score: float = Field(0.0, description="confidence threshold (the estimator's verifier threshold or "
+                             "--min-score)")
     grasps: list[dict] | None = Field(None, description="grasp candidates, when a robot cell is configured")
     timing_ms: dict[str, float]
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from partpose.errors import InputError
 from partpose.geometry.pose import Pose
 from partpose.serve.estimator import Detection
 
@@ -32,23 +31,41 @@ class CellAdapter:
     def base_from_cam(self, base_from_gripper: Pose | None = None) -> Pose:
         return self.cell.base_from_cam(base_from_gripper)
 
-    def plan(self, detections: list[Detection], base_from_gripper: Pose | None = None) -> list[dict]:
-        """Accepted grasps, best first (at most ``max_grasps``); ``instance`` indexes the response's ``poses``.
-        Parts the cell does not describe get no grasps."""
+    def plan(self, detections: list[Detection], base_from_gripper: Pose | None = None,
+             min_score: float | None = None) -> tuple[list[dict], dict[int, str]]:
+        """(accepted grasps best first, at most ``max_grasps``; pose index -> why it got none). ``instance``
+        indexes ``detections``. Only confident poses (``Detection.confident``) of parts the cell describes are
+        planned for, and only they are obstacles of each other: a pose that is not confident may be metres off."""
         from partpose.robot.grasping import ObjectDetection, plan_grasps
 
-        keep = [i for i, d in enumerate(detections) if d.obj_id in self.cell.parts]
+        why: dict[int, str] = {}
+        keep = []
+        for i, d in enumerate(detections):
+            if not d.confident:
+                thr = "" if min_score is None else f" < min_score {min_score:g}"
+                why[i] = f"not confident (score {d.score:.3f}{thr}): no pose goes to the robot below the threshold"
+            elif d.obj_id not in self.cell.parts:
+                why[i] = f"obj {d.obj_id} is not described in the cell"
+            else:
+                keep.append(i)
         if not keep:
-            return []
+            return [], why
         dets = [ObjectDetection(detections[i].obj_id, detections[i].score, detections[i].cam_from_obj) for i in keep]
-        try:
-            accepted, _ = plan_grasps(self.cell, dets, base_from_gripper)
-        except InputError:
-            raise
+        accepted, rejected = plan_grasps(self.cell, dets, base_from_gripper)
         out = []
         for c in accepted[: self.max_grasps]:
             d = c.to_dict()
             d["instance"] = keep[c.instance]
             d.pop("rejected", None)
             out.append(d)
-        return out
+        answered = {g["instance"] for g in out}
+        for k, i in enumerate(keep):
+            if i in answered:
+                continue
+            if any(c.instance == k for c in accepted):
+                why[i] = f"its grasps rank below the best {self.max_grasps}"
+            else:
+                mine = [c.rejected for c in rejected if c.instance == k]
+                why[i] = (f"every grasp rejected ({len(mine)}; first: {mine[0]})" if mine
+                          else "the cell has no taught grasp for it")
+        return out, why

@@ -23,11 +23,13 @@ from partpose.geometry.pose import Pose
 
 @dataclass(frozen=True, eq=False)
 class Detection:
-    """One pose in a service answer: ``obj_id``, ``score``, ``cam_from_obj`` (mm)."""
+    """One pose in a service answer: ``obj_id``, ``score``, ``cam_from_obj`` (mm); ``confident``: the score reaches
+    the service's min_score (only confident poses get grasps)."""
 
     obj_id: int
     score: float
     cam_from_obj: Pose
+    confident: bool = True
 
 
 class ByModality:
@@ -36,14 +38,28 @@ class ByModality:
     def __init__(self, with_depth: PoseEstimator, rgb_only: PoseEstimator, name: str = "auto"):
         self.with_depth, self.rgb_only, self.name = with_depth, rgb_only, name
 
+    def pick(self, observation: Observation) -> PoseEstimator:
+        return self.with_depth if observation.has_depth else self.rgb_only
+
     def estimate(self, observation: Observation, catalog=None,
                  detections: list[Detection2D] | None = None) -> PoseEstimates:
-        est = self.with_depth if observation.has_depth else self.rgb_only
-        return est.estimate(observation, catalog, detections)
+        return self.pick(observation).estimate(observation, catalog, detections)
 
 
 def estimator_name(est) -> str:
     return str(getattr(est, "name", None) or type(est).__name__)
+
+
+def confidence_threshold(est, observation: Observation | None = None) -> float:
+    """The score below which ``est``'s poses are not confident: its ``min_score`` (a ``Pipeline``'s verifier
+    threshold; 0 for a pipeline without a verifier or an estimator without the attribute); for ``ByModality`` the
+    estimator that runs on ``observation`` (the stricter of the two without one)."""
+    if isinstance(est, ByModality):
+        if observation is None:
+            return max(confidence_threshold(est.with_depth), confidence_threshold(est.rgb_only))
+        est = est.pick(observation)
+    v = getattr(est, "min_score", 0.0)
+    return float(v) if isinstance(v, (int, float)) else 0.0
 
 
 def _load_attr(spec: str):

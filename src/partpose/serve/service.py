@@ -18,7 +18,7 @@ from partpose.errors import InputError
 from partpose.estimators.base import Observation, PoseEstimates, PoseEstimator
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
-from partpose.serve.estimator import Detection, estimator_name
+from partpose.serve.estimator import Detection, confidence_threshold, estimator_name
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8\xff"
@@ -43,6 +43,9 @@ class Limits:
 
 @dataclass
 class EstimateResult:
+    """One answer. ``min_score``: the confidence threshold used; ``no_grasp`` (with a cell): pose index -> why that
+    pose got no grasp (not confident, not in the cell, every grasp rejected, ...)."""
+
     detections: list[Detection]
     base_from_cam: Pose | None
     grasps: list[dict] | None
@@ -50,15 +53,20 @@ class EstimateResult:
     rgb: np.ndarray
     depth: np.ndarray | None
     camera: Camera
+    min_score: float = 0.0
+    no_grasp: dict[int, str] | None = None
 
     def to_json(self) -> dict:
         poses = []
-        for d in self.detections:
-            p = {"obj_id": d.obj_id, "score": d.score, "cam_from_obj": d.cam_from_obj.to_list16()}
+        for i, d in enumerate(self.detections):
+            p = {"obj_id": d.obj_id, "score": d.score, "confident": bool(d.confident),
+                 "cam_from_obj": d.cam_from_obj.to_list16()}
             if self.base_from_cam is not None:
                 p["base_from_obj"] = (self.base_from_cam @ d.cam_from_obj).to_list16()
+            if self.no_grasp is not None and i in self.no_grasp:
+                p["no_grasp"] = self.no_grasp[i]
             poses.append(p)
-        out = {"poses": poses, "timing_ms": self.timing_ms}
+        out = {"poses": poses, "min_score": float(self.min_score), "timing_ms": self.timing_ms}
         if self.grasps is not None:
             out["grasps"] = self.grasps
         return out
@@ -158,24 +166,29 @@ def decode_depth(data: bytes, limits: Limits, scale: float) -> np.ndarray:
     return d.astype(np.float32) * np.float32(scale)
 
 
-def answer_poses(est: PoseEstimates, max_poses: int) -> list[Detection]:
-    """The estimates with a finite pose and score, best first, at most ``max_poses``."""
+def answer_poses(est: PoseEstimates, max_poses: int, min_score: float = 0.0) -> list[Detection]:
+    """The estimates with a finite pose and score, best first, at most ``max_poses``; each ``confident`` when its
+    score reaches ``min_score``."""
     if not isinstance(est, PoseEstimates):
         raise TypeError(f"the estimator returned {type(est).__name__}, not base.PoseEstimates")
     ok = [i for i in range(len(est)) if math.isfinite(est.scores[i]) and np.isfinite(est.poses[i].matrix).all()]
     ok.sort(key=lambda i: -est.scores[i])
-    return [Detection(est.obj_ids[i], float(est.scores[i]), est.poses[i]) for i in ok[:max_poses]]
+    return [Detection(est.obj_ids[i], float(est.scores[i]), est.poses[i], bool(est.scores[i] >= min_score))
+            for i in ok[:max_poses]]
 
 
 # ------------------------------------------------------------------------------------------------ service
 @dataclass
 class PoseService:
-    """Holds the estimator (a ``base.PoseEstimator``, loaded once), the catalog and the optional robot cell."""
+    """Holds the estimator (a ``base.PoseEstimator``, loaded once), the catalog and the optional robot cell.
+    ``min_score``: poses scoring below it are answered with ``confident: false`` and get no grasp (None: the
+    estimator's own threshold, ``serve.estimator.confidence_threshold``)."""
 
     estimator: PoseEstimator
     catalog: object
     cell: object | None = None
     limits: Limits = field(default_factory=Limits)
+    min_score: float | None = None
     warm: bool = False
     _warm_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -228,16 +241,17 @@ class PoseService:
             raise
         except InputError as e:
             raise RequestError(f"estimator refused the input: {e}", 422) from None
-        dets = answer_poses(est, self.limits.max_detections)
+        thr = self.min_score if self.min_score is not None else confidence_threshold(self.estimator, obs)
+        dets = answer_poses(est, self.limits.max_detections, thr)
         t2 = time.perf_counter()
-        grasps = None
+        grasps = no_grasp = None
         if self.cell is not None:
             try:
-                grasps = self.cell.plan(dets, capture)
+                grasps, no_grasp = self.cell.plan(dets, capture, min_score=thr)
             except InputError as e:
                 raise RequestError(f"grasp planning: {e}", 422) from None
         t3 = time.perf_counter()
         timing = {"decode": (t1 - t0) * 1000, "estimate": (t2 - t1) * 1000, "total_service": (t3 - t0) * 1000}
         if self.cell is not None:
             timing["grasp"] = (t3 - t2) * 1000
-        return EstimateResult(dets, base_from_cam, grasps, timing, rgb, depth_mm, camera)
+        return EstimateResult(dets, base_from_cam, grasps, timing, rgb, depth_mm, camera, thr, no_grasp)
