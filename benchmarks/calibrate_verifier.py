@@ -12,7 +12,6 @@ RGB confidence at which ``--precision`` of the accepted calibration poses are ri
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -57,17 +56,14 @@ def main(argv=None) -> int:
     from partpose.data.io import write_json_atomic
     from partpose.estimators.base import Observation, PoseEstimates
     from partpose.estimators.refine import RefineConfig, RegionRefiner
-    from partpose.estimators.verify import DEPTH_TERMS, RGB_TERMS, PoseVerifier, VerifyConfig
+    from partpose.estimators.verify import RGB_TERMS, PoseVerifier, VerifyConfig, term_names
+    from partpose.geometry.pose import Pose
 
     ds = BopDataset(a.data, a.split)
     cat = Catalog.from_dir(ds.models_dir)
     refiner = RegionRefiner(RefineConfig(keep_start=False))
-    # terms only: a placeholder calibration so that the verifier loads before one exists
-    ver = PoseVerifier.__new__(PoseVerifier)
-    ver.config = VerifyConfig()
-    from partpose.render.viewpoints import ViewpointCache
-
-    ver.views = ViewpointCache(ver.config.viewpoints)
+    # terms only: an empty calibration, so that this runs before one exists
+    ver = PoseVerifier(VerifyConfig(), calibration={"models": {}, "threshold": 0.5})
     import cv2
 
     rng = np.random.default_rng(a.seed)
@@ -84,15 +80,25 @@ def main(argv=None) -> int:
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
         grad = (cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3) / 8.0)
         obs_rgb = Observation(rgb, cam)
-        obs_rgbd = Observation(rgb, cam, depth) if depth is not None else None
-        for g in ds.gt(sid, im):
+        obs_more = [Observation(rgb, cam, depth), Observation(None, cam, depth)] if depth is not None else []
+        gts = ds.gt(sid, im)
+        for g in gts:
             if g.info is None or g.info.get("visib_fract", 0) < 0.1:
                 continue
             if g.obj_id not in mds:
                 mds[g.obj_id] = model_data(cat, cat, g.obj_id)
             vm = ver.views.get(cat[g.obj_id])
-            for deg, mm, frac, refine in levels:
-                p = perturb(g.cam_from_obj, vm.centre.astype(np.float64), deg, mm, frac, rng)
+            cols = ver.surface_colours(cat[g.obj_id], vm)
+            starts = [(perturb(g.cam_from_obj, vm.centre.astype(np.float64), deg, mm, frac, rng), refine)
+                      for deg, mm, frac, refine in levels]
+            # the detector's failure mode: the part placed where another part (or nothing) is, then refined
+            others = [o for o in gts if o.obj_id != g.obj_id]
+            for o in others[:2]:
+                starts.append((Pose(g.cam_from_obj.R, o.cam_from_obj.t), True))
+            u, v = rng.uniform(0.1, 0.9) * cam.width, rng.uniform(0.1, 0.9) * cam.height
+            z = g.cam_from_obj.t[2]
+            starts.append((Pose(g.cam_from_obj.R, [(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z]), True))
+            for p, refine in starts:
                 if refine:
                     e = PoseEstimates()
                     e.append(g.obj_id, p, 1.0)
@@ -101,19 +107,18 @@ def main(argv=None) -> int:
                 add = pose_metrics(p, g.cam_from_obj, mds[g.obj_id], cam.K)[0]
                 if 0.1 <= add <= 0.3:
                     continue
-                terms, reason = ver.terms(obs_rgb, vm, p, grad)
-                if reason is not None:
-                    continue
-                if obs_rgbd is not None:
-                    terms.update({k: v for k, v in ver.terms(obs_rgbd, vm, p, grad)[0].items() if k in DEPTH_TERMS})
-                rows.append((terms, int(add < 0.1), g.info.get("visib_fract", 1.0)))
+                for obs in [obs_rgb, *obs_more]:
+                    terms, reason = ver.terms(obs, vm, p, grad, cols)
+                    if reason is None:
+                        rows.append((terms, int(add < 0.1), g.info.get("visib_fract", 1.0)))
         print(f"\r{n_im + 1}/{len(ims)} images, {len(rows)} samples, {time.perf_counter() - t0:.0f} s", end="",
               file=sys.stderr)
     print(file=sys.stderr)
     y = np.array([r[1] for r in rows], float)
     models = {}
-    for names in (RGB_TERMS, RGB_TERMS + DEPTH_TERMS, DEPTH_TERMS):
-        sel = [i for i, r in enumerate(rows) if all(k in r[0] for k in names)]
+    keys = sorted({term_names(r[0]) for r in rows})
+    for names in keys:
+        sel = [i for i, r in enumerate(rows) if term_names(r[0]) == names]
         if not sel:
             continue
         X = np.array([[rows[i][0][k] for k in names] for i in sel])
@@ -125,12 +130,14 @@ def main(argv=None) -> int:
         print(f"{'+'.join(names)}: n={len(sel)} right={int(y[sel].sum())} w={np.round(w, 2).tolist()} b={b:.2f} "
               f"acc@0.5={models['+'.join(names)]['accuracy_at_0.5']:.3f}")
     # threshold: the lowest RGB confidence with the requested precision among the accepted
-    names = RGB_TERMS
-    X = np.array([[r[0][k] for k in names] for r in rows])
+    names = max((k for k in keys if set(k) <= set(RGB_TERMS + ("colour",))), key=len)
+    sel = [i for i, r in enumerate(rows) if term_names(r[0]) == names]
+    X = np.array([[rows[i][0][k] for k in names] for i in sel])
+    y = y[sel]
     m = models["+".join(names)]
     p = 1.0 / (1.0 + np.exp(-(X @ np.array(m["w"]) + m["b"])))
     thr = 0.5
-    for t in np.linspace(0.05, 0.95, 91):
+    for t in np.linspace(0.05, 0.99, 95):
         acc = p >= t
         if acc.any() and y[acc].mean() >= a.precision:
             thr = float(t)

@@ -89,6 +89,7 @@ def main(argv=None) -> int:
     from partpose.data.catalog import Catalog
     from partpose.estimators.base import Observation, PoseEstimates
     from partpose.estimators.refine import RefineConfig, RegionRefiner
+    from partpose.estimators.verify import PoseVerifier
 
     levels = LEVELS if not a.levels else tuple(tuple(float(x) for x in lv.split(",")) for lv in a.levels.split(";"))
     ds = BopDataset(a.data)
@@ -96,10 +97,12 @@ def main(argv=None) -> int:
     ecat = Catalog.from_dir(ds.models_eval_dir) if ds.models_eval_dir.is_dir() else cat
     over = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.config).items()}
     refiner = RegionRefiner(RefineConfig(flips=a.flips, **over), log=lambda m: print(m, file=sys.stderr))
+    verifier = PoseVerifier()
+    conf_err = []  # (confidence, MSSD / d) of the verifier's pick
     mds = {}
     ims = sorted({(t.scene_id, t.im_id) for t in ds.targets()})[: a.images]
     rng = np.random.default_rng(a.seed)
-    res = {lv: {"before": [], "after": []} for lv in levels}
+    res = {lv: {"before": [], "after": [], "verified": []} for lv in levels}
     t_ref, n_ref = 0.0, 0
     for sid, im in ims:
         cam = ds.camera(sid, im)
@@ -124,16 +127,35 @@ def main(argv=None) -> int:
                 p1 = refined[0] if refined else p0
                 res[lv]["before"].append(pose_metrics(p0, g.cam_from_obj, mds[g.obj_id], cam.K))
                 res[lv]["after"].append(pose_metrics(p1, g.cam_from_obj, mds[g.obj_id], cam.K))
+                ver = verifier.verify(obs, cat, out)
+                p2, c2 = (ver.poses[0], ver.scores[0]) if len(ver) else (p0, 0.0)
+                m2 = pose_metrics(p2, g.cam_from_obj, mds[g.obj_id], cam.K)
+                res[lv]["verified"].append(m2)
+                conf_err.append((c2, m2[1]))
     table = []
     print(f"{len(ims)} images, {n_ref // max(len(levels), 1)} instances, depth={a.depth}, "
           f"{1000 * t_ref / max(n_ref, 1):.0f} ms per hypothesis (refine)")
-    print("| perturbation | ADD(-S) 0.1d before | after | AR_MSSD before | after | AR_MSPD before | after |")
-    print("|---|---|---|---|---|---|---|")
+    print("| perturbation | ADD(-S) 0.1d before | refined | verifier's pick | AR_MSSD before | refined | pick | "
+          "AR_MSPD before | refined | pick |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for lv in levels:
-        b, f = summarize(res[lv]["before"]), summarize(res[lv]["after"])
-        table.append({"level": lv, "before": b, "after": f})
+        b, f, v = summarize(res[lv]["before"]), summarize(res[lv]["after"]), summarize(res[lv]["verified"])
+        table.append({"level": lv, "before": b, "after": f, "verified": v})
         print(f"| {lv[0]:g} deg / {lv[1]:g} mm / {100 * lv[2]:g} % | {b['add_s_0.1d']:.3f} | {f['add_s_0.1d']:.3f} | "
-              f"{b['ar_mssd']:.3f} | {f['ar_mssd']:.3f} | {b['ar_mspd']:.3f} | {f['ar_mspd']:.3f} |")
+              f"{v['add_s_0.1d']:.3f} | {b['ar_mssd']:.3f} | {f['ar_mssd']:.3f} | {v['ar_mssd']:.3f} | "
+              f"{b['ar_mspd']:.3f} | {f['ar_mspd']:.3f} | {v['ar_mspd']:.3f} |")
+    ce = np.array(conf_err) if conf_err else np.zeros((0, 2))
+    thr = verifier.threshold
+    acc = ce[:, 0] >= thr
+    right, wrong = ce[ce[:, 1] < 0.1, 0], ce[ce[:, 1] > 0.3, 0]
+    vstats = {"threshold": thr, "returned": int(acc.sum()), "n": len(ce),
+              "precision_mssd_0.3d": float(np.mean(ce[acc, 1] < 0.3)) if acc.any() else None,
+              "recall_mssd_0.3d": float(np.sum(acc & (ce[:, 1] < 0.3)) / max(np.sum(ce[:, 1] < 0.3), 1)),
+              "right_median": float(np.median(right)) if len(right) else None,
+              "wrong_median": float(np.median(wrong)) if len(wrong) else None}
+    print(f"verifier (all levels, its pick): threshold {thr:.2f}, returned {vstats['returned']}/{len(ce)}, precision "
+          f"(MSSD < 0.3 d) {vstats['precision_mssd_0.3d']}, recall {vstats['recall_mssd_0.3d']:.3f}; median "
+          f"confidence right (< 0.1 d) {vstats['right_median']}, wrong (> 0.3 d) {vstats['wrong_median']}")
     if a.out:
         import matplotlib
 
@@ -142,17 +164,25 @@ def main(argv=None) -> int:
 
         a.out.mkdir(parents=True, exist_ok=True)
         (a.out / "basin.json").write_text(json.dumps({"depth": a.depth, "images": len(ims), "table": table,
+                                                      "verifier": vstats,
                                                       "ms_per_hypothesis": 1000 * t_ref / max(n_ref, 1)}, indent=1))
-        fig, axs = plt.subplots(1, 3, figsize=(12, 3.4))
+        fig, axs = plt.subplots(1, 4, figsize=(16, 3.4))
         x = np.arange(len(levels))
         names = [f"{lv[0]:g}°/{lv[1]:g}mm/{100 * lv[2]:g}%" for lv in levels]
         for ax, key, title in zip(axs, ("add_s_0.1d", "ar_mssd", "ar_mspd"), ("ADD(-S) 0.1 d", "AR_MSSD", "AR_MSPD")):
-            ax.bar(x - 0.2, [t["before"][key] for t in table], 0.4, label="perturbed")
-            ax.bar(x + 0.2, [t["after"][key] for t in table], 0.4, label="refined")
+            ax.bar(x - 0.27, [t["before"][key] for t in table], 0.27, label="perturbed")
+            ax.bar(x, [t["after"][key] for t in table], 0.27, label="refined")
+            ax.bar(x + 0.27, [t["verified"][key] for t in table], 0.27, label="verifier's pick")
             ax.set_xticks(x, names, rotation=20, fontsize=8)
             ax.set_ylim(0, 1)
             ax.set_title(title)
-        axs[0].legend()
+        axs[0].legend(fontsize=7)
+        bins = np.linspace(0, 1, 21)
+        axs[3].hist(wrong, bins, alpha=0.6, label=f"wrong (MSSD > 0.3 d), n={len(wrong)}")
+        axs[3].hist(right, bins, alpha=0.6, label=f"right (MSSD < 0.1 d), n={len(right)}")
+        axs[3].axvline(thr, color="k", ls="--", label=f"threshold {thr:.2f}")
+        axs[3].set_title("verifier confidence")
+        axs[3].legend(fontsize=7)
         fig.suptitle(f"refiner basin on {a.data.name} ({len(ims)} images, {'RGB-D' if a.depth else 'RGB'})")
         fig.tight_layout()
         fig.savefig(a.out / "basin.png", dpi=110)

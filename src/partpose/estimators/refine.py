@@ -44,8 +44,8 @@ class RefineConfig:
     iterations: tuple[int, ...] = (4, 4, 4, 3)
     lines: LineConfig = field(default_factory=LineConfig)
     damping: float = 0.5  # Levenberg-Marquardt: H + damping diag(H), each direction damped by its own information
-    reg_rot: float = 1.0
-    reg_trans_mm: float = 1e-4
+    reg_rot: float = 1e4
+    reg_trans_mm: float = 1.0
     huber_px: float = 4.0  # robust region residual (occluders, clutter)
     use_depth: bool = True
     depth_sigma_mm: float = 2.0  # weight of the depth term relative to the region term (1 px^2 variance)

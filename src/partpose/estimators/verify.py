@@ -12,6 +12,9 @@ Terms (``extras['verify']``), all from the pose's projected contour (a sparse vi
 - ``edge``: oriented-gradient agreement along the contour, the similarity measure of shape-based matching
   ("Recognition and pose estimation of 3D objects", Ulrich, Wiedemann & Steger, the HALCON method): mean
   ``|n . g| / |g|`` of image gradients above a threshold within 2 px of the contour;
+- ``colour`` (models with vertex colours): fraction of the visible model points whose image chromaticity is within
+  ``colour_tol`` (L1 of r, g) of the model's own colour there -- the one term that tells this part from another
+  part or the background that the contour happens to fit;
 - ``depth_fit``, ``depth_violation`` (with depth): visible model points whose observed depth agrees within
   ``depth_tau_frac_d`` x the diameter, and those with the observed surface behind the model (free space).
 
@@ -37,8 +40,10 @@ from partpose.render.viewpoints import ViewpointCache, ViewpointConfig
 
 #: The shipped calibration (fitted on renders of the LM-O CAD models; see the file's "command").
 DEFAULT_CALIBRATION = Path(__file__).resolve().parents[1] / "assets" / "verifier.json"
-RGB_TERMS = ("contour", "separation", "edge")
+RGB_TERMS = ("contour", "separation", "edge", "in_image")
+COLOUR_TERMS = ("colour",)
 DEPTH_TERMS = ("depth_fit", "depth_violation")
+TERM_ORDER = RGB_TERMS + COLOUR_TERMS + DEPTH_TERMS
 
 
 @dataclass(frozen=True)
@@ -52,6 +57,8 @@ class VerifyConfig:
     edge_min_grad: float = 12.0  # gradient magnitude (0..255 grey, Sobel / 8) that counts as an edge
     edge_search_px: int = 2
     depth_tau_frac_d: float = 0.05
+    colour_tol: float = 0.08
+    colour_min_sum: float = 60.0  # pixels darker than this (R + G + B) have no usable chromaticity
     calibration: Path | None = None  # None: the shipped assets/verifier.json
     threshold: float | None = None  # None: the calibration's threshold
     keep_best_per_group: bool = True
@@ -66,6 +73,11 @@ def load_calibration(path: Path | None = None) -> dict:
 
         raise InputError(f"{p}: verifier calibration missing (run benchmarks/calibrate_verifier.py)")
     return json.loads(p.read_text())
+
+
+def term_names(terms: dict) -> tuple[str, ...]:
+    """The terms present, in the calibration's order (``"+".join`` of them keys a calibrated model)."""
+    return tuple(k for k in TERM_ORDER if k in terms)
 
 
 def edge_agreement(gray_grad: tuple[np.ndarray, np.ndarray], uv: np.ndarray, n2: np.ndarray, min_grad: float,
@@ -91,14 +103,34 @@ class PoseVerifier:
 
     name = "verify"
 
-    def __init__(self, config: VerifyConfig = VerifyConfig(), log=None):
+    def __init__(self, config: VerifyConfig = VerifyConfig(), log=None, calibration: dict | None = None):
+        """``calibration``: the logistic models as a dict (default: read ``config.calibration``)."""
         self.config = config
-        self.calibration = load_calibration(config.calibration)
+        self.calibration = calibration if calibration is not None else load_calibration(config.calibration)
         self.threshold = float(config.threshold if config.threshold is not None else self.calibration["threshold"])
         self.views = ViewpointCache(config.viewpoints, log=log)
+        self._colours: dict = {}
 
-    def terms(self, observation: Observation, vm, pose, grad=None) -> tuple[dict, str | None]:
-        """The verification terms of one pose, or a reason why it cannot be right."""
+    def surface_colours(self, model, vm) -> np.ndarray | None:
+        """Model colours (V, M, 3) 0..255 of the viewpoint model's surface points (nearest vertex), None without
+        vertex colours."""
+        key = (int(model.obj_id), id(model))
+        if key not in self._colours:
+            if model.colors is None:
+                self._colours[key] = None
+            else:
+                from scipy.spatial import cKDTree
+
+                _, idx = cKDTree(np.asarray(model.vertices, np.float64)).query(vm.surface_pts.reshape(-1, 3))
+                col = np.asarray(model.colors, np.float64)[:, :3][idx]
+                if col.max() <= 1.0:
+                    col = col * 255.0
+                self._colours[key] = col.reshape(vm.surface_pts.shape).astype(np.float32)
+        return self._colours[key]
+
+    def terms(self, observation: Observation, vm, pose, grad=None, colours=None) -> tuple[dict, str | None]:
+        """The verification terms of one pose, or a reason why it cannot be right. ``colours``: the model's
+        ``surface_colours`` (for the colour term)."""
         c = self.config
         cam = observation.camera
         centre_c = pose.apply(vm.centre[None].astype(np.float64))[0]
@@ -119,13 +151,20 @@ class PoseVerifier:
             t["contour"] = float(good.sum() / len(uv))
             t["separation"] = float(meas.sep)
             t["edge"] = edge_agreement(grad, uv[inimg], n2[inimg], c.edge_min_grad, c.edge_search_px) * t["in_image"]
+        Xs = pose.apply(vm.surface_pts[v].astype(np.float64))
+        z = Xs[:, 2]
+        K = cam.K
+        u = np.round(Xs[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
+        w_ = np.round(Xs[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
+        ok = (u >= 0) & (u < cam.width) & (w_ >= 0) & (w_ < cam.height) & (z > 0)
+        if observation.has_rgb and colours is not None:
+            img = observation.image[w_[ok], u[ok]].astype(np.float64)
+            mod = colours[v][ok].astype(np.float64)
+            si, sm = img.sum(axis=1), mod.sum(axis=1)
+            use = (si > c.colour_min_sum) & (sm > c.colour_min_sum)
+            chroma = np.abs(img[:, :2] / np.maximum(si, 1)[:, None] - mod[:, :2] / np.maximum(sm, 1)[:, None]).sum(axis=1)
+            t["colour"] = float(np.sum(use & (chroma < c.colour_tol)) / max(len(z), 1))
         if observation.has_depth:
-            Xs = pose.apply(vm.surface_pts[v].astype(np.float64))
-            z = Xs[:, 2]
-            K = cam.K
-            u = np.round(Xs[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
-            w_ = np.round(Xs[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
-            ok = (u >= 0) & (u < cam.width) & (w_ >= 0) & (w_ < cam.height)
             d = np.zeros(len(z))
             d[ok] = observation.depth[w_[ok], u[ok]]
             tau = c.depth_tau_frac_d * vm.diameter_mm
@@ -135,17 +174,18 @@ class PoseVerifier:
             t["depth_violation"] = float(np.sum(meas_ok & (d > z + tau)) / n)
         return t, None
 
-    def confidence(self, terms: dict, has_depth: bool) -> float:
-        names = RGB_TERMS + DEPTH_TERMS if has_depth else RGB_TERMS
-        if not all(k in terms for k in names):  # depth-only observation: the depth model alone
-            names = tuple(k for k in DEPTH_TERMS if k in terms)
-        key = "+".join(names)
-        model = self.calibration["models"].get(key)
-        if model is None:
-            from partpose.errors import InputError
+    def confidence(self, terms: dict) -> float:
+        """The calibrated confidence: the logistic model fitted for exactly the terms present."""
+        names = term_names(terms)
+        model = self.calibration["models"].get("+".join(names))
+        if model is None:  # e.g. a CAD model without colours: the largest calibrated subset of the terms present
+            fits = [m for m in self.calibration["models"].values() if set(m["terms"]) <= set(names)]
+            if not fits:
+                from partpose.errors import InputError
 
-            raise InputError(f"verifier calibration has no model for terms {key}")
-        x = np.array([terms[k] for k in names])
+                raise InputError(f"verifier calibration has no model for the terms {'+'.join(names)}")
+            model = max(fits, key=lambda m: len(m["terms"]))
+        x = np.array([terms[k] for k in model["terms"]])
         return float(1.0 / (1.0 + np.exp(-(np.dot(model["w"], x) + model["b"]))))
 
     def verify(self, observation: Observation, catalog, estimates: PoseEstimates) -> PoseEstimates:
@@ -163,11 +203,11 @@ class PoseVerifier:
                 out.dropped.append(PoseHypothesis(oid, pose, score, self.name, {**ex, "reason": "not in the catalog"}))
                 continue
             vm = self.views.get(catalog[oid])
-            terms, reason = self.terms(observation, vm, pose, grad)
+            terms, reason = self.terms(observation, vm, pose, grad, self.surface_colours(catalog[oid], vm))
             if reason is not None:
                 out.dropped.append(PoseHypothesis(oid, pose, 0.0, self.name, {**ex, "reason": reason}))
                 continue
-            conf = self.confidence(terms, observation.has_depth)
+            conf = self.confidence(terms)
             extras = {**ex, "verify": terms, "prior_score": float(score)}
             key = ("g", ex["group"]) if (self.config.keep_best_per_group and "group" in ex) else ("i", i)
             if key not in best or conf > best[key][2]:

@@ -227,8 +227,11 @@ def cache_dir() -> Path:
 
 
 def viewpoint_model_path(model, config: ViewpointConfig) -> list[Path]:
-    """Candidate cache files, preferred first: beside the model file, then the user cache."""
+    """Candidate cache files, preferred first: ``$PARTPOSE_CACHE`` alone when set; else beside the model file
+    (``<models>/.partpose/``), then the user cache."""
     name = f"obj_{int(model.obj_id):06d}.views-{model_digest(model, config)}.npz"
+    if os.environ.get("PARTPOSE_CACHE"):
+        return [cache_dir() / "views" / name]
     out = []
     if getattr(model, "path", None):
         out.append(Path(model.path).parent / ".partpose" / name)
