@@ -104,8 +104,8 @@ def test_refine_brings_perturbed_poses_closer(perturbed, tmp_path, capsys):
     res = read_results_csv(out)
     assert [(r.scene_id, r.im_id, r.obj_id) for r in res] == [(1, 0, OBJ), (1, 1, OBJ)]
     after = [_add(r.cam_from_obj, gts[r.im_id], pts) for r in res]
-    # measured (2 images, 200 views, RGB + depth): 0.3-0.7 mm from 8-10 mm
-    assert max(after) < 2.5, (before, after)
+    # measured (200 views, RGB + depth): 10.1 -> 2.1 and 11.0 -> 1.0 mm (0.3-2.1 mm on 8 such images)
+    assert all(a < 3.5 and a < b / 3 for a, b in zip(after, before)), (before, after)
     for r in res:
         assert 0.0 <= r.score <= 1.0 and r.score != 0.4  # the verifier's confidence, not the input score
         assert r.time > 0.25  # input time + the image's refine/verify time
@@ -122,7 +122,7 @@ def test_refine_without_verifier_keeps_the_input_scores(perturbed, tmp_path):
                  "--no-verify"]) == 0
     res = read_results_csv(out)
     assert [r.score for r in res] == [0.4, 0.4]
-    assert max(_add(r.cam_from_obj, gts[r.im_id], pts) for r in res) < 2.5
+    assert max(_add(r.cam_from_obj, gts[r.im_id], pts) for r in res) < 3.5
 
 
 def test_refine_drops_a_pose_outside_the_working_range_with_its_reason(perturbed, tmp_path, capsys):

@@ -9,8 +9,9 @@ from pipeline_cases import write_depth_dataset
 
 from partpose.train.fixture import make_fixture
 
-POSE_KEYS = {"obj_id", "score", "cam_from_obj", "R", "t_mm", "source", "extras"}
-DOC_KEYS = {"image", "depth", "camera", "method", "models", "min_score", "time_s", "timings_s", "poses"}
+POSE_KEYS = {"obj_id", "score", "confident", "cam_from_obj", "R", "t_mm", "source", "extras"}
+DOC_KEYS = {"image", "depth", "camera", "method", "models", "min_score", "confidence_threshold", "time_s", "timings_s",
+            "poses"}
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +63,8 @@ def _check_doc(out, method):
         assert np.allclose(T[:3, :3].reshape(-1), p["R"]) and np.allclose(T[:3, 3], p["t_mm"])
     assert [p["score"] for p in doc["poses"]] == sorted((p["score"] for p in doc["poses"]), reverse=True)
     assert (out / "overlay.png").stat().st_size > 0
+    if doc["confidence_threshold"] is None:  # no verifier: the scores are not calibrated confidences
+        assert all(p["confident"] is None for p in doc["poses"]) and doc["min_score"] >= 0
     return doc
 
 
@@ -167,3 +170,54 @@ def test_predict_bad_input_is_one_line_error(tmp_path, capsys):
     assert main(["predict", "--method", "rgbd-registration", "--image", str(img), "--camera", str(cam),
                  "--out", str(tmp_path / "o")]) == 2
     assert "needs depth" in capsys.readouterr().err
+
+
+@pytest.fixture
+def verified_preset(monkeypatch):
+    """``f(threshold)`` -> the name of a registered rgbd-registration+refine preset with cheap 200-view viewpoint
+    models and that verifier threshold (None: the calibration's); the registry is restored after the test."""
+    from partpose.estimators import pipeline as pl
+    from partpose.estimators.presets import refined, rgbd_registration
+    from partpose.estimators.refine import RefineConfig
+    from partpose.estimators.verify import VerifyConfig
+    from partpose.render.viewpoints import ViewpointConfig
+
+    vp = ViewpointConfig(n_views=200)
+
+    def make(threshold):
+        name = f"test-verified-{threshold}"
+
+        def factory(catalog, weights=None):
+            return refined(rgbd_registration)(catalog, weights, refine=RefineConfig(viewpoints=vp),
+                                              verify=VerifyConfig(viewpoints=vp, threshold=threshold))
+
+        monkeypatch.setitem(pl._PRESETS, name, pl.Preset(name, factory, "test", needs_depth=True, needs_rgb=False))
+        return name
+
+    return make
+
+
+def test_predict_with_a_verifier_gates_by_its_threshold(rgbd, tmp_path, capsys, verified_preset):
+    """The default --min-score is the verifier's threshold; each pose is printed with its confidence; a threshold
+    above every confidence leaves no pose ("no confident pose found"), and --min-score 0 lists it, not confident."""
+    from partpose.cli.predict import Config, main
+    from partpose.estimators.verify import PoseVerifier
+
+    img = rgbd[0] / "test" / "000000" / "rgb" / "000000.png"
+    thr = PoseVerifier().threshold
+    assert main(Config(out=tmp_path / "a", method=verified_preset(None), image=img)) == 0
+    doc = _check_doc(tmp_path / "a", "test-verified-None")
+    assert doc["confidence_threshold"] == doc["min_score"] == thr
+    assert len(doc["poses"]) == 1 and doc["poses"][0]["confident"] is True and doc["poses"][0]["score"] >= thr
+    assert "verify" in doc["poses"][0]["extras"]
+    text = capsys.readouterr().out
+    assert "confidence" in text and " confident" in text and "no confident pose found" not in text
+    name = verified_preset(1.01)  # no confidence reaches it
+    assert main(Config(out=tmp_path / "b", method=name, image=img)) == 0
+    assert json.loads((tmp_path / "b" / "poses.json").read_text())["poses"] == []
+    assert "no confident pose found (1 poses below --min-score 1.01" in capsys.readouterr().out
+    assert main(Config(out=tmp_path / "c", method=name, image=img, min_score=0.0)) == 0
+    doc = json.loads((tmp_path / "c" / "poses.json").read_text())
+    assert [p["confident"] for p in doc["poses"]] == [False] and doc["confidence_threshold"] == 1.01
+    text = capsys.readouterr().out
+    assert "not confident" in text and "no confident pose found" in text

@@ -47,7 +47,9 @@ class Config:
                           "dense correspondences)", choices=["patch", "pnp"])
     pnp: str = arg("epnp", help="rgb-keypoint: PnP inside RANSAC", choices=["epnp", "sqpnp"])
     split: str = arg("test", help="dataset split folder")
-    min_score: float = arg(0.0, help="drop estimates scoring below this")
+    min_score: float | None = arg(None, help="drop estimates scoring below this (default: the pipeline's min_score: "
+                                  "the verifier's calibrated threshold for the +refine presets, 0 for the others; "
+                                  "--min-score 0 keeps every pose, e.g. for BOP scoring)")
     threads: int = arg(1, help="CPU threads of torch and OpenCV (1 is fastest on a busy 2-core machine)")
 
 
@@ -171,21 +173,34 @@ def jsonable(v):
     return None
 
 
-def poses_document(est, *, image, depth, camera, method: str, time_s: float, models, min_score: float) -> dict:
+def confidence_threshold(pipeline) -> float | None:
+    """The pipeline's confidence threshold (``Pipeline.min_score``) when it has a verifier, else None (its scores
+    are not calibrated confidences)."""
+    if getattr(pipeline, "verifier", None) is None:
+        return None
+    return float(pipeline.min_score)
+
+
+def poses_document(est, *, image, depth, camera, method: str, time_s: float, models, min_score: float,
+                   threshold: float | None = None) -> dict:
     """The ``poses.json`` schema (every method): ``image``, ``depth`` (path or null), ``camera`` ({cam_K, width,
-    height, ...}), ``method`` (preset), ``models``, ``min_score``, ``time_s``, ``timings_s`` (per stage), ``poses``:
-    best first, each ``obj_id``, ``score``, ``cam_from_obj`` (16 numbers row-major, mm), ``R`` (9, row-major),
-    ``t_mm`` (3), ``source`` and ``extras`` (the stage's details, JSON types only)."""
+    height, ...}), ``method`` (preset), ``models``, ``min_score`` (the filter applied), ``confidence_threshold``
+    (the verifier's threshold; null without a verifier), ``time_s``, ``timings_s`` (per stage), ``poses``: best
+    first, each ``obj_id``, ``score``, ``confident`` (score >= confidence_threshold; null without a verifier),
+    ``cam_from_obj`` (16 numbers row-major, mm), ``R`` (9, row-major), ``t_mm`` (3), ``source`` and ``extras`` (the
+    stage's details, JSON types only). ``partpose grasp`` refuses poses below ``confidence_threshold``."""
     order = sorted(range(len(est)), key=lambda i: -est.scores[i])
     poses = []
     for i in order:
-        p, e = est.poses[i], est.extras[i]
-        poses.append({"obj_id": int(est.obj_ids[i]), "score": float(est.scores[i]), "cam_from_obj": p.to_list16(),
+        p, e, sc = est.poses[i], est.extras[i], float(est.scores[i])
+        poses.append({"obj_id": int(est.obj_ids[i]), "score": sc,
+                      "confident": None if threshold is None else bool(sc >= threshold), "cam_from_obj": p.to_list16(),
                       "R": p.R.reshape(-1).tolist(), "t_mm": p.t.tolist(), "source": str(e.get("source", "")),
                       "extras": jsonable({k: v for k, v in e.items() if k != "source"})})
     return {"image": str(image), "depth": None if depth is None else str(depth), "camera": camera.to_dict(),
             "method": method, "models": None if models is None else str(models), "min_score": float(min_score),
-            "time_s": float(time_s), "timings_s": {k: float(v) for k, v in est.timings.items()}, "poses": poses}
+            "confidence_threshold": threshold, "time_s": float(time_s),
+            "timings_s": {k: float(v) for k, v in est.timings.items()}, "poses": poses}
 
 
 def draw_overlay(image, est, camera, catalog):
@@ -227,16 +242,23 @@ def draw_overlay(image, est, camera, catalog):
     return cv2.addWeighted(layer, 0.45, out, 0.55, 0)
 
 
-def print_table(doc: dict) -> None:
-    poses = doc["poses"]
-    print(f"{doc['method']}: {len(poses)} poses in {doc['time_s']:.1f} s (score >= {doc['min_score']:g})")
-    if not poses:
-        print("no confident pose found")
-        return
-    print(f"  {'obj':>4} {'score':>6}  {'t_mm (x, y, z)':>26}  source")
-    for p in poses:
-        t = ", ".join(f"{v:7.1f}" for v in p["t_mm"])
-        print(f"  {p['obj_id']:>4} {p['score']:6.3f}  {t:>26}  {p['source']}")
+def print_table(doc: dict, n_below: int = 0) -> None:
+    """The poses; with a verifier each with its confidence and whether it reaches the threshold. Says "no
+    confident pose found" when no pose is left or (with a verifier) none reaches the threshold; ``n_below``: poses
+    the --min-score filter left out."""
+    poses, thr = doc["poses"], doc.get("confidence_threshold")
+    print(f"{doc['method']}: {len(poses)} poses in {doc['time_s']:.1f} s (score >= {doc['min_score']:g}"
+          + (f"; confident at >= {thr:g}" if thr is not None else "") + ")")
+    if poses:
+        head = "confidence" if thr is not None else "score"
+        print(f"  {'obj':>4} {head:>10}  {'t_mm (x, y, z)':>26}  source")
+        for p in poses:
+            t = ", ".join(f"{v:7.1f}" for v in p["t_mm"])
+            mark = "" if thr is None else ("  confident" if p["confident"] else "  not confident")
+            print(f"  {p['obj_id']:>4} {p['score']:10.3f}  {t:>26}  {p['source']}{mark}")
+    if not poses or (thr is not None and not any(p["confident"] for p in poses)):
+        hidden = f" ({n_below} poses below --min-score {doc['min_score']:g}; --min-score 0 lists them)" if n_below else ""
+        print("no confident pose found" + hidden)
 
 
 def _dataset(config: Config) -> int:
@@ -265,8 +287,12 @@ def _dataset(config: Config) -> int:
         rows, times = predict_dataset(est, config.dataset, split=config.split, catalog=catalog,
                                       needs_depth=preset.needs_depth,
                                       progress=lambda d, t: bar.update(task, completed=d, total=t))
-    rows = [r for r in rows if r.score >= config.min_score]
+    min_score = config.min_score if config.min_score is not None else float(getattr(est, "min_score", 0.0))
+    n_all = len(rows)
+    rows = [r for r in rows if r.score >= min_score]
     write_results_csv(config.out, rows)
+    if n_all > len(rows):
+        print(f"left out {n_all - len(rows)} estimates scoring below {min_score:g} (--min-score 0 keeps them)")
     if times:
         keys = [k for k in times[0] if "." not in k]
         mean = {k: 1000 * float(np.mean([t.get(k, 0.0) for t in times])) for k in keys}
@@ -294,15 +320,18 @@ def main(config: Config) -> int:
     models = find_models(config)
     catalog = load_catalog(models, preset.needs_depth, name)
     est = make_estimator(name, config, catalog)
+    thr = confidence_threshold(est)
+    min_score = config.min_score if config.min_score is not None else (thr or 0.0)
     t0 = time.perf_counter()
-    res = est.estimate(obs, catalog).filter(config.min_score)
+    everything = est.estimate(obs, catalog)
+    res = everything.filter(min_score)
     dt = time.perf_counter() - t0
     out = config.out
     out.mkdir(parents=True, exist_ok=True)
     doc = poses_document(res, image=config.image, depth=depth_path, camera=obs.camera, method=name, time_s=dt,
-                         models=models, min_score=config.min_score)
+                         models=models, min_score=min_score, threshold=thr)
     write_json_atomic(out / "poses.json", doc)
     write_image_atomic(out / "overlay.png", draw_overlay(obs.image, res, obs.camera, catalog))
-    print_table(doc)
+    print_table(doc, n_below=len(everything) - len(res))
     print(f"wrote {out / 'poses.json'} and {out / 'overlay.png'}")
     return 0

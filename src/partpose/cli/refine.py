@@ -119,12 +119,14 @@ def refine_image(obs, catalog, rows, refiner, verifier):
     dt = time.perf_counter() - t0
     kept = {e["row"] for e in out.extras}
     reasons: dict[int, str] = {}
-    for h in out.dropped:  # a row left out: its refined hypothesis's reason, else any other than "a better one"
+    rank: dict[int, tuple] = {}
+    for h in out.dropped:  # a row left out: the last stage's reason, for its refined hypothesis first
         g = h.extras.get("row")
         if g is None or g in kept or h.extras.get("reason") == "a better hypothesis":
             continue
-        if g not in reasons or h.extras.get("hypothesis") == "refined":
-            reasons[g] = str(h.extras.get("reason", "dropped"))
+        r = (h.source == getattr(verifier, "name", None), h.extras.get("hypothesis") == "refined")
+        if g not in reasons or r > rank[g]:
+            reasons[g], rank[g] = str(h.extras.get("reason", "dropped")), r
     for g in range(len(rows)):
         if g not in kept and g not in reasons:
             reasons[g] = "dropped"
