@@ -137,3 +137,37 @@ def test_grasp_cli(tmp_path, cell):
     assert main(["grasp", "--cell", str(CELL), "--poses", str(bad), "--out", str(out)]) == 2
     bad.write_text(json.dumps([{"obj_id": 1, "cam_from_obj": [1, 2, 3]}]))
     assert main(["grasp", "--cell", str(CELL), "--poses", str(bad), "--out", str(out)]) == 2
+
+
+def test_grasp_cli_refuses_poses_below_the_threshold(tmp_path, cell, capsys):
+    """Threshold: the poses file's confidence_threshold (as predict writes it), else 0.5, else --min-score; a
+    refused pose is listed with its reason and gets no grasp; none left -> "no confident pose found", exit 1."""
+    from partpose.cli.main import main
+
+    def pose(x):
+        return (cell.X.inverse() @ Pose(np.eye(3), [x, 0.0, 10.0])).to_list16()
+
+    poses = tmp_path / "poses.json"
+    poses.write_text(json.dumps({"confidence_threshold": 0.6, "poses": [
+        {"obj_id": 1, "score": 0.8, "cam_from_obj": pose(500.0)},
+        {"obj_id": 1, "score": 0.55, "cam_from_obj": pose(400.0)}]}))
+    out = tmp_path / "grasps.json"
+    assert main(["grasp", "--cell", str(CELL), "--poses", str(poses), "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["min_score"] == 0.6 and {g["instance"] for g in res["grasps"]} == {0}
+    assert res["refused_poses"] == [{"index": 1, "obj_id": 1, "score": 0.55,
+                                     "reason": "not confident: score 0.550 < min_score 0.6"}]
+    assert "refused pose 1 (obj 1)" in capsys.readouterr().out
+    # --min-score overrides the file: both planned, instance indexes the poses file
+    assert main(["grasp", "--cell", str(CELL), "--poses", str(poses), "--out", str(out), "--min-score", "0.5"]) == 0
+    res = json.loads(out.read_text())
+    assert {g["instance"] for g in res["grasps"]} == {0, 1} and res["refused_poses"] == []
+    x1 = [g for g in res["grasps"] if g["instance"] == 1][0]
+    np.testing.assert_allclose(np.reshape(x1["base_from_gripper"], (4, 4))[0, 3], 400.0, atol=1e-4)
+    # a plain list has no threshold: 0.5
+    low = tmp_path / "low.json"
+    low.write_text(json.dumps([{"obj_id": 1, "score": 0.3, "cam_from_obj": pose(500.0)}]))
+    capsys.readouterr()
+    assert main(["grasp", "--cell", str(CELL), "--poses", str(low), "--out", str(out)]) == 1
+    assert "no confident pose found: all 1 poses score below 0.5 (the default)" in capsys.readouterr().out
+    assert json.loads(out.read_text())["grasps"] == []
