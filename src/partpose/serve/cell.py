@@ -31,11 +31,17 @@ class CellAdapter:
     def base_from_cam(self, base_from_gripper: Pose | None = None) -> Pose:
         return self.cell.base_from_cam(base_from_gripper)
 
-    def plan(self, detections: list[Detection], base_from_gripper: Pose | None = None,
-             min_score: float | None = None) -> tuple[list[dict], dict[int, str]]:
+    def plan(self, detections: list[Detection], base_from_gripper: Pose | None = None) -> list[dict]:
+        """Accepted grasps, best first (at most ``max_grasps``); ``instance`` indexes ``detections``. Only
+        confident poses of parts the cell describes get grasps (see ``plan_with_reasons``)."""
+        return self.plan_with_reasons(detections, base_from_gripper)[0]
+
+    def plan_with_reasons(self, detections: list[Detection], base_from_gripper: Pose | None = None,
+                          min_score: float | None = None) -> tuple[list[dict], dict[int, str]]:
         """(accepted grasps best first, at most ``max_grasps``; pose index -> why it got none). ``instance``
         indexes ``detections``. Only confident poses (``Detection.confident``) of parts the cell describes are
-        planned for, and only they are obstacles of each other: a pose that is not confident may be metres off."""
+        planned for, and only they are obstacles of each other: a pose that is not confident may be metres off.
+        ``min_score``: the threshold, named in the reasons."""
         from partpose.robot.grasping import ObjectDetection, plan_grasps
 
         why: dict[int, str] = {}

@@ -247,7 +247,7 @@ class PoseService:
         grasps = no_grasp = None
         if self.cell is not None:
             try:
-                grasps, no_grasp = self.cell.plan(dets, capture, min_score=thr)
+                grasps, no_grasp = self.cell.plan_with_reasons(dets, capture, min_score=thr)
             except InputError as e:
                 raise RequestError(f"grasp planning: {e}", 422) from None
         t3 = time.perf_counter()
