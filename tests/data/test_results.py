@@ -54,3 +54,11 @@ def test_a_binary_file_is_a_format_error(tmp_path):
     p.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe\x00")
     with pytest.raises(FormatError, match="not a text file"):
         read_results_csv(p)
+
+
+def test_the_imprecision_of_published_ground_truth_is_accepted(tmp_path):
+    """LM/LM-O scene_gt rotations reach |R R^T - I| 0.0096 and |det R - 1| 0.014: still rotations."""
+    R = np.eye(3) * 1.0045  # |R R^T - I| = 0.009, det = 1.0136
+    p = tmp_path / "r.csv"
+    p.write_text(f"{HEAD}\n2,3,1,1.0,{' '.join(f'{v:.6f}' for v in R.reshape(-1))},0 0 700,0.1\n")
+    assert read_results_csv(p)[0].cam_from_obj.R[0, 0] == pytest.approx(1.0045)

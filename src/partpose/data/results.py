@@ -16,9 +16,10 @@ from partpose.errors import FormatError, InputError
 from partpose.geometry.pose import Pose
 
 HEADER = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
-#: Largest ``|R R^T - I|`` entry (and ``|det R - 1|``) of a rotation read from a CSV: tools write R with 4-8
-#: decimals; a scaled, sheared or mirrored matrix is refused.
-ROTATION_TOL = 1e-2
+#: Largest ``|R R^T - I|`` entry (and ``|det R - 1|``) of a rotation read from a CSV. The published LM/LM-O ground
+#: truth itself reaches 0.0096 (and |det - 1| 0.014), and tools write R with 4-8 decimals; a scaled, sheared or
+#: mirrored matrix is refused.
+ROTATION_TOL = 0.05
 
 
 @dataclass(frozen=True)
