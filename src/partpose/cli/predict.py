@@ -7,7 +7,9 @@
   of the poses on stdout.
 
 Without ``--method`` the best measured preset on the bundled LM-O frame is used: ``rgbd-registration`` when a depth
-image is given (or sits beside the image in a BOP scene folder), else ``rgb-dense``.
+image is given (or sits beside the image in a BOP scene folder), else ``rgb-dense``. Without ``--min-score`` the
+pipeline's ``min_score`` filters the poses: its verifier's calibrated threshold (the ``+refine`` presets; each pose
+is then printed with its confidence, and "no confident pose found" when none reaches it), 0 without a verifier.
 """
 
 from __future__ import annotations
