@@ -2,9 +2,10 @@
 ``src/partpose/assets/verifier.json``.
 
 Per GT instance of a synthetic BOP dataset (``partpose synth``; never real images): poses near the GT (small
-perturbations, refined) and far from it (large perturbations, refined or not). Label 1 when ADD(-S) < 0.1 d, 0 when
-> 0.3 d (in between: left out). One model per term set (RGB, RGB-D, depth only); the threshold is the lowest
-RGB confidence at which ``--precision`` of the accepted calibration poses are right.
+perturbations, refined) and far from it (large perturbations, refined or not), and the part placed where another part or nothing is (refined).
+Label 1 when ADD(-S) < 0.1 d, 0 when > 0.3 d (in between: no label). One model per term set (RGB, RGB-D, depth only); the threshold is the lowest
+RGB confidence at which ``--precision`` of the accepted calibration poses are right. The confidence is thus
+P(right | terms) for a pose that is either right (< 0.1 d) or wrong (> 0.3 d), on renders.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/calibrate_verifier.py --data /tmp/synth_cal --split train_synth
 """
@@ -56,7 +57,7 @@ def main(argv=None) -> int:
     from partpose.data.io import write_json_atomic
     from partpose.estimators.base import Observation, PoseEstimates
     from partpose.estimators.refine import RefineConfig, RegionRefiner
-    from partpose.estimators.verify import RGB_TERMS, PoseVerifier, VerifyConfig, term_names
+    from partpose.estimators.verify import PoseVerifier, VerifyConfig, observation_kind, term_names
     from partpose.geometry.pose import Pose
 
     ds = BopDataset(a.data, a.split)
@@ -68,6 +69,7 @@ def main(argv=None) -> int:
 
     rng = np.random.default_rng(a.seed)
     levels = ((1, 1, 0.003, False), (3, 3, 0.01, True), (10, 10, 0.03, True), (20, 30, 0.05, True),
+              (8, 0, 0.0, True), (16, 0, 0.0, True), (0, 8, 0.0, True), (0, 0, 0.02, True),
               (40, 60, 0.1, False), (90, 40, 0.05, False))
     rows = []
     t0 = time.perf_counter()
@@ -98,16 +100,17 @@ def main(argv=None) -> int:
             u, v = rng.uniform(0.1, 0.9) * cam.width, rng.uniform(0.1, 0.9) * cam.height
             z = g.cam_from_obj.t[2]
             starts.append((Pose(g.cam_from_obj.R, [(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z]), True))
-            for p, refine in starts:
-                if refine:
-                    e = PoseEstimates()
-                    e.append(g.obj_id, p, 1.0)
-                    r = refiner.refine(obs_rgb, cat, e)
-                    p = r.poses[0] if len(r) else p
-                add = pose_metrics(p, g.cam_from_obj, mds[g.obj_id], cam.K)[0]
-                if 0.1 <= add <= 0.3:
-                    continue
-                for obs in [obs_rgb, *obs_more]:
+            for p0, refine in starts:
+                for obs in [obs_rgb, *obs_more]:  # refined with what the deployed pipeline would have
+                    p = p0
+                    if refine:
+                        e = PoseEstimates()
+                        e.append(g.obj_id, p0, 1.0)
+                        r = refiner.refine(obs, cat, e)
+                        p = r.poses[0] if len(r) else p0
+                    add = pose_metrics(p, g.cam_from_obj, mds[g.obj_id], cam.K)[0]
+                    if 0.1 <= add <= 0.3:  # between right and wrong: no label
+                        continue
                     terms, reason = ver.terms(obs, vm, p, grad, cols)
                     if reason is None:
                         rows.append((terms, int(add < 0.1), g.info.get("visib_fract", 1.0)))
@@ -117,8 +120,9 @@ def main(argv=None) -> int:
     y = np.array([r[1] for r in rows], float)
     models = {}
     keys = sorted({term_names(r[0]) for r in rows})
-    for names in keys:
-        sel = [i for i, r in enumerate(rows) if term_names(r[0]) == names]
+    # also each term set without the colour term: CAD models without vertex colours (most industrial parts)
+    for names in sorted(set(keys) | {tuple(k for k in n if k != "colour") for n in keys}, key=len):
+        sel = [i for i, r in enumerate(rows) if set(names) <= set(r[0]) and set(r[0]) - set(names) <= {"colour"}]
         if not sel:
             continue
         X = np.array([[rows[i][0][k] for k in names] for i in sel])
@@ -129,22 +133,28 @@ def main(argv=None) -> int:
                                    "accuracy_at_0.5": float(np.mean((p >= 0.5) == (y[sel] > 0.5)))}
         print(f"{'+'.join(names)}: n={len(sel)} right={int(y[sel].sum())} w={np.round(w, 2).tolist()} b={b:.2f} "
               f"acc@0.5={models['+'.join(names)]['accuracy_at_0.5']:.3f}")
-    # threshold: the lowest RGB confidence with the requested precision among the accepted
-    names = max((k for k in keys if set(k) <= set(RGB_TERMS + ("colour",))), key=len)
-    sel = [i for i, r in enumerate(rows) if term_names(r[0]) == names]
-    X = np.array([[rows[i][0][k] for k in names] for i in sel])
-    y = y[sel]
-    m = models["+".join(names)]
-    p = 1.0 / (1.0 + np.exp(-(X @ np.array(m["w"]) + m["b"])))
+    # per observation kind, the lowest confidence at which --precision of the accepted calibration poses are right;
+    # PoseVerifier maps each kind's threshold to the common threshold 0.5
+    scorer = PoseVerifier(VerifyConfig(), calibration={"models": models, "threshold": 0.5})
+    kinds = np.array([observation_kind(r[0]) for r in rows])
+    kind_thr = {}
+    for kind in sorted(set(kinds), key=lambda k: k != "rgb"):  # rgb first: the rgbd confidence uses its threshold
+        scorer.calibration["kind_thresholds"] = {**kind_thr, kind: 0.5}
+        p = np.array([scorer.confidence(r[0]) if k == kind else 0.0 for r, k in zip(rows, kinds)])
+        sel = kinds == kind
+        kind_thr[kind] = 0.99
+        for t in np.linspace(0.05, 0.99, 95):
+            acc = sel & (p >= t)
+            if acc.any() and y[acc].mean() >= a.precision:
+                kind_thr[kind] = round(float(t), 3)
+                break
+        # that t in the kind's own probability (p above is already mapped by T=0.5 and t=0.5, i.e. unchanged)
+        acc = sel & (p >= kind_thr[kind])
+        print(f"  {kind}: threshold {kind_thr[kind]:.2f}, precision {y[acc].mean() if acc.any() else float('nan'):.3f}, "
+              f"recall {acc[sel & (y > 0.5)].mean():.3f} (n={int(sel.sum())}, calibration set)")
     thr = 0.5
-    for t in np.linspace(0.05, 0.99, 95):
-        acc = p >= t
-        if acc.any() and y[acc].mean() >= a.precision:
-            thr = float(t)
-            break
-    acc = p >= thr
-    print(f"threshold {thr:.2f}: precision {y[acc].mean():.3f}, recall {acc[y > 0.5].mean():.3f} (calibration set)")
-    write_json_atomic(a.out, {"models": models, "threshold": round(thr, 3),
+    write_json_atomic(a.out, {"models": models, "threshold": thr, "kind_thresholds": kind_thr,
+                              "precision_target": a.precision,
                               "command": "OMP_NUM_THREADS=1 .venv/bin/python benchmarks/calibrate_verifier.py "
                                          + " ".join(argv if argv is not None else sys.argv[1:]),
                               "data": "partpose synth --models LM-O models --scene table --depth-noise --seed 7 "

@@ -15,8 +15,9 @@ Terms (``extras['verify']``), all from the pose's projected contour (a sparse vi
 - ``colour`` (models with vertex colours): fraction of the visible model points whose image chromaticity is within
   ``colour_tol`` (L1 of r, g) of the model's own colour there -- the one term that tells this part from another
   part or the background that the contour happens to fit;
-- ``depth_fit``, ``depth_violation`` (with depth): visible model points whose observed depth agrees within
-  ``depth_tau_frac_d`` x the diameter, and those with the observed surface behind the model (free space).
+- ``depth_fit``, ``depth_close``, ``depth_violation`` (with depth): visible model points whose observed depth
+  agrees within ``depth_tau_frac_d`` / ``depth_close_frac_d`` x the diameter, and those with the observed surface
+  behind the model (free space).
 
 The confidence is a logistic model of these terms fitted on synthetic renders (``benchmarks/calibrate_verifier.py``
 writes ``assets/verifier.json``); ``threshold`` is the default below which nothing counts as confident. Poses behind
@@ -40,9 +41,9 @@ from partpose.render.viewpoints import ViewpointCache, ViewpointConfig
 
 #: The shipped calibration (fitted on renders of the LM-O CAD models; see the file's "command").
 DEFAULT_CALIBRATION = Path(__file__).resolve().parents[1] / "assets" / "verifier.json"
-RGB_TERMS = ("contour", "separation", "edge", "in_image")
+RGB_TERMS = ("contour", "separation", "edge")
 COLOUR_TERMS = ("colour",)
-DEPTH_TERMS = ("depth_fit", "depth_violation")
+DEPTH_TERMS = ("depth_fit", "depth_close", "depth_violation")
 TERM_ORDER = RGB_TERMS + COLOUR_TERMS + DEPTH_TERMS
 
 
@@ -57,6 +58,7 @@ class VerifyConfig:
     edge_min_grad: float = 12.0  # gradient magnitude (0..255 grey, Sobel / 8) that counts as an edge
     edge_search_px: int = 2
     depth_tau_frac_d: float = 0.05
+    depth_close_frac_d: float = 0.015  # the tight agreement that tells a right pose from a nearly right one
     colour_tol: float = 0.08
     colour_min_sum: float = 60.0  # pixels darker than this (R + G + B) have no usable chromaticity
     calibration: Path | None = None  # None: the shipped assets/verifier.json
@@ -73,6 +75,13 @@ def load_calibration(path: Path | None = None) -> dict:
 
         raise InputError(f"{p}: verifier calibration missing (run benchmarks/calibrate_verifier.py)")
     return json.loads(p.read_text())
+
+
+def observation_kind(terms: dict) -> str:
+    """``rgb``, ``rgbd`` or ``depth``: which terms a pose was verified with."""
+    has_d = any(k in terms for k in DEPTH_TERMS)
+    has_rgb = any(k in terms for k in RGB_TERMS)
+    return "rgbd" if (has_d and has_rgb) else ("depth" if has_d else "rgb")
 
 
 def term_names(terms: dict) -> tuple[str, ...]:
@@ -141,7 +150,8 @@ class PoseVerifier:
         inimg = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height) & (X[:, 2] > 0)
         if inimg.mean() < c.min_in_image:
             return {}, f"projection misses the image ({100 * inimg.mean():.0f} % of the contour inside)"
-        t: dict = {"in_image": float(inimg.mean())}
+        t: dict = {}
+        in_image = float(inimg.mean())
         if observation.has_rgb:
             meas = measure_lines(observation.image, uv[inimg], n2[inimg], c.line_step_px, LineConfig(),
                                  fg_len_px=fg_len[inimg], bg_len_px=bg_len[inimg])
@@ -150,7 +160,7 @@ class PoseVerifier:
             good = meas.valid & (np.abs(meas.mean_px) < c.contour_tol_px) & (np.sqrt(meas.var_px2) < c.contour_max_sd_px)
             t["contour"] = float(good.sum() / len(uv))
             t["separation"] = float(meas.sep)
-            t["edge"] = edge_agreement(grad, uv[inimg], n2[inimg], c.edge_min_grad, c.edge_search_px) * t["in_image"]
+            t["edge"] = edge_agreement(grad, uv[inimg], n2[inimg], c.edge_min_grad, c.edge_search_px) * in_image
         Xs = pose.apply(vm.surface_pts[v].astype(np.float64))
         z = Xs[:, 2]
         K = cam.K
@@ -171,12 +181,11 @@ class PoseVerifier:
             meas_ok = d > 0
             n = max(int(meas_ok.sum()), 1)
             t["depth_fit"] = float(np.sum(meas_ok & (np.abs(d - z) < tau)) / n)
+            t["depth_close"] = float(np.sum(meas_ok & (np.abs(d - z) < c.depth_close_frac_d * vm.diameter_mm)) / n)
             t["depth_violation"] = float(np.sum(meas_ok & (d > z + tau)) / n)
         return t, None
 
-    def confidence(self, terms: dict) -> float:
-        """The calibrated confidence: the logistic model fitted for exactly the terms present."""
-        names = term_names(terms)
+    def _probability(self, terms: dict, names: tuple[str, ...]) -> float:
         model = self.calibration["models"].get("+".join(names))
         if model is None:  # e.g. a CAD model without colours: the largest calibrated subset of the terms present
             fits = [m for m in self.calibration["models"].values() if set(m["terms"]) <= set(names)]
@@ -187,6 +196,30 @@ class PoseVerifier:
             model = max(fits, key=lambda m: len(m["terms"]))
         x = np.array([terms[k] for k in model["terms"]])
         return float(1.0 / (1.0 + np.exp(-(np.dot(model["w"], x) + model["b"]))))
+
+    def _mapped(self, p: float, kind: str) -> float:
+        """``p`` with the calibration's threshold of ``kind`` moved to the common threshold T:
+        ``sigmoid(logit(p) - logit(t) + logit(T))``, monotone in p."""
+        t = self.calibration.get("kind_thresholds", {}).get(kind)
+        if t is None:
+            return p
+        T = float(self.calibration["threshold"])
+        p = float(np.clip(p, 1e-9, 1 - 1e-9))
+        z = np.log(p / (1 - p)) - np.log(t / (1 - t)) + np.log(T / (1 - T))
+        return float(1.0 / (1.0 + np.exp(-z)))
+
+    def confidence(self, terms: dict) -> float:
+        """The calibrated confidence: the logistic model fitted for the terms present, its kind's threshold (the
+        precision target on renders) mapped to the common threshold; with RGB and depth, the smaller of that and
+        the image-only confidence: a pose must also look right in the image by the image-only standard (depth
+        alone cannot tell the part from another surface where it would fit: measured on the real LM-O frame)."""
+        names = term_names(terms)
+        kind = observation_kind(terms)
+        p = self._mapped(self._probability(terms, names), kind)
+        rgb = tuple(k for k in names if k not in DEPTH_TERMS)
+        if kind == "rgbd":
+            p = min(p, self._mapped(self._probability(terms, rgb), "rgb"))
+        return p
 
     def verify(self, observation: Observation, catalog, estimates: PoseEstimates) -> PoseEstimates:
         import cv2

@@ -1,0 +1,154 @@
+"""Refiner and verifier on rendered images of a real CAD part (LM-O cat from examples/lmo_mini) with known poses."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from partpose.data.catalog import Catalog
+from partpose.estimators.base import Observation, PoseEstimates
+from partpose.estimators.refine import RefineConfig, RegionRefiner, flips_of
+from partpose.estimators.verify import PoseVerifier, VerifyConfig
+from partpose.geometry.camera import Camera
+from partpose.geometry.pose import Pose
+from partpose.geometry.rotations import axis_angle_to_rotmat
+from partpose.render.viewpoints import ViewpointConfig
+
+MODELS = Path(__file__).resolve().parents[2] / "examples" / "lmo_mini" / "models"
+K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]])
+CAM = Camera(K, 640, 480)
+OBJ = 6
+GT = Pose(axis_angle_to_rotmat([1.9, 0.4, -0.3]), np.array([20.0, -10.0, 700.0]))
+VIEWS = ViewpointConfig(n_views=300)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    import os
+
+    os.environ["PARTPOSE_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    from partpose.render import Renderer
+
+    cat = Catalog.from_dir(MODELS)
+    r = Renderer(640, 480)
+    r.add_model(cat[OBJ])
+    rng = np.random.default_rng(0)
+    bg = np.clip(rng.normal(110, 25, (480, 640, 3)), 0, 255).astype(np.uint8)
+    out = r.render([(OBJ, GT)], CAM, background=bg)
+    r.release()
+    depth = np.where(out.depth > 0, out.depth, 900.0).astype(np.float32)  # a wall behind the part
+    yield cat, out.rgb, depth
+    os.environ.pop("PARTPOSE_CACHE", None)
+
+
+def perturbed(deg: float, mm: float) -> Pose:
+    axis = np.array([0.3, -0.8, 0.5])
+    dR = axis_angle_to_rotmat(axis / np.linalg.norm(axis) * np.radians(deg))
+    return Pose(dR @ GT.R, GT.t + np.array([mm, -mm, 0.5 * mm]) / np.sqrt(2.25))
+
+
+def add_mm(cat, p: Pose) -> float:
+    pts = cat[OBJ].sample_points(500, seed=1)
+    return float(np.linalg.norm(p.apply(pts) - GT.apply(pts), axis=1).mean())
+
+
+def one(pose: Pose) -> PoseEstimates:
+    e = PoseEstimates()
+    e.append(OBJ, pose, 0.5, {"source": "test"})
+    return e
+
+
+def refined(out: PoseEstimates) -> Pose:
+    poses = [p for p, e in zip(out.poses, out.extras) if e["hypothesis"] == "refined"]
+    assert len(poses) == 1
+    return poses[0]
+
+
+def test_rgbd_refinement_recovers_the_pose(scene):
+    cat, rgb, depth = scene
+    ref = RegionRefiner(RefineConfig(viewpoints=VIEWS))
+    start = perturbed(10, 10)
+    assert add_mm(cat, start) > 10
+    out = ref.refine(Observation(rgb, CAM, depth), cat, one(start))
+    assert len(out) == 2 and {e["hypothesis"] for e in out.extras} == {"start", "refined"}
+    assert all(e["group"] == 0 for e in out.extras)
+    assert add_mm(cat, refined(out)) < 1.0
+
+
+def test_rgb_refinement_reduces_the_error(scene):
+    cat, rgb, _ = scene
+    ref = RegionRefiner(RefineConfig(viewpoints=VIEWS))
+    start = perturbed(10, 10)
+    p = refined(ref.refine(Observation(rgb, CAM), cat, one(start)))
+    # RGB alone: the contour fixes rotation and the image-plane shift; depth along the ray is the weak direction
+    uv = lambda q: q.apply(cat[OBJ].sample_points(300, seed=2)) @ K.T  # noqa: E731
+    px = lambda q: np.linalg.norm(uv(q)[:, :2] / uv(q)[:, 2:] - uv(GT)[:, :2] / uv(GT)[:, 2:], axis=1).mean()  # noqa: E731
+    assert px(start) > 5
+    assert px(p) < 0.25 * px(start)
+    assert add_mm(cat, p) < 0.5 * add_mm(cat, start)
+
+
+def test_verifier_prefers_the_true_pose(scene):
+    cat, rgb, depth = scene
+    ver = PoseVerifier(VerifyConfig(viewpoints=VIEWS))
+    for obs in (Observation(rgb, CAM), Observation(rgb, CAM, depth)):
+        est = PoseEstimates()
+        est.append(OBJ, GT, 0.1)
+        est.append(OBJ, perturbed(20, 0), 0.9)
+        est.append(OBJ, perturbed(45, 0), 0.9)
+        out = ver.verify(obs, cat, est)
+        assert len(out) == 3
+        s_gt, s_20, s_45 = out.scores
+        assert s_gt > s_20 > s_45
+        assert s_45 < 0.2 and not out.extras[2]["confident"]
+        if obs.has_depth:
+            assert s_gt >= ver.threshold and out.extras[0]["confident"]
+        else:  # from RGB alone the margin is wide in log-odds
+            assert np.log(s_gt / (1 - s_gt)) - np.log(s_20 / (1 - s_20)) > 2.0
+        assert set(out.extras[0]["verify"]) >= {"contour", "separation", "edge", "colour"}
+
+
+def test_verifier_keeps_the_best_of_a_group(scene):
+    cat, rgb, _ = scene
+    ver = PoseVerifier(VerifyConfig(viewpoints=VIEWS))
+    est = PoseEstimates()
+    est.append(OBJ, perturbed(20, 0), 0.9, {"group": 0})
+    est.append(OBJ, GT, 0.1, {"group": 0})
+    out = ver.verify(Observation(rgb, CAM), cat, est)
+    assert len(out) == 1 and out.poses[0] is GT
+    assert [d.extras["reason"] for d in out.dropped] == ["a better hypothesis"]
+
+
+def test_impossible_poses_are_dropped_with_a_reason(scene):
+    cat, rgb, _ = scene
+    ver = PoseVerifier(VerifyConfig(viewpoints=VIEWS))
+    ref = RegionRefiner(RefineConfig(viewpoints=VIEWS))
+    est = PoseEstimates()
+    est.append(OBJ, Pose(GT.R, [5000.0, 0.0, 700.0]), 0.9)  # projects far outside the image
+    est.append(OBJ, Pose(GT.R, [0.0, 0.0, 126000.0]), 0.9)  # 126 m: outside the working range
+    est.append(OBJ, Pose(GT.R, [0.0, 0.0, -700.0]), 0.9)  # behind the camera
+    out = ver.verify(Observation(rgb, CAM), cat, ref.refine(Observation(rgb, CAM), cat, est))
+    assert len(out) == 0
+    reasons = " | ".join(d.extras["reason"] for d in out.dropped)
+    assert "misses the image" in reasons or "no contour" in reasons
+    assert "outside the working range" in reasons
+    assert len(out.dropped) >= 3
+
+
+def test_flips_are_half_turns_about_the_centre():
+    c = np.array([1.0, 2.0, 3.0])
+    fl = flips_of(GT, c)
+    assert len(fl) == 3
+    for p in fl:
+        assert np.allclose(p.apply(c[None]), GT.apply(c[None]))
+        ang = np.degrees(np.arccos(np.clip((np.trace(p.R.T @ GT.R) - 1) / 2, -1, 1)))
+        assert abs(ang - 180.0) < 1e-4
+
+
+def test_refiner_needs_an_image_or_depth(scene):
+    from partpose.errors import InputError
+
+    cat, _, depth = scene
+    ref = RegionRefiner(RefineConfig(viewpoints=VIEWS, use_depth=False))
+    with pytest.raises(InputError, match="needs an RGB image or depth"):
+        ref.refine(Observation(None, CAM, depth), cat, one(GT))
