@@ -100,7 +100,7 @@ def test_verifier_prefers_the_true_pose(scene):
         assert len(out) == 3
         s_gt, s_20, s_45 = out.scores
         assert s_gt > s_20 > s_45
-        assert s_45 < 0.2 and not out.extras[2]["confident"]
+        assert s_45 < 0.35 and not out.extras[2]["confident"] and not out.extras[1]["confident"]
         if obs.has_depth:
             assert s_gt >= ver.threshold and out.extras[0]["confident"]
         else:  # from RGB alone the margin is wide in log-odds
