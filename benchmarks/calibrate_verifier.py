@@ -23,6 +23,18 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
+def degrade(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A render made to look like a real camera's frame: Gaussian blur (sigma 0.6-1.6 px), per-channel gain
+    (+-12 %), sensor noise (sigma 2-6), JPEG quality 60-90."""
+    import cv2
+
+    img = cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), rng.uniform(0.6, 1.6))
+    img = img * rng.uniform(0.88, 1.12, 3) + rng.normal(0, rng.uniform(2, 6), img.shape)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(60, 91))])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy() if ok else img
+
+
 def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50) -> tuple[np.ndarray, float]:
     """L2-regularised logistic regression by Newton's method; -> weights, bias."""
     A = np.concatenate([X, np.ones((len(X), 1))], axis=1)
@@ -45,8 +57,12 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--split", default="train_synth")
     ap.add_argument("--images", type=int, default=60)
-    ap.add_argument("--precision", type=float, default=0.95)
+    ap.add_argument("--precision", type=float, default=0.9, help="precision target on the renders (RGB-D, depth)")
+    ap.add_argument("--precision-rgb", type=float, default=0.97,
+                    help="precision target for RGB-only poses: stricter, real images score lower than renders")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--degrade", action=argparse.BooleanOptionalAction, default=True,
+                    help="blur, noise, colour balance and JPEG on the renders (a real camera's images are not clean)")
     ap.add_argument("--out", type=Path, default=REPO / "src" / "partpose" / "assets" / "verifier.json")
     a = ap.parse_args(argv)
 
@@ -78,6 +94,8 @@ def main(argv=None) -> int:
     for n_im, (sid, im) in enumerate(ims):
         cam = ds.camera(sid, im)
         rgb = ds.rgb(sid, im)
+        if a.degrade:
+            rgb = degrade(rgb, rng)
         depth = ds.depth(sid, im) if ds.has_depth(sid, im) else None
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
         grad = (cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3) / 8.0)
@@ -138,14 +156,20 @@ def main(argv=None) -> int:
     scorer = PoseVerifier(VerifyConfig(), calibration={"models": models, "threshold": 0.5})
     kinds = np.array([observation_kind(r[0]) for r in rows])
     kind_thr = {}
-    for kind in sorted(set(kinds), key=lambda k: k != "rgb"):  # rgb first: the rgbd confidence uses its threshold
+    # rgb first (strict, for RGB-only poses), then the same model at the RGB-D precision target (the image check
+    # inside an RGB-D confidence), then rgbd and depth
+    for kind in ["rgb", "rgb_in_rgbd"] + sorted(set(kinds) - {"rgb"}):
         scorer.calibration["kind_thresholds"] = {**kind_thr, kind: 0.5}
-        p = np.array([scorer.confidence(r[0]) if k == kind else 0.0 for r, k in zip(rows, kinds)])
-        sel = kinds == kind
+        src = "rgb" if kind == "rgb_in_rgbd" else kind
+        if kind == "rgb_in_rgbd":  # the raw image-only probability (its threshold is applied before mapping)
+            p = np.array([scorer._probability(r[0], term_names(r[0])) if k == src else 0.0 for r, k in zip(rows, kinds)])
+        else:
+            p = np.array([scorer.confidence(r[0]) if k == src else 0.0 for r, k in zip(rows, kinds)])
+        sel = kinds == src
         kind_thr[kind] = 0.99
         for t in np.linspace(0.05, 0.99, 95):
             acc = sel & (p >= t)
-            if acc.any() and y[acc].mean() >= a.precision:
+            if acc.any() and y[acc].mean() >= (a.precision_rgb if kind == "rgb" else a.precision):
                 kind_thr[kind] = round(float(t), 3)
                 break
         # that t in the kind's own probability (p above is already mapped by T=0.5 and t=0.5, i.e. unchanged)
@@ -154,11 +178,12 @@ def main(argv=None) -> int:
               f"recall {acc[sel & (y > 0.5)].mean():.3f} (n={int(sel.sum())}, calibration set)")
     thr = 0.5
     write_json_atomic(a.out, {"models": models, "threshold": thr, "kind_thresholds": kind_thr,
-                              "precision_target": a.precision,
+                              "precision_target": {"rgb": a.precision_rgb, "rgbd": a.precision, "depth": a.precision},
                               "command": "OMP_NUM_THREADS=1 .venv/bin/python benchmarks/calibrate_verifier.py "
                                          + " ".join(argv if argv is not None else sys.argv[1:]),
                               "data": "partpose synth --models LM-O models --scene table --depth-noise --seed 7 "
-                                      "--images 60 (renders only, no real image)",
+                                      "--images 60 (renders only, no real image)"
+                                      + (", degraded (blur, noise, gain, JPEG)" if a.degrade else ""),
                               "samples": len(rows)})
     print(f"wrote {a.out}")
     return 0

@@ -7,7 +7,7 @@ from pipeline_cases import write_depth_dataset
 
 from partpose.errors import InputError
 from partpose.estimators.base import Detection2D, PoseEstimates
-from partpose.estimators.runner import CatalogSubset, predict_dataset
+from partpose.estimators.runner import predict_dataset
 from partpose.eval.pose_error import add
 from partpose.geometry.pose import Pose
 
@@ -78,7 +78,7 @@ def test_catalog_subset():
 
     with tempfile.TemporaryDirectory() as d:
         cat = Catalog.from_dir(make_fixture(d, n_images=1) / "models")
-        sub = CatalogSubset(cat, [2, 99])
+        sub = cat.subset([2, 99])
         assert sub.obj_ids == [2] and 2 in sub and 1 not in sub and len(sub) == 1 and list(sub) == [2]
         assert sub[2] is cat[2] and sub.info(2)["diameter"] == cat.info(2)["diameter"]
         with pytest.raises(InputError, match="unknown obj_id 1"):

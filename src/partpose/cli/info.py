@@ -1,4 +1,6 @@
-"""``partpose info MODELS_DIR``: list the parts in a models folder with their size, symmetry and unit check."""
+"""``partpose info MODELS_DIR``: list the parts in a models folder with their size, symmetry and unit check;
+``--views`` also builds (or loads) each part's sparse viewpoint model for the refiner and verifier and reports the
+build time (cached beside the models in ``.partpose/``, or in ``$PARTPOSE_CACHE``)."""
 
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ HELP = "Show the parts of a models folder: diameter, extents, symmetries; flags 
 class Config:
     models: Path = arg(help="folder of meshes (PLY/OBJ/STL), e.g. a BOP models/ folder", positional=True)
     units: str = arg("mm", help="units of the mesh files", choices=["mm", "m"])
+    views: bool = arg(False, help="build the viewpoint models the refiner and verifier use (once per part; cached)")
 
 
 def main(config: Config) -> int:
@@ -32,5 +35,24 @@ def main(config: Config) -> int:
         table.add_row(str(oid), m.path.name, str(len(m.vertices)), str(len(m.faces)), f"{m.diameter:.1f}",
                       f"{i['size_x']:.1f} / {i['size_y']:.1f} / {i['size_z']:.1f}", "yes" if m.symmetric else "no",
                       "vertex" if m.colors is not None else ("texture" if m.texture is not None else "none"))
-    Console().print(table)
+    console = Console()
+    console.print(table)
+    if config.views:
+        import time
+
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        from partpose.render.viewpoints import ViewpointConfig, load_or_build, viewpoint_model_path
+
+        vc = ViewpointConfig()
+        with Progress(TextColumn("viewpoint models"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=console) as bar:
+            task = bar.add_task("views", total=len(cat))
+            for oid in cat.obj_ids:
+                cached = any(p.exists() for p in viewpoint_model_path(cat[oid], vc))
+                t0 = time.perf_counter()
+                vm = load_or_build(cat[oid], vc)
+                what = "cached" if cached else f"built in {vm.build_s:.1f} s"
+                bar.console.print(f"obj {oid}: {vc.n_views} views, {what} ({time.perf_counter() - t0:.1f} s)")
+                bar.advance(task)
     return 0

@@ -173,12 +173,21 @@ def refined(base: Callable[..., Pipeline]) -> Callable[..., Pipeline]:
     (RefineConfig), ``verify`` (VerifyConfig); the rest go to ``base``."""
 
     def factory(catalog, weights=None, refine=None, verify=None, **overrides) -> Pipeline:
+        import sys
+
         from partpose.estimators.refine import RefineConfig, RegionRefiner
         from partpose.estimators.verify import PoseVerifier, VerifyConfig
+        from partpose.render.viewpoints import ViewpointCache
 
+        refine, verify = refine or RefineConfig(), verify or VerifyConfig()
+
+        def log(msg: str) -> None:  # a first use builds a part's viewpoint model (seconds): say so
+            print(f"[partpose] {msg} (cached; `partpose info MODELS --views` builds them ahead)", file=sys.stderr)
+
+        views = ViewpointCache(refine.viewpoints, log=log) if refine.viewpoints == verify.viewpoints else None
         pipe = base(catalog, weights=weights, **overrides)
-        pipe.refiners = (*pipe.refiners, RegionRefiner(refine or RefineConfig()))
-        pipe.verifier = PoseVerifier(verify or VerifyConfig())
+        pipe.refiners = (*pipe.refiners, RegionRefiner(refine, log=log, views=views))
+        pipe.verifier = PoseVerifier(verify, log=log, views=views)
         return pipe
 
     factory.__doc__ = f"{base.__name__} + RegionRefiner + PoseVerifier."

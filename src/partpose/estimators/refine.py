@@ -88,10 +88,11 @@ class RegionRefiner:
 
     name = "region"
 
-    def __init__(self, config: RefineConfig = RefineConfig(), log=None):
+    def __init__(self, config: RefineConfig = RefineConfig(), log=None, views: ViewpointCache | None = None):
+        """``views``: a viewpoint-model cache to share with the verifier (default: a new one)."""
         self.config = config
         self.log = log
-        self.views = ViewpointCache(config.viewpoints, log=log)
+        self.views = views if views is not None else ViewpointCache(config.viewpoints, log=log)
         self._colour_hist: dict[int, np.ndarray | None] = {}
 
     def model_colours(self, catalog, obj_id: int) -> np.ndarray | None:

@@ -12,11 +12,6 @@ from partpose.errors import InputError
 from partpose.estimators.base import Detection2D, Observation
 
 
-def CatalogSubset(catalog, obj_ids):  # noqa: N802 -- the name of earlier releases
-    """``catalog.subset(obj_ids)`` (``data.catalog.Catalog.subset``), kept for callers of earlier releases."""
-    return catalog.subset(obj_ids)
-
-
 def dataset_catalog(ds, models_dir=None):
     """The dataset's models (``models_dir`` or ``DATASET/models``) as a ``Catalog``."""
     from partpose.data.catalog import Catalog

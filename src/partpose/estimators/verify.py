@@ -112,12 +112,14 @@ class PoseVerifier:
 
     name = "verify"
 
-    def __init__(self, config: VerifyConfig = VerifyConfig(), log=None, calibration: dict | None = None):
-        """``calibration``: the logistic models as a dict (default: read ``config.calibration``)."""
+    def __init__(self, config: VerifyConfig = VerifyConfig(), log=None, calibration: dict | None = None,
+                 views: ViewpointCache | None = None):
+        """``calibration``: the logistic models as a dict (default: read ``config.calibration``); ``views``: a
+        viewpoint-model cache shared with the refiner (default: a new one)."""
         self.config = config
         self.calibration = calibration if calibration is not None else load_calibration(config.calibration)
         self.threshold = float(config.threshold if config.threshold is not None else self.calibration["threshold"])
-        self.views = ViewpointCache(config.viewpoints, log=log)
+        self.views = views if views is not None else ViewpointCache(config.viewpoints, log=log)
         self._colours: dict = {}
 
     def surface_colours(self, model, vm) -> np.ndarray | None:
@@ -217,8 +219,8 @@ class PoseVerifier:
         kind = observation_kind(terms)
         p = self._mapped(self._probability(terms, names), kind)
         rgb = tuple(k for k in names if k not in DEPTH_TERMS)
-        if kind == "rgbd":
-            p = min(p, self._mapped(self._probability(terms, rgb), "rgb"))
+        if kind == "rgbd":  # the image check at its own (looser) threshold: depth already vouches for the geometry
+            p = min(p, self._mapped(self._probability(terms, rgb), "rgb_in_rgbd"))
         return p
 
     def verify(self, observation: Observation, catalog, estimates: PoseEstimates) -> PoseEstimates:
