@@ -28,4 +28,9 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/python -m pip install -q -e ".$extra"
   touch "$stamp"
 fi
+if [ "${1:-}" != "--dev" ]; then
+  # the refiner's and verifier's viewpoint models of the bundled example parts: built once (~2-3 min on 2 cores),
+  # cached in examples/lmo_mini/models/.partpose/; the README's main job then runs in ~25 s
+  .venv/bin/partpose info examples/lmo_mini/models --views | grep -v "^[│┃┏┡└━─ ]" || true
+fi
 echo "[setup] ready: .venv/bin/partpose"

@@ -109,7 +109,7 @@ def test_predict_registration_alias_default_and_min_score(rgbd, tmp_path, capsys
     capsys.readouterr()
     assert main(["predict", "--image", str(img), "--out", str(out2), "--min-score", str(score + 0.01)]) == 0
     text = capsys.readouterr().out
-    assert "rgbd-registration" in text and "no confident pose found" in text
+    assert "rgbd-registration+refine" in text and "no confident pose found" in text
     assert json.loads((out2 / "poses.json").read_text())["poses"] == []
 
 

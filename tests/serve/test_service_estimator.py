@@ -17,7 +17,7 @@ def test_load_presets_auto_and_factories(mini_catalog, tmp_path):
     assert isinstance(est, Pipeline) and est.name == "rgb-keypoint"
     auto = load_estimator("auto", mini_catalog)
     assert isinstance(auto, ByModality) and isinstance(auto, PoseEstimator)
-    assert (auto.with_depth.name, auto.rgb_only.name) == ("rgbd-registration", "rgb-dense")
+    assert (auto.with_depth.name, auto.rgb_only.name) == ("rgbd-registration+refine", "rgb-dense+refine")
     blob = load_estimator("blob_estimator:BlobEstimator", mini_catalog)
     assert type(blob).__name__ == "BlobEstimator"
     with pytest.raises(InputError, match="not a preset"):

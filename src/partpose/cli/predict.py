@@ -6,8 +6,8 @@
   for every method, see :func:`poses_document`) + ``overlay.png`` (the posed models drawn on the image), and a table
   of the poses on stdout.
 
-Without ``--method`` the best measured preset on the bundled LM-O frame is used: ``rgbd-registration`` when a depth
-image is given (or sits beside the image in a BOP scene folder), else ``rgb-dense``. Without ``--min-score`` the
+Without ``--method`` the best measured preset on the bundled LM-O frame is used: ``rgbd-registration+refine`` when a depth
+image is given (or sits beside the image in a BOP scene folder), else ``rgb-dense+refine``. Without ``--min-score`` the
 pipeline's ``min_score`` filters the poses: its verifier's calibrated threshold (the ``+refine`` presets; each pose
 is then printed with its confidence, and "no confident pose found" when none reaches it), 0 without a verifier.
 """
@@ -32,7 +32,7 @@ BUNDLED_MODELS = Path("examples") / "lmo_mini" / "models"
 @dataclass(frozen=True)
 class Config:
     out: Path = arg(help="results CSV (with --dataset) or an output folder (with --image)")
-    method: str | None = arg(None, help="preset pipeline (default: rgbd-registration with depth, else rgb-dense)",
+    method: str | None = arg(None, help="preset pipeline (default: rgbd-registration+refine with depth, else rgb-dense+refine)",
                              choices=[*list_presets(), *ALIASES])
     dataset: Path | None = arg(None, help="BOP dataset folder: predict every test target image")
     image: Path | None = arg(None, help="one RGB image (PNG/JPEG)")
@@ -261,6 +261,8 @@ def print_table(doc: dict, n_below: int = 0) -> None:
     if not poses or (thr is not None and not any(p["confident"] for p in poses)):
         hidden = f" ({n_below} poses below --min-score {doc['min_score']:g}; --min-score 0 lists them)" if n_below else ""
         print("no confident pose found" + hidden)
+    elif n_below:
+        print(f"  + {n_below} pose(s) below --min-score {doc['min_score']:g}, not returned (--min-score 0 lists them)")
 
 
 def _dataset(config: Config) -> int:

@@ -30,8 +30,8 @@ class Config:
     port: int = arg(8080, help="HTTP port")
     models: Path | None = arg(None, help="models folder of the parts (default: the estimator's catalog, else "
                               f"./{CHECKOUT_MODELS}, the LM-O parts of a partpose checkout)")
-    estimator: str = arg("auto", help="estimator to serve: 'auto' (rgbd-registration for requests with depth, "
-                         "rgb-dense without), a preset (partpose predict --help lists them), "
+    estimator: str = arg("auto", help="estimator to serve: 'auto' (rgbd-registration+refine for requests with depth, "
+                         "rgb-dense+refine without), a preset (partpose predict --help lists them), "
                          "'package.module:Factory' or 'file.py:Factory'")
     workers: int = arg(1, help="inference threads")
     queue: int = arg(2, help="admitted requests that may wait for a worker; beyond workers+queue -> 503")

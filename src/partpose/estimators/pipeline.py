@@ -127,8 +127,10 @@ def get_preset(name: str) -> Preset:
 
 
 def default_preset(has_depth: bool) -> str:
-    """The best measured preset on the bundled LM-O frame for an observation with / without depth (README)."""
-    return "rgbd-registration" if has_depth else "rgb-dense"
+    """The best measured preset for an observation with / without depth (README, docs/refine.md): the verified
+    ones, whose confidence refuses the wrong poses that the unverified presets return unmarked (the bundled LM-O
+    frame: same 6 of 8 right with depth, both wrong poses refused)."""
+    return "rgbd-registration+refine" if has_depth else "rgb-dense+refine"
 
 
 def set_threads(threads: int | None) -> None:

@@ -1,8 +1,8 @@
 """What the service serves: a ``base.PoseEstimator`` (``estimate(observation, catalog, detections=None) ->
 PoseEstimates``), normally a preset pipeline.
 
-``load_estimator(spec, catalog)``: ``spec`` is ``"auto"`` (as ``partpose predict``: ``rgbd-registration`` for a
-request with depth, ``rgb-dense`` without), a preset name (``partpose.estimators.pipeline.list_presets()``), or
+``load_estimator(spec, catalog)``: ``spec`` is ``"auto"`` (as ``partpose predict``: ``rgbd-registration+refine`` for a
+request with depth, ``rgb-dense+refine`` without), a preset name (``partpose.estimators.pipeline.list_presets()``), or
 ``"package.module:Factory"`` / ``"path/to/file.py:Factory"`` -- ``Factory`` is called with ``catalog=`` when it
 accepts it, else with no argument, and must return a ``PoseEstimator``.
 """
