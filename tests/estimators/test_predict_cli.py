@@ -104,13 +104,16 @@ def test_predict_registration_alias_default_and_min_score(rgbd, tmp_path, capsys
     assert main(["predict", "--method", "registration", "--image", str(img), "--out", str(out)]) == 0
     doc = _check_doc(out, "rgbd-registration")
     assert doc["depth"].endswith("depth/000001.png")  # found beside the image; camera from scene_camera.json
-    score = doc["poses"][0]["score"]
-    out2 = tmp_path / "b"
+    out2 = tmp_path / "b"  # the default method with depth: the verified preset
+    assert main(["predict", "--image", str(img), "--out", str(out2), "--min-score", "0"]) == 0
+    doc2 = _check_doc(out2, "rgbd-registration+refine")
+    score = max(p["score"] for p in doc2["poses"])
+    out3 = tmp_path / "c"
     capsys.readouterr()
-    assert main(["predict", "--image", str(img), "--out", str(out2), "--min-score", str(score + 0.01)]) == 0
+    assert main(["predict", "--image", str(img), "--out", str(out3), "--min-score", repr(score + 1e-9)]) == 0
     text = capsys.readouterr().out
     assert "rgbd-registration+refine" in text and "no confident pose found" in text
-    assert json.loads((out2 / "poses.json").read_text())["poses"] == []
+    assert json.loads((out3 / "poses.json").read_text())["poses"] == []
 
 
 def test_predict_dataset_registration_csv_rows_are_right(rgbd, tmp_path):
