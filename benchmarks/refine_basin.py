@@ -23,13 +23,12 @@ LEVELS = ((5, 5, 0.01), (10, 10, 0.03), (15, 20, 0.03), (20, 30, 0.05))  # deg, 
 
 def perturb(pose, centre, deg, shift_mm, along_frac, rng):
     """The perturbation of the basin protocol (object frame centre ``centre``)."""
-    import cv2
-
     from partpose.geometry.pose import Pose
+    from partpose.geometry.rotations import axis_angle_to_rotmat
 
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
-    dR = cv2.Rodrigues(axis * np.radians(deg))[0]
+    dR = axis_angle_to_rotmat(axis * np.radians(deg))
     c = pose.apply(centre[None])[0]
     ray = c / np.linalg.norm(c)
     perp = rng.normal(size=3)

@@ -7,10 +7,10 @@ import pytest
 
 from partpose.data.catalog import Catalog
 from partpose.estimators.base import Observation, PoseEstimates
-from partpose.estimators.refine import RefineConfig, RegionRefiner, flips_of
+from partpose.estimators.refine import RefineConfig, RegionRefiner
 from partpose.estimators.verify import PoseVerifier, VerifyConfig
 from partpose.geometry.camera import Camera
-from partpose.geometry.pose import Pose
+from partpose.geometry.pose import Pose, half_turns_about
 from partpose.geometry.rotations import axis_angle_to_rotmat
 from partpose.render.viewpoints import ViewpointConfig
 
@@ -137,7 +137,7 @@ def test_impossible_poses_are_dropped_with_a_reason(scene):
 
 def test_flips_are_half_turns_about_the_centre():
     c = np.array([1.0, 2.0, 3.0])
-    fl = flips_of(GT, c)
+    fl = half_turns_about(GT, c)
     assert len(fl) == 3
     for p in fl:
         assert np.allclose(p.apply(c[None]), GT.apply(c[None]))

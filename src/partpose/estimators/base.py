@@ -182,16 +182,6 @@ class PoseEstimates:
         """The estimates scoring at least ``min_score``."""
         return self.select(i for i, s in enumerate(self.scores) if s >= min_score)
 
-    def hypotheses(self) -> list[PoseHypothesis]:
-        return [PoseHypothesis(o, p, s, str(e.get("source", "")), dict(e)) for o, p, s, e in self]
-
-    @classmethod
-    def from_hypotheses(cls, hyps: list[PoseHypothesis], timings: dict[str, float] | None = None) -> PoseEstimates:
-        out = cls(timings=dict(timings or {}))
-        for h in hyps:
-            out.append(h.obj_id, h.cam_from_obj, h.score, {**h.extras, **({"source": h.source} if h.source else {})})
-        return out
-
     def best(self, obj_id: int) -> tuple[Pose, float] | None:
         """Highest-scoring (pose, score) of ``obj_id`` or None."""
         i = self.best_per_object().get(int(obj_id))

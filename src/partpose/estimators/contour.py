@@ -29,17 +29,6 @@ def quantise(colors: np.ndarray) -> np.ndarray:
     return (q[..., 0] * BINS + q[..., 1]) * BINS + q[..., 2]
 
 
-def colour_histogram(colors: np.ndarray, blur: bool = True) -> np.ndarray:
-    """Normalised ``BINS**3`` histogram of RGB colours (N, 3) 0..255, box-blurred over neighbouring bins (the
-    camera's colours differ from the model's by lighting)."""
-    h = np.bincount(quantise(np.clip(colors, 0, 255).astype(np.uint8)), minlength=BINS**3).astype(np.float64)
-    if blur:
-        from scipy.ndimage import uniform_filter
-
-        h = uniform_filter(h.reshape(BINS, BINS, BINS), size=3, mode="constant").reshape(-1)
-    return h / max(h.sum(), 1e-12)
-
-
 def point_jacobian(X_c: np.ndarray, centre_c: np.ndarray) -> np.ndarray:
     """d X_c / d delta (N, 3, 6) for the update about ``centre_c`` (rotation first, then translation)."""
     d = X_c - centre_c
@@ -102,14 +91,12 @@ def sample_lines(image: np.ndarray, centres: np.ndarray, normals: np.ndarray, st
 
 
 def measure_lines(image: np.ndarray, centres: np.ndarray, normals: np.ndarray, step_px: float,
-                  config: LineConfig = LineConfig(), histograms=None, fg_len_px=None, bg_len_px=None,
-                  fg_prior=None, fg_prior_weight: float = 0.0) -> LineMeasurements:
+                  config: LineConfig = LineConfig(), histograms=None, fg_len_px=None, bg_len_px=None) -> LineMeasurements:
     """Contour measurements along correspondence lines. ``centres`` (N, 2) projected contour points (px),
     ``normals`` (N, 2) outward unit normals; ``fg_len_px``/``bg_len_px`` (N,) where the model's silhouette / the
     background ends along the line (samples beyond are left out: they belong to another contour). Histograms
     come from the lines' own inside/outside halves unless ``histograms`` ``(p_fg, p_bg)`` (each ``BINS**3``,
-    normalised) is given; ``fg_prior`` (``BINS**3``, normalised; e.g. the CAD model's own colours) is mixed into the
-    foreground histogram with ``fg_prior_weight`` (robust to a start pose whose inside half sees background)."""
+    normalised) is given."""
     L = config.half_steps
     cols, inside = sample_lines(image, centres, normals, step_px, L)
     bins = quantise(cols)
@@ -130,8 +117,6 @@ def measure_lines(image: np.ndarray, centres: np.ndarray, normals: np.ndarray, s
             return LineMeasurements(z, np.full(n, np.inf), np.zeros(n, bool), 0.0, np.full((n, 2 * L), 0.5))
         hf /= hf.sum()
         hb /= hb.sum()
-        if fg_prior is not None and fg_prior_weight > 0:
-            hf = (1 - fg_prior_weight) * hf + fg_prior_weight * fg_prior
     else:
         hf, hb = histograms
     pf_y, pb_y = hf[bins], hb[bins]
@@ -175,16 +160,23 @@ def region_system(X_c: np.ndarray, n_c2: np.ndarray, meas: LineMeasurements, cen
     return H, b, int(ok.sum())
 
 
+def pixels_of(X_c: np.ndarray, K: np.ndarray, shape: tuple[int, int]):
+    """Nearest pixels ``(u, v)`` (N,) int of camera-frame points (N, 3) mm and whether each lies in an image of
+    ``shape`` (H, W) in front of the camera."""
+    z = np.where(X_c[:, 2] > 0, X_c[:, 2], np.inf)
+    u = np.round(X_c[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
+    v = np.round(X_c[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
+    h, w = shape
+    return u, v, (u >= 0) & (u < w) & (v >= 0) & (v < h) & (X_c[:, 2] > 0)
+
+
 def depth_system(X_c: np.ndarray, n_c: np.ndarray, depth: np.ndarray, K: np.ndarray, centre_c: np.ndarray,
                  max_dist_mm: float, sigma_mm: float):
     """Gauss-Newton blocks of the depth term ``(H, b, n_used, inlier_frac)``: point-to-plane
     ``r = n . (X(delta) - P)`` with ``P`` the observed point at ``X``'s pixel; points whose observation is more
     than ``max_dist_mm`` nearer (an occluder) or farther, or missing, are left out."""
-    h, w = depth.shape
     z = X_c[:, 2]
-    u = np.round(X_c[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
-    v = np.round(X_c[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (z > 0)
+    u, v, inside = pixels_of(X_c, K, depth.shape)
     d = np.zeros(len(z))
     d[inside] = depth[v[inside], u[inside]]
     P = np.stack([(u - K[0, 2]) * d / K[0, 0], (v - K[1, 2]) * d / K[1, 1], d], axis=1)

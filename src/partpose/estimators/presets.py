@@ -7,6 +7,7 @@ read then, not when the pipeline is made), so that listing or making a pipeline 
 from __future__ import annotations
 
 import threading
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,7 +16,7 @@ from partpose.estimators.base import Detection2D, Observation, PoseEstimates
 from partpose.estimators.pipeline import Pipeline, register_preset
 
 
-class _Lazy:
+class _Lazy(ABC):
     """Builds ``self._build()`` once, thread-safe (the service runs several workers)."""
 
     def __init__(self):
@@ -29,8 +30,9 @@ class _Lazy:
                     self._obj = self._build()
         return self._obj
 
+    @abstractmethod
     def _build(self):
-        raise NotImplementedError
+        """The stage's estimator (loads weights, builds models)."""
 
 
 # ------------------------------------------------------------------------------------------------- RGB stages

@@ -23,13 +23,13 @@ import numpy as np
 from partpose.estimators.base import Observation, PoseEstimates, PoseHypothesis
 from partpose.estimators.contour import (
     LineConfig,
-    colour_histogram,
     depth_system,
     measure_lines,
     projected_contour,
     region_system,
 )
-from partpose.geometry.pose import Pose
+from partpose.geometry.pose import Pose, half_turns_about
+from partpose.geometry.rotations import axis_angle_to_rotmat
 from partpose.render.viewpoints import SparseViewpointModel, ViewpointCache, ViewpointConfig
 
 
@@ -50,20 +50,10 @@ class RefineConfig:
     use_depth: bool = True
     depth_sigma_mm: float = 2.0  # weight of the depth term relative to the region term (1 px^2 variance)
     depth_radius_frac_d: tuple[float, ...] = (0.15, 0.08, 0.04, 0.03)
-    model_colour_weight: float = 0.0  # mix the CAD model's colour histogram into the foreground (measured worse on LM-O: off)
     keep_start: bool = True  # the unrefined pose stays a hypothesis: the verifier can prefer it to a diverged one
     flips: bool = False  # also refine the 180-degree flips about the three model axes
     max_step_mm: float = 50.0  # larger steps are clipped (a diverging hypothesis)
     viewpoints: ViewpointConfig = field(default_factory=ViewpointConfig)
-
-
-def flips_of(pose: Pose, centre: np.ndarray) -> list[Pose]:
-    """``pose`` turned by 180 degrees about each object axis through ``centre`` (object frame, mm)."""
-    out = []
-    for F in (np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])):
-        R = pose.R @ F
-        out.append(Pose(R, pose.t + pose.R @ centre - R @ centre))
-    return out
 
 
 def ray_basis(centre_c: np.ndarray) -> np.ndarray:
@@ -76,12 +66,6 @@ def ray_basis(centre_c: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(r, e1), r], axis=1)
 
 
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    import cv2
-
-    return cv2.Rodrigues(np.asarray(w, np.float64).reshape(3, 1))[0]
-
-
 class RegionRefiner:
     """The refine stage. Viewpoint models are built on first use per object and cached on disk
     (``partpose.render.viewpoints.load_or_build``)."""
@@ -91,23 +75,13 @@ class RegionRefiner:
     def __init__(self, config: RefineConfig = RefineConfig(), log=None, views: ViewpointCache | None = None):
         """``views``: a viewpoint-model cache to share with the verifier (default: a new one)."""
         self.config = config
-        self.log = log
         self.views = views if views is not None else ViewpointCache(config.viewpoints, log=log)
-        self._colour_hist: dict[int, np.ndarray | None] = {}
-
-    def model_colours(self, catalog, obj_id: int) -> np.ndarray | None:
-        """The CAD model's colour histogram (``contour.colour_histogram``), None without vertex colours."""
-        if obj_id not in self._colour_hist:
-            sc = catalog[obj_id].sample_surface_colors(20000, seed=0)
-            self._colour_hist[obj_id] = None if sc is None else colour_histogram(sc[1])
-        return self._colour_hist[obj_id]
 
     def viewpoint_model(self, catalog, obj_id: int) -> SparseViewpointModel:
         return self.views.get(catalog[obj_id])
 
     # ---- one hypothesis ------------------------------------------------------------------------------------
-    def refine_pose(self, observation: Observation, vm: SparseViewpointModel, pose: Pose,
-                    fg_prior: np.ndarray | None = None) -> tuple[Pose, dict]:
+    def refine_pose(self, observation: Observation, vm: SparseViewpointModel, pose: Pose) -> tuple[Pose, dict]:
         """Gauss-Newton from ``pose``; -> refined pose and details (``iterations``, ``lines``, ``depth_inliers``,
         ``reason`` when it had to stop)."""
         c = self.config
@@ -130,8 +104,7 @@ class RegionRefiner:
                     inimg = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h) & (X[:, 2] > 0)
                     if inimg.sum() >= 10:
                         meas = measure_lines(image, uv[inimg], n2[inimg], scale, c.lines, fg_len_px=fg_len[inimg],
-                                             bg_len_px=bg_len[inimg], fg_prior=fg_prior,
-                                             fg_prior_weight=c.model_colour_weight)
+                                             bg_len_px=bg_len[inimg])
                         Hr, br, n_lines = region_system(X[inimg], n2[inimg], meas, centre_c, K[0, 0], K[1, 1], scale,
                                                         huber_px=c.huber_px * scale)
                         H += Hr
@@ -165,7 +138,7 @@ class RegionRefiner:
                 step = np.linalg.norm(delta[3:])
                 if step > c.max_step_mm:
                     delta *= c.max_step_mm / step
-                dR = _exp_so3(delta[:3])
+                dR = axis_angle_to_rotmat(delta[:3])
                 pose = Pose(dR @ pose.R, dR @ (pose.t - centre_c) + centre_c + delta[3:])
                 info["iterations"] += 1
                 info["lines"] = n_lines
@@ -187,12 +160,12 @@ class RegionRefiner:
             vm = self.viewpoint_model(catalog, oid)
             starts = [("refined", pose)]
             if self.config.flips:
-                starts += [(f"flip{i}", p) for i, p in enumerate(flips_of(pose, vm.centre))]
+                starts += [(f"flip{i}", p) for i, p in enumerate(half_turns_about(pose, vm.centre))]
             if self.config.keep_start:
                 out.append(oid, pose, score, {**ex, "group": int(ex.get("group", g)), "coarse_score": float(score),
                                               "hypothesis": "start"})
             for tag, p0 in starts:
-                p, info = self.refine_pose(observation, vm, p0, self.model_colours(catalog, oid))
+                p, info = self.refine_pose(observation, vm, p0)
                 extras = {**ex, "group": int(ex.get("group", g)), "coarse_score": float(score),
                           "hypothesis": tag, "refine": info}
                 if "reason" in info and info["iterations"] == 0:

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from partpose.estimators.base import Observation, PoseEstimates, PoseHypothesis
-from partpose.estimators.contour import LineConfig, measure_lines, projected_contour
+from partpose.estimators.contour import LineConfig, measure_lines, pixels_of, projected_contour
 from partpose.render.viewpoints import ViewpointCache, ViewpointConfig
 
 #: The shipped calibration (fitted on renders of the LM-O CAD models; see the file's "command").
@@ -165,10 +165,7 @@ class PoseVerifier:
             t["edge"] = edge_agreement(grad, uv[inimg], n2[inimg], c.edge_min_grad, c.edge_search_px) * in_image
         Xs = pose.apply(vm.surface_pts[v].astype(np.float64))
         z = Xs[:, 2]
-        K = cam.K
-        u = np.round(Xs[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
-        w_ = np.round(Xs[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
-        ok = (u >= 0) & (u < cam.width) & (w_ >= 0) & (w_ < cam.height) & (z > 0)
+        u, w_, ok = pixels_of(Xs, cam.K, (cam.height, cam.width))
         if observation.has_rgb and colours is not None:
             img = observation.image[w_[ok], u[ok]].astype(np.float64)
             mod = colours[v][ok].astype(np.float64)

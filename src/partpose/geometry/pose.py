@@ -118,3 +118,14 @@ class Pose:
 
     def allclose(self, other: Pose, atol_R: float = 1e-6, atol_t: float = 1e-6) -> bool:
         return bool(np.allclose(self.R, other.R, atol=atol_R) and np.allclose(self.t, other.t, atol=atol_t))
+
+
+def half_turns_about(pose: Pose, centre) -> list[Pose]:
+    """``pose`` (cam_from_obj) turned by 180 degrees about each object axis through ``centre`` (object frame, mm):
+    the usual wrong basins of elongated or flat parts."""
+    c = np.asarray(centre, dtype=np.float64)
+    out = []
+    for F in (np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])):
+        R = pose.R @ F
+        out.append(Pose(R, pose.t + pose.R @ c - R @ c))
+    return out

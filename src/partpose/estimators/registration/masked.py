@@ -25,7 +25,7 @@ from partpose.estimators.registration.points import FeatureConfig, make_point_se
 from partpose.estimators.registration.scoring import DepthScoreConfig, masked_confidence, score_extras
 from partpose.estimators.registration.strategies import FpfhRansac, FpfhRansacConfig, IcpConfig
 from partpose.estimators.registration.views import ViewSelectionConfig, ViewSelector
-from partpose.geometry.pose import Pose
+from partpose.geometry.pose import Pose, half_turns_about
 
 
 @dataclass(frozen=True)
@@ -93,12 +93,7 @@ def flips(pose: Pose, model) -> list[Pose]:
     """``pose`` turned by 180 degrees about each object axis through the model's bounding-box centre (the
     usual wrong ICP basins of elongated or flat parts)."""
     v = np.asarray(model.vertices, np.float64)
-    c = (v.min(axis=0) + v.max(axis=0)) / 2
-    out = []
-    for F in (np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])):
-        R = pose.R @ F
-        out.append(Pose(R, pose.t + pose.R @ c - R @ c))
-    return out
+    return half_turns_about(pose, (v.min(axis=0) + v.max(axis=0)) / 2)
 
 
 class MaskedPipeline(Pipeline):
