@@ -152,3 +152,16 @@ def test_refiner_needs_an_image_or_depth(scene):
     ref = RegionRefiner(RefineConfig(viewpoints=VIEWS, use_depth=False))
     with pytest.raises(InputError, match="needs an RGB image or depth"):
         ref.refine(Observation(None, CAM, depth), cat, one(GT))
+
+
+def test_a_pose_the_depth_image_contradicts_is_refused(scene):
+    cat, rgb, depth = scene
+    ver = PoseVerifier(VerifyConfig(viewpoints=VIEWS))
+    est = PoseEstimates()
+    est.append(OBJ, GT, 0.5)
+    est.append(OBJ, Pose(GT.R, GT.t + np.array([180.0, 0.0, 0.0])), 0.5)  # in front of the wall, where no part is
+    out = ver.verify(Observation(rgb, CAM, depth), cat, est)
+    assert len(out) == 1 and out.poses[0] is GT
+    assert len(out.dropped) == 1 and "disagrees with the depth image" in out.dropped[0].extras["reason"]
+    # without depth the same pose is scored, not refused
+    assert len(ver.verify(Observation(rgb, CAM), cat, est)) == 2

@@ -38,6 +38,7 @@ class Config:
     image: Path | None = arg(None, help="one RGB image (PNG/JPEG)")
     depth: Path | None = arg(None, help="--image: its depth PNG (scaled by the camera JSON's depth_scale; default: "
                              "the BOP depth/ file beside the image when there is one)")
+    rgb_only: bool = arg(False, help="--image: ignore any depth (the BOP depth/ file beside the image included)")
     camera: Path | None = arg(None, help="camera JSON for --image ({cam_K, width, height} or BOP camera.json); "
                               "default: the BOP scene_camera.json next to the image")
     models: Path | None = arg(None, help="models folder (default: DATASET/models, the models of the BOP dataset the "
@@ -146,8 +147,10 @@ def load_observation(config: Config):
             raise InputError(f"{config.image} is {image.shape[1]}x{image.shape[0]} but the camera is "
                              f"{camera.width}x{camera.height} (different aspect)")
         camera = camera.scaled(sx, sy)
+    if config.rgb_only and config.depth is not None:
+        raise InputError("--rgb-only and --depth contradict each other: give one")
     depth_path = config.depth
-    if depth_path is None and entry is not None:
+    if depth_path is None and entry is not None and not config.rgb_only:
         beside = config.image.resolve().parent.parent / "depth" / (config.image.stem + ".png")
         depth_path = beside if beside.exists() else None
     depth = read_depth_image(depth_path, depth_scale, camera) if depth_path is not None else None

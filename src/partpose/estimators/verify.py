@@ -22,7 +22,8 @@ Terms (``extras['verify']``), all from the pose's projected contour (a sparse vi
 The confidence is a logistic model of these terms fitted on synthetic renders (``benchmarks/calibrate_verifier.py``
 writes ``assets/verifier.json``); ``threshold`` is the default below which nothing counts as confident. Poses behind
 or too near/far from the camera (``min_depth_mm`` .. ``max_depth_mm``), or whose contour misses the image, are
-dropped (``PoseEstimates.dropped``, ``extras['reason']``). Hypotheses of one ``extras['group']`` (the refiner's
+dropped (``PoseEstimates.dropped``, ``extras['reason']``), and so are poses, with depth, whose visible points
+mostly disagree with the measured depth (``min_depth_fit``). Hypotheses of one ``extras['group']`` (the refiner's
 multi-hypothesis) are reduced to the best one.
 """
 
@@ -59,6 +60,8 @@ class VerifyConfig:
     edge_search_px: int = 2
     depth_tau_frac_d: float = 0.05
     depth_close_frac_d: float = 0.015  # the tight agreement that tells a right pose from a nearly right one
+    min_depth_fit: float = 0.2  # with depth: a pose whose measured visible points agree less than this is refused
+    min_depth_measured: float = 0.1  # ... when at least this fraction of its visible points has a measurement
     colour_tol: float = 0.08
     colour_min_sum: float = 60.0  # pixels darker than this (R + G + B) have no usable chromaticity
     calibration: Path | None = None  # None: the shipped assets/verifier.json
@@ -182,6 +185,12 @@ class PoseVerifier:
             t["depth_fit"] = float(np.sum(meas_ok & (np.abs(d - z) < tau)) / n)
             t["depth_close"] = float(np.sum(meas_ok & (np.abs(d - z) < c.depth_close_frac_d * vm.diameter_mm)) / n)
             t["depth_violation"] = float(np.sum(meas_ok & (d > z + tau)) / n)
+            # the part is not where the depth image says a surface is (right poses on the real LM-O frame: 0.67-0.84;
+            # an RGB-confident egg-box pose there: 0.0)
+            measured = float(meas_ok.mean()) if len(meas_ok) else 0.0
+            if measured >= c.min_depth_measured and t["depth_fit"] < c.min_depth_fit:
+                return t, (f"disagrees with the depth image ({100 * t['depth_fit']:.0f} % of its measured visible "
+                           f"points within {tau:.1f} mm)")
         return t, None
 
     def _probability(self, terms: dict, names: tuple[str, ...]) -> float:
