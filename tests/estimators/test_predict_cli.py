@@ -224,3 +224,14 @@ def test_predict_with_a_verifier_gates_by_its_threshold(rgbd, tmp_path, capsys, 
     assert [p["confident"] for p in doc["poses"]] == [False] and doc["confidence_threshold"] == 1.01
     text = capsys.readouterr().out
     assert "not confident" in text and "no confident pose found" in text
+
+
+def test_predict_rgb_only_ignores_the_depth_beside_the_image(rgbd, tmp_path, capsys):
+    from partpose.cli.main import main
+
+    img = rgbd[0] / "test" / "000000" / "rgb" / "000001.png"
+    assert main(["predict", "--method", "rgbd-registration", "--rgb-only", "--image", str(img),
+                 "--out", str(tmp_path / "a")]) == 2
+    assert "needs depth" in capsys.readouterr().err
+    assert main(["predict", "--rgb-only", "--depth", str(img), "--image", str(img), "--out", str(tmp_path / "b")]) == 2
+    assert "contradict" in capsys.readouterr().err
