@@ -28,6 +28,9 @@ OPTIONAL_VERBS: dict[str, str] = {
     "calibrate": "partpose.cli.calibrate",
     "grasp": "partpose.cli.grasp",
     "serve": "partpose.cli.serve",
+    "detect": "partpose.cli.detect",
+    "annotate": "partpose.cli.annotate",
+    "realism": "partpose.cli.realism",
 }
 
 
