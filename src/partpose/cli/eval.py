@@ -25,6 +25,11 @@ class Config:
     vsd: bool = arg(True, help="compute VSD on images with depth (needs the renderer)")
     units: str = arg("mm", help="units of the model files", choices=["mm", "m"])
     max_points: int | None = arg(None, help="subsample model points to about this many (faster, not BOP-exact)")
+    vsd_pixel_convention: str = arg("bop_toolkit", choices=["bop_toolkit", "geometric"],
+                                    help="where VSD's depth renders sample pixel (u, v): at (u+0.5, v+0.5) as "
+                                         "bop_toolkit's renderer, or at (u, v) (docs/eval.md)")
+    visib_gt_min: float = arg(0.1, help="GTs less visible than this are not counted; -1: the inst_count most "
+                                        "visible ones (bop_toolkit's eval_bop19_pose default)")
 
 
 def main(config: Config) -> int:
@@ -43,7 +48,8 @@ def main(config: Config) -> int:
     ds = BopDataset(config.dataset, config.split)
     results = read_results_csv(config.results)
     catalog = Catalog.from_dir(ds.models_eval_dir, units=config.units)
-    opt = EvalOptions(vsd=config.vsd, max_points=config.max_points, targets_name=config.targets)
+    opt = EvalOptions(vsd=config.vsd, max_points=config.max_points, targets_name=config.targets,
+                      vsd_pixel_convention=config.vsd_pixel_convention, visib_gt_min=config.visib_gt_min)
     t0 = time.perf_counter()
     with Progress(TextColumn("eval"), BarColumn(), MofNCompleteColumn(), TextColumn("images"), TimeElapsedColumn(),
                   console=console, transient=False) as bar:

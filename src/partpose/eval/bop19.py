@@ -4,7 +4,8 @@ Per target ``(scene_id, im_id, obj_id, inst_count)`` of ``test_targets_bop19.jso
 
 1. the estimates of that image and object are sorted by score and the top ``inst_count`` are kept
    (bop_toolkit ``eval_calc_errors`` with ``n_top = -1``);
-2. GT instances with ``visib_fract < 0.1`` are not valid (``visib_gt_min``): they are neither counted nor matched;
+2. GT instances with ``visib_fract < 0.1`` are not valid (``visib_gt_min``): they are neither counted nor matched
+   (``visib_gt_min < 0``: the ``inst_count`` most visible GTs are valid, bop_toolkit's current default);
 3. for every error type and threshold, estimates are matched greedily in decreasing score to the unmatched valid GT
    with the lowest error below the threshold (``pose_matching.match_poses``);
 4. recall = matched valid GT instances / valid GT instances (``score.calc_localization_scores``); AR_x is the mean
@@ -12,7 +13,7 @@ Per target ``(scene_id, im_id, obj_id, inst_count)`` of ``test_targets_bop19.jso
 
 Errors use the ``models_eval`` vertices as bop_toolkit does. VSD needs a depth image and a renderer; it is
 computed on the images with depth only (``ar_vsd`` is None when none has depth, and AR is then the mean of the
-other two).
+other two), its depth renders in bop_toolkit's pixel convention by default (``vsd_pixel_convention``, docs/eval.md).
 
 Seeds' metrics (matched in the same greedy way, one threshold each): ADD(-S) recall at 0.02/0.05/0.1 d (ADD-S =
 ``adi`` for objects with symmetries in models_info), 2D projection at 5 px, 5 cm 5 deg and 2 cm 2 deg (``re``/``te``),
@@ -57,7 +58,8 @@ class EvalOptions:
     vsd_ths: tuple = VSD_THS
     mssd_ths: tuple = MSSD_THS
     mspd_ths: tuple = MSPD_THS
-    visib_gt_min: float = VISIB_GT_MIN
+    visib_gt_min: float = VISIB_GT_MIN  # < 0: bop_toolkit's default, the inst_count most visible GTs are valid
+    vsd_pixel_convention: str = "bop_toolkit"  # pose_error.PIXEL_CONVENTIONS; docs/eval.md
     max_points: int | None = None  # subsample model points (every k-th vertex) for speed; None = all (exact)
     targets_name: str = "test_targets_bop19.json"
 
@@ -192,6 +194,9 @@ def evaluate(dataset, results, catalog, options: EvalOptions | None = None, rend
     ``models_eval`` models). ``renderer_factory(width, height)`` returns a renderer for VSD (default:
     ``partpose.render.Renderer``). ``progress(n_done, n_total)`` is called after each image."""
     opt = options or EvalOptions()
+    if opt.vsd_pixel_convention not in pe.PIXEL_CONVENTIONS:
+        raise InputError(f"unknown VSD pixel convention {opt.vsd_pixel_convention!r}; "
+                         f"use one of {', '.join(pe.PIXEL_CONVENTIONS)}")
     notes: list[str] = []
     timings: dict[str, float] = defaultdict(float)
 
@@ -236,7 +241,7 @@ def evaluate(dataset, results, catalog, options: EvalOptions | None = None, rend
             for gid in g_ids:
                 info = gts[gid].info
                 visib.append(float(info["visib_fract"]) if info and "visib_fract" in info else 1.0)
-            valid = np.array([v >= opt.visib_gt_min for v in visib], dtype=bool)
+            valid = _valid_gts(visib, opt.visib_gt_min, t.inst_count)
             ests = sorted(by_img_obj.get((sid, im, t.obj_id), []), key=lambda e: -e[1].score)
             ests = [r for _, r in ests[: max(t.inst_count, 0)]]
             grp = _Group(sid, im, t.obj_id, t.inst_count, g_ids, valid, visib, ests, cam.width, depth is not None)
@@ -265,6 +270,17 @@ def evaluate(dataset, results, catalog, options: EvalOptions | None = None, rend
     timings["matching+scoring"] += time.perf_counter() - t0
     scores["notes"] = notes
     return EvalResult(scores, records, curves, dict(timings), notes)
+
+
+def _valid_gts(visib, visib_gt_min: float, inst_count: int) -> np.ndarray:
+    """(G,) bool: GTs that count. ``visib_gt_min >= 0``: visible fraction at least that (BOP19 paper, 0.1);
+    below 0: the ``inst_count`` most visible ones (bop_toolkit ``eval_calc_scores`` with its default -1)."""
+    v = np.asarray(visib, dtype=np.float64)
+    if visib_gt_min >= 0:
+        return v >= visib_gt_min
+    valid = np.zeros(len(v), dtype=bool)
+    valid[np.argsort(-v, kind="stable")[: max(int(inst_count), 0)]] = True
+    return valid
 
 
 def _check_units(groups, dataset) -> None:
@@ -309,6 +325,7 @@ def _compute_errors(grp: _Group, gts, cam, md: _ModelData, depth, opt, rstate, r
         renderer = _get_renderer(rstate, rfactory, depth.shape[1], depth.shape[0], md)
     vsd_errs = np.full((E, G, len(opt.vsd_taus)), np.inf) if depth is not None else None
     K = cam.K
+    conv = opt.vsd_pixel_convention
     clock = time.perf_counter
     for i, est in enumerate(grp.ests):
         Re, te_ = est.cam_from_obj.R, est.cam_from_obj.t
@@ -338,9 +355,9 @@ def _compute_errors(grp: _Group, gts, cam, md: _ModelData, depth, opt, rstate, r
             if renderer is not None and not rstate["failed"]:
                 try:
                     if depth_est is None:
-                        depth_est = pe._render_depth(renderer, md.obj_id, Re, te_, K, *depth.shape)
+                        depth_est = pe._render_depth(renderer, md.obj_id, Re, te_, K, *depth.shape, conv)
                     if gid not in gt_depth_cache:
-                        gt_depth_cache[gid] = pe._render_depth(renderer, md.obj_id, Rg, tg, K, *depth.shape)
+                        gt_depth_cache[gid] = pe._render_depth(renderer, md.obj_id, Rg, tg, K, *depth.shape, conv)
                     vsd_errs[i, j] = pe.vsd_from_depths(depth_est, gt_depth_cache[gid], depth, K, opt.vsd_delta,
                                                         opt.vsd_taus, True, md.diameter, "step")
                 except Exception as e:  # a renderer failure must not lose the other metrics

@@ -205,27 +205,50 @@ def vsd_from_depths(depth_est, depth_gt, depth_test, K, delta, taus, normalized_
     return errors
 
 
-def _render_depth(renderer, obj_id, R, t, K, h, w) -> np.ndarray:
+#: Pixel conventions of the VSD depth renders. "bop_toolkit": pixel (u, v) samples the image plane at
+#: (u + 0.5, v + 0.5), as bop_toolkit's vispy / C++ renderers do (their GL projection puts pixel corners at
+#: integers), so VSD matches the official evaluation; "geometric": pixel (u, v) samples (u, v), the OpenCV / BOP
+#: pixel-centre convention that partpose's renderer uses everywhere else. docs/eval.md gives the measured difference.
+PIXEL_CONVENTIONS = ("bop_toolkit", "geometric")
+
+
+def vsd_camera(K, width: int, height: int, pixel_convention: str = "bop_toolkit"):
+    """The ``Camera`` VSD renders with: ``K`` itself ("geometric") or with the principal point moved by -0.5 px
+    ("bop_toolkit": then the renderer's pixel (u, v), centred at integers, sees the ray through (u + 0.5, v + 0.5)
+    of ``K``). Only the renders move; the depth-to-distance conversion keeps ``K`` as bop_toolkit does."""
     from partpose.geometry.camera import Camera
+
+    K = np.array(K, dtype=np.float64).reshape(3, 3)
+    if pixel_convention == "bop_toolkit":
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
+    elif pixel_convention != "geometric":
+        raise ValueError(f"unknown VSD pixel convention {pixel_convention!r} (use one of {PIXEL_CONVENTIONS})")
+    return Camera(K, int(width), int(height))
+
+
+def _render_depth(renderer, obj_id, R, t, K, h, w, pixel_convention="bop_toolkit") -> np.ndarray:
+    """(h, w) float32 depth (mm, 0 = background) of ``obj_id`` at ``R``, ``t`` in the given pixel convention."""
     from partpose.geometry.pose import Pose
 
-    cam = Camera(np.asarray(K, dtype=np.float64), w, h)
+    cam = vsd_camera(K, w, h, pixel_convention)
     return np.asarray(renderer.render_depth([(obj_id, Pose(_R(R), _t(t)))], cam), dtype=np.float32)
 
 
 def vsd(R_est, t_est, R_gt, t_gt, depth_test, K, delta, taus, normalized_by_diameter, diameter, renderer, obj_id,
-        cost_type="step") -> list[float]:
+        cost_type="step", pixel_convention="bop_toolkit") -> list[float]:
     """Visible Surface Discrepancy (Hodan, Michel et al. ECCV'18), one error per tau in ``taus``.
 
     ``renderer`` follows the partpose API: ``renderer.render_depth([(obj_id, cam_from_obj)], camera)`` -> (H, W)
     float32 depth in mm (the model must have been added with ``renderer.add_model``). ``depth_test`` in mm.
     ``delta`` (mm) is the visibility tolerance; with ``normalized_by_diameter`` the taus are fractions of the
-    diameter. Visibility masks follow bop_toolkit's 'bop19' mode.
+    diameter. Visibility masks follow bop_toolkit's 'bop19' mode. ``pixel_convention`` (``PIXEL_CONVENTIONS``)
+    says where the depth renders sample each pixel; the default reproduces bop_toolkit's renders.
     """
     depth_test = np.asarray(depth_test)
     h, w = depth_test.shape
-    depth_est = _render_depth(renderer, obj_id, R_est, t_est, K, h, w)
-    depth_gt = _render_depth(renderer, obj_id, R_gt, t_gt, K, h, w)
+    depth_est = _render_depth(renderer, obj_id, R_est, t_est, K, h, w, pixel_convention)
+    depth_gt = _render_depth(renderer, obj_id, R_gt, t_gt, K, h, w, pixel_convention)
     return vsd_from_depths(depth_est, depth_gt, depth_test, K, delta, taus, normalized_by_diameter, diameter,
                            cost_type)
 
