@@ -18,7 +18,8 @@ class Config:
     data: Path = arg(help="BOP dataset folder from `partpose synth` (with models/ and the train split)")
     out: Path = arg(help="run folder: last.pt (resume), weights_*.pt, metrics.jsonl")
     config: str = arg("lite0", help="model preset: keypoint lite0, lite0_cbam, lite0_gates, lite0_cbam_gates, "
-                                   "resnet18, resnet18_cbam; dense dense_lite0, dense_lite0_noocc, dense_resnet18")
+                                   "resnet18, resnet18_cbam; dense dense_lite0, dense_lite0_noocc, dense_resnet18; "
+                                   "part detector det_lite0, det_lite0_simam, det_lite0_seed000 (GAM+SimAM+GeIoU)")
     models: Path | None = arg(None, help="models folder (default: DATA/models)")
     split: str = arg("train_synth", help="training split folder inside DATA")
     batch_size: int = arg(8, help="images per step (per process)")
@@ -46,9 +47,9 @@ def main(config: Config) -> int:
 
     if config.config not in all_presets():
         raise InputError(f"unknown model preset {config.config!r}; choose from {', '.join(all_presets())}")
-    dense = config.config.startswith("dense")
+    dense = config.config.startswith(("dense", "det_"))
     if dense and (config.crop is not None or config.input_scale is not None):
-        raise InputError("--crop and --input-scale apply to keypoint presets; dense crops are the preset's input_size")
+        raise InputError("--crop and --input-scale apply to keypoint presets; dense and detector presets fix their input")
     if not config.data.is_dir():
         raise InputError(f"{config.data}: data folder not found")
     overrides = {}
@@ -72,6 +73,7 @@ def main(config: Config) -> int:
     if int(os.environ.get("RANK", "0")) != 0:
         return 0
     print(f"done: {res['images_seen']} images, {res['step']} steps, last loss {res['last'].get('loss', float('nan')):.4f}"
-          + (f", dev ADD(-S) 0.1d {res['dev']['add01_mean']:.3f}" if res.get("dev") else ""))
+          + (f", dev ADD(-S) 0.1d {res['dev']['add01_mean']:.3f}" if res.get("dev") else "")
+          + (f", dev box recall {res['dev']['det_recall']:.3f}" if res.get("dev") and "det_recall" in res["dev"] else ""))
     print(f"weights: {config.out / 'weights_last.pt'}")
     return 0

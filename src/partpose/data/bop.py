@@ -112,6 +112,14 @@ class BopDataset:
         except ValueError:
             raise FormatError(path, "image ids (keys) must be integers") from None
 
+    def gt_info(self, scene_id: int, im_id: int) -> list[dict]:
+        """``scene_gt_info.json`` entries of one image (bop_toolkit ``calc_gt_info``), in ``gt`` order."""
+        path = self.scene_dir(scene_id) / "scene_gt_info.json"
+        infos = self._scene_json(int(scene_id), "scene_gt_info.json").get(int(im_id))
+        if infos is None:
+            raise FormatError(path, f"no entry for image {im_id}")
+        return infos
+
     def image_ids(self, scene_id: int) -> list[int]:
         return sorted(self._scene_json(int(scene_id), "scene_camera.json"))
 

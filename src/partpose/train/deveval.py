@@ -96,3 +96,46 @@ def proj2d_error(pose_est: Pose, pose_gt: Pose, pts: np.ndarray, camera) -> floa
         return float("inf")
     return float(np.linalg.norm(project(pose_est.apply(pts), camera.K) - project(pose_gt.apply(pts), camera.K),
                                 axis=1).mean())
+
+
+def detection_scores(detector, root, split: str = "test", max_images: int = 0, top_k_ap: int = 100) -> dict:
+    """A ``base.Detector`` over a BOP split's target images: top-box recall of the visible GT boxes (visib_fract >=
+    0.1, IoU >= 0.5), AP50 (COCO definition, ``eval.detection``) and seed 000's keypoint error sigma (Eq. 9: mean
+    pixel distance of the top detection's keypoints to the GT keypoint projections, over detected instances with
+    IoU >= 0.5), when the detections carry ``extras['keypoints_2d']``."""
+    from partpose.data.bop import BopDataset
+    from partpose.data.catalog import Catalog
+    from partpose.estimators.base import Observation
+    from partpose.eval.detection import DetBox, GtBox, average_precision, iou_xywh, top_box_recall
+    from partpose.geometry.camera import project_points
+
+    ds = BopDataset(root, split)
+    catalog = Catalog.from_dir(ds.models_dir)
+    images = sorted({(t.scene_id, t.im_id) for t in ds.targets()}) if (ds.root / "test_targets_bop19.json").exists() \
+        else [(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)]
+    if max_images:
+        images = images[:max_images]
+    dets, gts, kp_err = [], [], []
+    for sid, im in images:
+        obs = Observation(ds.rgb(sid, im), ds.camera(sid, im))
+        found = detector.detect(obs, catalog)
+        for d in found:
+            x, y, w, h = d.box_xywh
+            dets.append(DetBox(sid, im, d.obj_id, (x + 0.5, y + 0.5, w, h), d.score))  # -> BOP first-pixel boxes
+        for g, info in zip(ds.gt(sid, im), ds.gt_info(sid, im), strict=True):
+            gb = GtBox(sid, im, g.obj_id, tuple(float(v) for v in info["bbox_visib"]), float(info["visib_fract"]))
+            gts.append(gb)
+            mine = [d for d in found if d.obj_id == g.obj_id]
+            if not mine or gb.visib_fract < 0.1 or "keypoints_2d" not in mine[0].extras:
+                continue
+            top = max(mine, key=lambda d: d.score)
+            x, y, w, h = top.box_xywh
+            if iou_xywh((x + 0.5, y + 0.5, w, h), gb.bbox_xywh) < 0.5:
+                continue
+            uv = project_points(np.asarray(catalog[g.obj_id].keypoints), g.cam_from_obj, obs.camera)
+            kp_err.append(float(np.linalg.norm(np.asarray(top.extras["keypoints_2d"]) - uv, axis=1).mean()))
+    rec = top_box_recall(dets, gts)
+    ap = average_precision(dets, gts)
+    return {"recall": rec["recall"], "n_gt": rec["n_gt"], "per_object": rec["per_object"], "ap50": ap["ap"],
+            "ap50_per_object": ap["per_object"], "kp_sigma_px": float(np.mean(kp_err)) if kp_err else float("nan"),
+            "n_images": len(images)}

@@ -189,20 +189,26 @@ def train(cfg: TrainConfig) -> dict:
         from partpose.train.deveval import add_recall, predict_dataset
 
         model.eval()
-        est = task.estimator(model)
         t0 = time.time()
-        rows, _ = predict_dataset(est, cfg.dev_data)
-        rec = add_recall(rows, cfg.dev_data)
+        if hasattr(task, "dev_metrics"):  # a task with its own dev score (the detector: box recall)
+            rec = task.dev_metrics(model, cfg.dev_data, cfg.dev_max_images)
+            score, per_obj = rec["score"], rec.get("det_per_object")
+            entry = {"kind": "dev", "images_seen": images_seen, **rec}
+        else:
+            rows, _ = predict_dataset(task.estimator(model), cfg.dev_data)
+            rec = add_recall(rows, cfg.dev_data)
+            score, per_obj = rec["mean"], rec["per_object"]
+            entry = {"kind": "dev", "images_seen": images_seen, "add01_mean": rec["mean"],
+                     "add01_per_object": rec["per_object"], "n_targets": rec["n_targets"],
+                     **{k: rec[k] for k in ("add_0.3d", "add_0.5d", "proj2d_5px", "proj2d_20px", "proj2d_50px",
+                                            "detected")}}
         model.train()
-        entry = {"kind": "dev", "images_seen": images_seen, "add01_mean": rec["mean"],
-                 "add01_per_object": rec["per_object"], "n_targets": rec["n_targets"],
-                 **{k: rec[k] for k in ("add_0.3d", "add_0.5d", "proj2d_5px", "proj2d_20px", "proj2d_50px", "detected")},
-                 "eval_s": time.time() - t0, "time": time.time()}
-        export(out / f"weights_{images_seen:07d}.pt", {"dev_add01": rec["mean"]})  # snapshot per dev point
+        entry.update({"eval_s": time.time() - t0, "time": time.time()})
+        export(out / f"weights_{images_seen:07d}.pt", {"dev_score": score})  # snapshot per dev point
         log(entry)
-        if rec["mean"] > best_dev:
-            best_dev = rec["mean"]
-            export(out / "weights_best.pt", {"dev_add01": rec["mean"], "dev_per_object": rec["per_object"]})
+        if score > best_dev:
+            best_dev = score
+            export(out / "weights_best.pt", {"dev_score": score, "dev_per_object": per_obj})
         return entry
 
     import signal

@@ -130,7 +130,10 @@ class DenseTask:
 
 def make_task(preset: str, overrides: dict, catalog, **kw):
     from partpose.models.dense import DENSE_PRESETS
+    from partpose.models.detector import DETECTOR_PRESETS
 
+    if preset in DETECTOR_PRESETS:
+        return DetectTask(preset, overrides, catalog)
     if preset in DENSE_PRESETS:
         return DenseTask(preset, overrides, catalog, **kw)
     return KeypointTask(preset, overrides, catalog)
@@ -138,6 +141,80 @@ def make_task(preset: str, overrides: dict, catalog, **kw):
 
 def all_presets() -> list[str]:
     from partpose.models.dense import DENSE_PRESETS
+    from partpose.models.detector import DETECTOR_PRESETS
     from partpose.models.pvnet import PRESETS
 
-    return [*PRESETS, *DENSE_PRESETS]
+    return [*PRESETS, *DENSE_PRESETS, *DETECTOR_PRESETS]
+
+
+class DetectTask:
+    """The keypoint detector (seed 000, ``models/detector.py``). Dev evaluation: recall of the visible GT boxes
+    (visib_fract >= 0.1, IoU >= 0.5, top box per part and image) and AP50 on the dev images."""
+
+    family = "detector"
+
+    def __init__(self, preset: str, overrides: dict, catalog, mosaic_p: float = 0.3):
+        from partpose.models.detector import get_detector_preset
+
+        self.catalog = catalog
+        self.mcfg = get_detector_preset(preset).replace(**{k: (tuple(v) if isinstance(v, list) else v)
+                                                           for k, v in overrides.items()})
+        self.keypoints = {oid: np.asarray(catalog[oid].keypoints, dtype=np.float64) for oid in catalog.obj_ids}
+        self.mcfg = self.mcfg.replace(num_keypoints=len(next(iter(self.keypoints.values()))))
+        self.mosaic_p = mosaic_p
+
+    def restore(self, state: dict) -> None:
+        from partpose.models.detector import DetectorConfig
+
+        self.mcfg = DetectorConfig.from_dict(state["config"])
+        self.keypoints = {int(k): np.asarray(v) for k, v in state["keypoints"].items()}
+
+    def state(self) -> dict:
+        return {"config": self.mcfg.to_dict(), "keypoints": {k: v.tolist() for k, v in self.keypoints.items()}}
+
+    def build_model(self, resumed: bool):
+        from partpose.models.detector import KeypointDetector
+
+        return KeypointDetector(self.mcfg.replace(pretrained=False) if resumed else self.mcfg, self.catalog.obj_ids)
+
+    def dataset(self, data, split, augment, seed, items):
+        from partpose.train.detect_data import DetectTrainSet
+
+        return DetectTrainSet(data, self.catalog.obj_ids, self.keypoints, self.mcfg, split=split, augment=augment,
+                              seed=seed, items=items, mosaic_p=self.mosaic_p)
+
+    def forward(self, model, batch, device):
+        import torch
+
+        x = batch["image"].to(device, non_blocking=True).float()
+        if device.type == "cpu":
+            x = x.contiguous(memory_format=torch.channels_last)
+        return model(x)
+
+    def losses(self, model, out, batch, device, progress: float) -> dict:
+        from partpose.models.detector_head import detector_losses
+
+        return detector_losses(out, {k: v.to(device) for k, v in batch.items() if k != "image"}, self.mcfg)
+
+    def export(self, path, model, extra: dict) -> None:
+        from partpose.models.detector import save_detector_weights
+
+        save_detector_weights(path, model, {"keypoints": {str(k): v.tolist() for k, v in self.keypoints.items()},
+                                            **extra})
+
+    def estimator(self, model):
+        from partpose.estimators.detector import KeypointDetectorStage
+
+        return KeypointDetectorStage(model=model, keypoints=self.keypoints)
+
+    def dev_metrics(self, model, dev_data, max_images: int = 0) -> dict:
+        """Detection recall / AP50 and the yolo-keypoints ADD(-S) 0.1 d recall on the dev set's targets."""
+        from partpose.train.deveval import add_recall, detection_scores, predict_dataset
+
+        est = self.estimator(model)
+        det = detection_scores(est, dev_data, max_images=max_images)
+        rows, _ = predict_dataset(est, dev_data)
+        rec = add_recall(rows, dev_data)
+        return {"score": det["recall"], "det_recall": det["recall"], "ap50": det["ap50"],
+                "kp_sigma_px": det["kp_sigma_px"], "add01_mean": rec["mean"], "add01_per_object": rec["per_object"],
+                "det_per_object": det["per_object"], "proj2d_5px": rec.get("proj2d_5px")}
