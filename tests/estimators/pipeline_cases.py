@@ -154,7 +154,50 @@ def case_rgbd_registration() -> Case:
 
 #: preset name -> its known-answer case. A new preset either names one of these in ``Preset.known_answer`` or
 #: adds its own here.
-CASES = {"rgb-keypoint": case_rgb_keypoint, "rgb-dense": case_rgb_dense, "rgbd-registration": case_rgbd_registration}
+class FakeDetectorNet(torch.nn.Module):
+    """The part detector's output for one object at ``pose``: a heatmap peak at the centre of the projected model's
+    box, the box size and the projected keypoints at that cell (``detector_head.draw_targets`` encoding)."""
+
+    def __init__(self, obj_id: int, kp3d: np.ndarray, pose: Pose, camera: Camera, pts: np.ndarray):
+        super().__init__()
+        from partpose.models.detector import DetectorConfig
+
+        self.cfg = DetectorConfig(pretrained=False, num_keypoints=len(kp3d))
+        self.obj_ids = [obj_id]
+        self.uv = project_points(kp3d, pose, camera)
+        uvp = project_points(pts, pose, camera)
+        self.box = np.array([*uvp.min(0), *uvp.max(0)])
+        self.p = torch.nn.Parameter(torch.zeros(1))
+
+    def forward(self, x):
+        from partpose.models.detector_head import draw_targets
+
+        s, st = self.cfg.input_scale, self.cfg.out_stride
+        h, w = x.shape[-2] // st, x.shape[-1] // st
+        t = draw_targets(self.cfg, 1, (h, w), self.box[None] * s, np.array([0]), self.uv[None] * s)
+        out = {"heatmap": torch.where(torch.from_numpy(t["heatmap"])[None] == 1, 10.0, -10.0),
+               "size": torch.zeros(1, 2, h, w), "offset": torch.zeros(1, 2, h, w),
+               "keypoints": torch.zeros(1, 2 * self.cfg.num_keypoints, h, w)}
+        iy, ix = divmod(int(t["ind"][0]), w)
+        out["size"][0, :, iy, ix] = torch.from_numpy(t["size"][0])
+        out["offset"][0, :, iy, ix] = torch.from_numpy(t["offset"][0])
+        out["keypoints"][0, :, iy, ix] = torch.from_numpy(t["kps"][0])
+        return out
+
+
+def case_yolo_keypoints() -> Case:
+    from partpose.estimators.detector import KeypointDetectorStage
+
+    cat = _rgb_catalog()
+    kp = np.asarray(cat[OBJ].keypoints, np.float64)
+    net = FakeDetectorNet(OBJ, kp, GT, CAMERA, np.asarray(cat[OBJ].vertices, np.float64)).eval()
+    obs = Observation(np.zeros((480, 640, 3), np.uint8), CAMERA)
+    return Case({"model": net, "keypoints": {OBJ: kp}}, obs, cat, OBJ, GT, 1.0,
+                bare=KeypointDetectorStage(model=net, keypoints={OBJ: kp}))
+
+
+CASES = {"rgb-keypoint": case_rgb_keypoint, "rgb-dense": case_rgb_dense, "rgbd-registration": case_rgbd_registration,
+         "yolo-keypoints": case_yolo_keypoints}
 
 
 def write_depth_dataset(root, n_images: int = 2, seed: int = 11):

@@ -143,11 +143,38 @@ def rgb_keypoint(catalog, weights=None, network=None, keypoints=None, voting=Non
     return Pipeline(stage, name="rgb-keypoint")
 
 
-def rgb_dense(catalog, weights=None, detector_weights=None, network=None, detector=None, dense=None) -> Pipeline:
-    """Keypoint-network boxes -> dense correspondences -> Patch-PnP (or PnP-RANSAC with ``dense.pose='pnp'``).
-    ``detector``: any ``base.Detector`` replacing the keypoint network's boxes; ``network``: a ready dense model."""
-    det = detector if detector is not None else KeypointStage(KeypointStageConfig(_path(detector_weights)))
+def rgb_dense(catalog, weights=None, detector_weights=None, network=None, detector=None, dense=None,
+              boxes: str = "keypoint-net") -> Pipeline:
+    """Boxes -> dense correspondences -> Patch-PnP (or PnP-RANSAC with ``dense.pose='pnp'``). ``boxes``:
+    ``keypoint-net`` (the keypoint network's class-map blobs) or ``detector`` (the part detector,
+    ``estimators/detector.py``); ``detector``: any ``base.Detector`` instead; ``network``: a ready dense model."""
+    if detector is not None:
+        det = detector
+    elif boxes == "detector":
+        from partpose.estimators.detector import DetectorStageConfig, KeypointDetectorStage
+
+        det = KeypointDetectorStage(DetectorStageConfig(_path(detector_weights)))
+    elif boxes == "keypoint-net":
+        det = KeypointStage(KeypointStageConfig(_path(detector_weights)))
+    else:
+        from partpose.errors import InputError
+
+        raise InputError(f"rgb-dense: boxes must be 'keypoint-net' or 'detector', got {boxes!r}")
     return Pipeline(DenseStage(DenseStageConfig(_path(weights), dense), network), detector=det, name="rgb-dense")
+
+
+def yolo_keypoints(catalog, weights=None, model=None, keypoints=None, stage=None) -> Pipeline:
+    """Seed 000's system: the part detector's boxes and K surface keypoints -> EPnP. ``weights``: detector file
+    (None: shipped); ``model``/``keypoints``: a ready network (tests); ``stage``: DetectorStageConfig."""
+    from partpose.estimators.detector import DetectorStageConfig, KeypointDetectorStage
+
+    cfg = stage or DetectorStageConfig()
+    if weights is not None:
+        from dataclasses import replace
+
+        cfg = replace(cfg, weights=_path(weights))
+    det = KeypointDetectorStage(cfg, model, keypoints)
+    return Pipeline(det, detector=det, name="yolo-keypoints")
 
 
 def rgbd_registration(catalog, weights=None, registration=None) -> Pipeline:
@@ -165,6 +192,7 @@ def _path(p) -> Path | None:
 
 register_preset("rgb-keypoint", rgb_keypoint, "RGB: keypoint-voting network + PnP (shipped LM-O weights)")
 register_preset("rgb-dense", rgb_dense, "RGB: keypoint-network boxes + dense-correspondence network (Patch-PnP)")
+register_preset("yolo-keypoints", yolo_keypoints, "RGB: part detector with surface keypoints + EPnP (seed 000)")
 register_preset("rgbd-registration", rgbd_registration, "RGB-D: CAD-model registration on depth (PPF + ICP), no "
                 "network", needs_depth=True, needs_rgb=False)
 
@@ -198,6 +226,8 @@ def refined(base: Callable[..., Pipeline]) -> Callable[..., Pipeline]:
 
 register_preset("rgb-keypoint+refine", refined(rgb_keypoint), "rgb-keypoint, then region refinement and "
                 "verification", known_answer="rgb-keypoint")
+register_preset("yolo-keypoints+refine", refined(yolo_keypoints), "yolo-keypoints, then region refinement and "
+                "verification", known_answer="yolo-keypoints")
 register_preset("rgb-dense+refine", refined(rgb_dense), "rgb-dense, then region refinement and verification",
                 known_answer="rgb-dense")
 register_preset("rgbd-registration+refine", refined(rgbd_registration), "rgbd-registration, then region + depth "
