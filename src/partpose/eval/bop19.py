@@ -163,6 +163,7 @@ class _ModelData:
     syms: list
     symmetric: bool
     model: object = None  # the ObjectModel (for the renderer)
+    corners: np.ndarray | None = None  # (8, 3) box of the mesh, object frame (VSD render boxes)
 
 
 def _load_models(catalog, obj_ids, max_points) -> dict[int, _ModelData]:
@@ -180,7 +181,8 @@ def _load_models(catalog, obj_ids, max_points) -> dict[int, _ModelData]:
         pts = np.asarray(m.vertices, dtype=np.float64)
         if max_points and len(pts) > max_points:
             pts = pts[:: int(math.ceil(len(pts) / max_points))]
-        out[oid] = _ModelData(oid, pts, float(info["diameter"]), symmetry_transforms(info), is_symmetric(info), m)
+        out[oid] = _ModelData(oid, pts, float(info["diameter"]), symmetry_transforms(info), is_symmetric(info), m,
+                              pe.box_corners(m.vertices))
     return out
 
 
@@ -326,6 +328,7 @@ def _compute_errors(grp: _Group, gts, cam, md: _ModelData, depth, opt, rstate, r
     vsd_errs = np.full((E, G, len(opt.vsd_taus)), np.inf) if depth is not None else None
     K = cam.K
     conv = opt.vsd_pixel_convention
+    H, W = depth.shape if depth is not None else (0, 0)
     clock = time.perf_counter
     for i, est in enumerate(grp.ests):
         Re, te_ = est.cam_from_obj.R, est.cam_from_obj.t
@@ -353,13 +356,19 @@ def _compute_errors(grp: _Group, gts, cam, md: _ModelData, depth, opt, rstate, r
                           ("re+te", t5 - t4), ("proj", t6 - t5)):
                 timings[n] += dt
             if renderer is not None and not rstate["failed"]:
-                try:
-                    if depth_est is None:
-                        depth_est = pe._render_depth(renderer, md.obj_id, Re, te_, K, *depth.shape, conv)
-                    if gid not in gt_depth_cache:
-                        gt_depth_cache[gid] = pe._render_depth(renderer, md.obj_id, Rg, tg, K, *depth.shape, conv)
-                    vsd_errs[i, j] = pe.vsd_from_depths(depth_est, gt_depth_cache[gid], depth, K, opt.vsd_delta,
-                                                        opt.vsd_taus, True, md.diameter, "step")
+                try:  # bop_toolkit eval_calc_errors: error 1 without rendering when the sphere images are apart
+                    if not pe.sphere_projections_overlap(0.5 * md.diameter, te_, tg):
+                        vsd_errs[i, j] = 1.0
+                    else:  # renders and VSD on the object's pixel box only (the same numbers, less work)
+                        if depth_est is None:
+                            box = pe.render_box(md.corners, Re, te_, K, W, H)
+                            depth_est = (box, pe.render_depth_box(renderer, md.obj_id, Re, te_, K, box, conv))
+                        if gid not in gt_depth_cache:
+                            box = pe.render_box(md.corners, Rg, tg, K, W, H)
+                            gt_depth_cache[gid] = (box, pe.render_depth_box(renderer, md.obj_id, Rg, tg, K, box,
+                                                                            conv))
+                        vsd_errs[i, j] = pe.vsd_from_boxes(depth_est, gt_depth_cache[gid], depth, K, opt.vsd_delta,
+                                                           opt.vsd_taus, True, md.diameter, "step")
                 except Exception as e:  # a renderer failure must not lose the other metrics
                     rstate["failed"] = f"{type(e).__name__}: {e}"
                 timings["vsd"] += clock() - t6

@@ -235,6 +235,70 @@ def _render_depth(renderer, obj_id, R, t, K, h, w, pixel_convention="bop_toolkit
     return np.asarray(renderer.render_depth([(obj_id, Pose(_R(R), _t(t)))], cam), dtype=np.float32)
 
 
+def sphere_projections_overlap(radius, t1, t2) -> bool:
+    """bop_toolkit ``misc.overlapping_sphere_projections``: do the (approximate) image discs of spheres of
+    ``radius`` (mm) centred at ``t1`` and ``t2`` (camera frame, mm) overlap? Its eval_calc_errors sets every VSD
+    error to 1 without rendering when they do not."""
+    t1, t2 = _t(t1), _t(t2)
+    if t1[2] == 0 or t2[2] == 0:
+        return False
+    return bool(np.linalg.norm(t1[:2] / t1[2] - t2[:2] / t2[2]) < radius * (1.0 / t1[2] + 1.0 / t2[2]))
+
+
+def box_corners(vertices) -> np.ndarray:
+    """(8, 3) corners of the axis-aligned box of ``vertices`` (N, 3), object frame."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def render_box(corners, R, t, K, width: int, height: int, margin: int = 2):
+    """Pixel box ``(u0, v0, u1, v1)`` (end exclusive, inside the image) holding every pixel the object can cover
+    in either pixel convention: the projected ``corners`` (``box_corners``) widened by ``margin`` px. The whole
+    image when a corner is not in front of the camera; None when the box misses the image."""
+    pc = transform_pts_Rt(corners, R, t)
+    if np.any(pc[:, 2] <= 1e-6):
+        return 0, 0, int(width), int(height)
+    uv = pc @ np.asarray(K, dtype=np.float64).T
+    uv = uv[:, :2] / uv[:, 2:3]
+    u0, v0 = np.floor(uv.min(axis=0)).astype(int) - margin
+    u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + margin + 1
+    u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, int(width)), min(v1, int(height))
+    return (int(u0), int(v0), int(u1), int(v1)) if u1 > u0 and v1 > v0 else None
+
+
+def render_depth_box(renderer, obj_id, R, t, K, box, pixel_convention="bop_toolkit"):
+    """Depth (mm) of the pixels of ``box`` (``render_box``) only: the camera's principal point moves by the box
+    origin, so pixel (u, v) of the result is pixel (u0 + u, v0 + v) of the full render. ``box`` None -> None."""
+    if box is None:
+        return None
+    u0, v0, u1, v1 = box
+    K = np.array(K, dtype=np.float64).reshape(3, 3)
+    K[0, 2] -= u0
+    K[1, 2] -= v0
+    return _render_depth(renderer, obj_id, R, t, K, v1 - v0, u1 - u0, pixel_convention)
+
+
+def vsd_from_boxes(est, gt, depth_test, K, delta, taus, normalized_by_diameter, diameter, cost_type="step"):
+    """``vsd_from_depths`` on the union of two boxes: ``est`` and ``gt`` are ``(box, depth)`` from
+    ``render_box`` / ``render_depth_box`` (box None: nothing visible). Outside both boxes both renders are empty and
+    no pixel can count, so this equals the full-image result; disjoint boxes give 1 (no intersection)."""
+    (be, de), (bg, dg) = est, gt
+    if be is None or bg is None or be[0] >= bg[2] or bg[0] >= be[2] or be[1] >= bg[3] or bg[1] >= be[3]:
+        return [1.0] * len(taus)  # intersection empty: (0 + |union|) / |union|, or 1 for an empty union
+    u0, v0, u1, v1 = min(be[0], bg[0]), min(be[1], bg[1]), max(be[2], bg[2]), max(be[3], bg[3])
+    out = []
+    for (a0, b0, a1, b1), d in ((be, de), (bg, dg)):
+        full = np.zeros((v1 - v0, u1 - u0), np.float32)
+        full[b0 - v0 : b1 - v0, a0 - u0 : a1 - u0] = d
+        out.append(full)
+    Kc = np.array(K, dtype=np.float64).reshape(3, 3)
+    Kc[0, 2] -= u0
+    Kc[1, 2] -= v0
+    return vsd_from_depths(out[0], out[1], np.asarray(depth_test)[v0:v1, u0:u1], Kc, delta, taus,
+                           normalized_by_diameter, diameter, cost_type)
+
+
 def vsd(R_est, t_est, R_gt, t_gt, depth_test, K, delta, taus, normalized_by_diameter, diameter, renderer, obj_id,
         cost_type="step", pixel_convention="bop_toolkit") -> list[float]:
     """Visible Surface Discrepancy (Hodan, Michel et al. ECCV'18), one error per tau in ``taus``.
