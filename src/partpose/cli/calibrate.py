@@ -38,6 +38,13 @@ class ExampleConfig:
     setup: str = arg("eye-in-hand", help="set-up to simulate", choices=["eye-in-hand", "eye-to-hand"])
     views: int = arg(15, help="number of views")
     seed: int = arg(0, help="random seed")
+    hard: bool = arg(False, help="the benchmark's hard conditions: lens distortion, motion blur 2-6 px, board "
+                     "towards the image corners, 2 wrong robot poses (listed in truth.json)")
+    dist: tuple[float, ...] | None = arg(None, help="lens distortion k1 k2 p1 p2 [k3] to render with (default: "
+                                          "none, or the --hard lens)", metavar="K")
+    blur_px: float | None = arg(None, help="longest motion blur in px (default: none, or 6 with --hard)")
+    bad_poses: int | None = arg(None, help="robot poses to perturb by 2-6 mm / 0.5-2 deg (default: 0, or 2 with "
+                                "--hard)")
 
 
 def main_handeye(config: HandEyeConfig) -> int:
@@ -72,8 +79,8 @@ def main_handeye(config: HandEyeConfig) -> int:
 def main_intrinsics(config: IntrinsicsConfig) -> int:
     from partpose.data.io import read_image, write_json_atomic
     from partpose.errors import InputError
-    from partpose.robot.board import BoardSpec, detect_charuco
-    from partpose.robot.handeye import IMAGE_SUFFIXES, calibrate_intrinsics
+    from partpose.robot.board import BoardSpec, calibrate_intrinsics, detect_charuco
+    from partpose.robot.handeye import IMAGE_SUFFIXES
 
     board = BoardSpec.from_json(config.board)
     if not config.images.is_dir():
@@ -96,11 +103,26 @@ def main_intrinsics(config: IntrinsicsConfig) -> int:
 
 
 def main_example(config: ExampleConfig) -> int:
-    from partpose.robot.synthetic import make_set, write_set
+    import dataclasses
 
-    s = make_set(config.setup, config.views, seed=config.seed)
+    from partpose.errors import InputError
+    from partpose.robot.synthetic import Conditions, make_set, write_set
+
+    cond = Conditions.hard() if config.hard else Conditions()
+    if config.dist is not None:
+        if len(config.dist) not in (4, 5):
+            raise InputError(f"--dist takes 4 or 5 numbers (k1 k2 p1 p2 [k3]), got {len(config.dist)}")
+        cond = dataclasses.replace(cond, dist=tuple(config.dist))
+    if config.blur_px is not None:
+        cond = dataclasses.replace(cond, blur_px=(min(2.0, config.blur_px), config.blur_px))
+    if config.bad_poses is not None:
+        if not 0 <= config.bad_poses <= config.views - 3:
+            raise InputError(f"--bad-poses must be in 0..{config.views - 3} for {config.views} views")
+        cond = dataclasses.replace(cond, bad_poses=config.bad_poses)
+    s = make_set(config.setup, config.views, seed=config.seed, conditions=cond)
     write_set(s, config.out)
-    print(f"wrote {config.views} {config.setup} views to {config.out} (truth in truth.json); try:\n"
+    bad = f"; wrong robot poses: {', '.join(s.names[i] for i in s.bad_views)}" if s.bad_views else ""
+    print(f"wrote {config.views} {config.setup} views to {config.out} (truth in truth.json{bad}); try:\n"
           f"  partpose calibrate handeye --images {config.out}/images --robot-poses {config.out}/poses.json "
           f"--board {config.out}/board.json --camera {config.out}/camera.json --setup {config.setup} "
           f"--out {config.out}/handeye.json")

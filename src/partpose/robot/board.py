@@ -147,5 +147,19 @@ def board_pose(det: Detection, camera: Camera) -> tuple[Pose, float]:
     return Pose.from_rvec_tvec(rvec.reshape(3), tvec.reshape(3)), rms
 
 
+def calibrate_intrinsics(dets: list[Detection], width: int, height: int, fix_k3: bool = True) -> tuple[Camera, float]:
+    """Camera intrinsics from ChArUco detections (``cv2.calibrateCamera``); returns (camera, RMS px)."""
+    import cv2
+
+    dets = [d for d in dets if len(d) >= MIN_CORNERS]
+    if len(dets) < 3:
+        raise InputError(f"intrinsics calibration needs at least 3 views with the board, got {len(dets)}")
+    obj = [d.xyz.astype(np.float32).reshape(-1, 1, 3) for d in dets]
+    img = [d.uv.astype(np.float32).reshape(-1, 1, 2) for d in dets]
+    flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
+    rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, (width, height), None, None, flags=flags)
+    return Camera(K, width, height, dist.reshape(-1)[:5]), float(rms)
+
+
 def load_board(path: Path | str) -> BoardSpec:
     return BoardSpec.from_json(path)

@@ -26,7 +26,7 @@ from partpose.errors import FormatError, InputError
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
 from partpose.geometry.rotations import axis_angle_to_rotmat, rotation_angle_deg, rotmat_to_axis_angle
-from partpose.robot.board import MIN_CORNERS, BoardSpec, Detection, board_pose, detect_charuco
+from partpose.robot.board import MIN_CORNERS, BoardSpec, Detection, board_pose, calibrate_intrinsics, detect_charuco
 
 SETUPS = ("eye-in-hand", "eye-to-hand")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -57,6 +57,7 @@ class HandEyeResult:
     initial: dict[str, tuple[Pose, Pose]] = field(default_factory=dict)
     skipped: list[dict] = field(default_factory=list)
     seconds: float = 0.0
+    initial_inliers: dict[str, tuple[Pose, Pose]] = field(default_factory=dict)
 
     @property
     def x_name(self) -> str:
@@ -65,6 +66,9 @@ class HandEyeResult:
     @property
     def y_name(self) -> str:
         return "base_from_board" if self.setup == "eye-in-hand" else "gripper_from_board"
+
+    def _poses(self, d: dict[str, tuple[Pose, Pose]]) -> dict:
+        return {k: {self.x_name: x.to_list16(), self.y_name: y.to_list16()} for k, (x, y) in d.items()}
 
     def to_dict(self) -> dict:
         return {
@@ -78,7 +82,8 @@ class HandEyeResult:
             "outliers": [p["image"] for p in self.per_image if p["outlier"]],
             "per_image": self.per_image,
             "skipped": self.skipped,
-            "initial": {k: {self.x_name: x.to_list16(), self.y_name: y.to_list16()} for k, (x, y) in self.initial.items()},
+            "initial": self._poses(self.initial),
+            "initial_inliers": self._poses(self.initial_inliers),
             "camera": self.camera.to_dict(),
         }
 
@@ -173,17 +178,49 @@ def loop_residuals(setup: str, X: Pose, Y: Pose, views: list[View]) -> tuple[np.
 
 
 # --- joint refinement ---------------------------------------------------------------------------------------
+class _Corners:
+    """All corners of all views stacked once (``idx`` (N,) view index, ``xyz`` (N, 3) mm, ``uv`` (N, 2) px) and
+    each view's robot transform ``B_i`` (so that ``cam_from_board_i = X^-1 @ B_i @ Y``)."""
+
+    def __init__(self, setup: str, views: list[View]):
+        self.n = len(views)
+        self.B = np.stack([(v.base_from_gripper.inverse() if setup == "eye-in-hand" else v.base_from_gripper).matrix
+                           for v in views])
+        self.idx = np.concatenate([np.full(len(v.det), i) for i, v in enumerate(views)])
+        self.xyz = np.concatenate([v.det.xyz for v in views])
+        self.uv = np.concatenate([v.det.uv for v in views])
+        self.count = np.bincount(self.idx, minlength=self.n)
+        self.P_pnp = np.stack([v.cam_from_board.matrix for v in views])
+
+    def _uv(self, P: np.ndarray, camera: Camera) -> np.ndarray:
+        Pi = P[self.idx]
+        return _project(np.einsum("nij,nj->ni", Pi[:, :3, :3], self.xyz) + Pi[:, :3, 3], camera)
+
+    def errors(self, Xm: np.ndarray, Ym: np.ndarray, camera: Camera) -> np.ndarray:
+        """(N, 2) px: projected minus detected corners under the 4x4 matrices X, Y."""
+        return self._uv(np.linalg.inv(Xm)[None] @ self.B @ Ym[None], camera) - self.uv
+
+    def _per_view(self, e: np.ndarray) -> np.ndarray:
+        return np.sqrt(np.bincount(self.idx, np.sum(e * e, axis=1), minlength=self.n) / self.count)
+
+    def rms(self, Xm: np.ndarray, Ym: np.ndarray, camera: Camera) -> np.ndarray:
+        """(n_views,) px: RMS reprojection error of the detected corners."""
+        return self._per_view(self.errors(Xm, Ym, camera))
+
+    def loop_px(self, Xm: np.ndarray, Ym: np.ndarray, camera: Camera) -> np.ndarray:
+        """(n_views,) px: RMS distance between the corners projected by X, Y and by the view's own PnP pose. The
+        corner noise the PnP fit absorbs is gone, so a wrong robot pose stands out several times more clearly
+        than in ``rms`` (which carries the full per-corner noise of every view)."""
+        P = np.linalg.inv(Xm)[None] @ self.B @ Ym[None]
+        return self._per_view(self._uv(P, camera) - self._uv(self.P_pnp, camera))
+
+
 def refine(setup: str, X0: Pose, Y0: Pose, views: list[View], camera: Camera, loss: str = "huber",
            f_scale_px: float = 1.0) -> tuple[Pose, Pose]:
     """Minimise the corner reprojection error of all views over X and Y (12 parameters)."""
     from scipy.optimize import least_squares
 
-    # batched: all corners of all views at once (P_i = X^-1 @ B_i @ Y)
-    B = np.stack([(v.base_from_gripper.inverse() if setup == "eye-in-hand" else v.base_from_gripper).matrix
-                  for v in views])
-    idx = np.concatenate([np.full(len(v.det), i) for i, v in enumerate(views)])
-    xyz = np.concatenate([v.det.xyz for v in views])
-    uv = np.concatenate([v.det.uv for v in views])
+    c = _Corners(setup, views)
     X0m, Y0m = X0.matrix, Y0.matrix
 
     def T(p):
@@ -192,33 +229,64 @@ def refine(setup: str, X0: Pose, Y0: Pose, views: list[View], camera: Camera, lo
         M[:3, 3] = p[3:6]
         return M
 
-    def unpack(p):
-        return Pose.from_matrix(X0m @ T(p[:6])), Pose.from_matrix(Y0m @ T(p[6:]))
-
-    def residuals(p):
-        Xm, Ym = X0m @ T(p[:6]), Y0m @ T(p[6:])
-        P = np.linalg.inv(Xm)[None] @ B @ Ym[None]  # (N, 4, 4)
-        Pi = P[idx]
-        pts = np.einsum("nij,nj->ni", Pi[:, :3, :3], xyz) + Pi[:, :3, 3]
-        return (_project(pts, camera) - uv).reshape(-1)
-
-    sol = least_squares(residuals, np.zeros(12), method="trf", loss=loss, f_scale=f_scale_px, x_scale="jac",
-                        xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100)
-    return unpack(sol.x)
+    sol = least_squares(lambda p: c.errors(X0m @ T(p[:6]), Y0m @ T(p[6:]), camera).reshape(-1), np.zeros(12),
+                        method="trf", loss=loss, f_scale=f_scale_px, x_scale="jac", xtol=1e-10, ftol=1e-10,
+                        gtol=1e-10, max_nfev=100)
+    return Pose.from_matrix(X0m @ T(sol.x[:6])), Pose.from_matrix(Y0m @ T(sol.x[6:]))
 
 
 def reprojection_rms(setup: str, X: Pose, Y: Pose, views: list[View], camera: Camera) -> np.ndarray:
+    """(n_views,) RMS corner reprojection error (px) of each view under X, Y."""
+    return _Corners(setup, views).rms(X.matrix, Y.matrix, camera)
+
+
+def _subset_hypotheses(setup: str, views: list[View], max_subsets: int, seed: int) -> list[tuple[Pose, Pose]]:
+    """RANSAC-style hypotheses: ``calibrateHandEye`` (Park) on minimal sets of 3 views (2 motions, the least
+    that fixes X), all triples when there are at most ``max_subsets``, else that many random ones."""
+    import itertools
+
+    import cv2
+
+    n = len(views)
+    triples = list(itertools.combinations(range(n), 3))
+    if len(triples) > max_subsets:
+        rng = np.random.default_rng(seed)
+        triples = [triples[i] for i in rng.choice(len(triples), max_subsets, replace=False)]
     out = []
-    for v in views:
-        P = predict_cam_from_board(setup, X, Y, v.base_from_gripper)
-        e = _project(P.apply(v.det.xyz), camera) - v.det.uv
-        out.append(float(np.sqrt(np.mean(np.sum(e * e, axis=1)))))
-    return np.array(out)
+    for tr in triples:
+        sub = [views[i] for i in tr]
+        A = [v.base_from_gripper if setup == "eye-in-hand" else v.base_from_gripper.inverse() for v in sub]
+        try:
+            R, t = cv2.calibrateHandEye([a.R for a in A], [a.t.reshape(3, 1) for a in A],
+                                        [v.cam_from_board.R for v in sub],
+                                        [v.cam_from_board.t.reshape(3, 1) for v in sub],
+                                        method=cv2.CALIB_HAND_EYE_PARK)
+            X = Pose(R, t.reshape(3)).orthonormalized()
+        except (cv2.error, InputError):
+            continue
+        if np.all(np.isfinite(X.matrix)):
+            out.append((X, _Y_from_X(setup, X, sub)))
+    return out
+
+
+def _outliers(px: np.ndarray, ref: np.ndarray, factor: float, min_px: float) -> np.ndarray:
+    """Views whose error is above max(``min_px``, ``factor`` x the scale), the scale being the median error of the
+    ``ref`` views (those fitted) times sqrt((n + 2) / (n - 2)): the 12 unknowns absorb on average 2/n of each
+    view's 6 pose degrees of freedom, so a view outside the fit is predicted that much worse than a fitted one."""
+    n = int(ref.sum())
+    return px > max(min_px, factor * float(np.median(px[ref])) * np.sqrt((n + 2) / max(n - 2, 1)))
 
 
 def solve(setup: str, views: list[View], camera: Camera, outlier_factor: float = 3.0,
-          outlier_min_px: float = 1.0, skipped: list[dict] | None = None) -> HandEyeResult:
-    """Closed forms -> best initial guess -> joint refinement -> outlier views -> refinement again."""
+          outlier_min_px: float = 1.0, skipped: list[dict] | None = None, max_subsets: int = 200,
+          seed: int = 0) -> HandEyeResult:
+    """Closed forms on all views + minimal-subset hypotheses -> the one with the least median loop error in px
+    (LMedS, Rousseeuw 1984: robust to up to half the views having wrong robot poses; ``_Corners.loop_px``) ->
+    joint refinement on the half it explains best -> forward search: views whose loop error under that fit is
+    below max(``outlier_min_px``, ``outlier_factor`` x the inliers' median) join, refit, repeat; the rest are
+    outliers (a wrong robot pose that moves the board by less than ~3x the PnP noise is not detectable).
+
+    ``initial`` holds each OpenCV method on all views; ``initial_inliers`` the same on the final inliers."""
     if setup not in SETUPS:
         raise InputError(f"setup must be one of {', '.join(SETUPS)}, got {setup!r}")
     if len(views) < 3:
@@ -228,29 +296,37 @@ def solve(setup: str, views: list[View], camera: Camera, outlier_factor: float =
     init = opencv_solutions(setup, views)
     if not init:
         raise InputError("no OpenCV hand-eye method found a solution (degenerate robot motion?)")
-
-    def cost(xy):
-        mm, deg = loop_residuals(setup, xy[0], xy[1], views)
-        return float(np.median(mm) + 10.0 * np.median(deg))
-
-    method = min(init, key=lambda k: cost(init[k]))
-    X, Y = refine(setup, *init[method], views, camera)
+    hyps = list(init.items())
+    if len(views) > 3:
+        hyps += [(f"subset{i}", xy) for i, xy in enumerate(_subset_hypotheses(setup, views, max_subsets, seed))]
+    corners = _Corners(setup, views)
+    scored = [(float(np.median(corners.loop_px(x.matrix, y.matrix, camera))), k, (x, y)) for k, (x, y) in hyps]
+    _, method, (X, Y) = min(scored, key=lambda e: e[0])
+    # forward search (Atkinson & Riani 2000): refine on the half of the views the hypothesis explains best, then
+    # admit the views the current fit predicts within the threshold, refit, until none is admitted. A view is
+    # always judged by a fit it is not part of, so a wrong robot pose cannot hide by pulling the fit towards it.
+    loop = corners.loop_px(X.matrix, Y.matrix, camera)
+    inl = np.zeros(len(views), bool)
+    inl[np.argsort(loop)[:max(3, (len(views) + 2) // 2)]] = True
+    while True:
+        X, Y = refine(setup, X, Y, [v for v, c in zip(views, inl) if c], camera)
+        loop = corners.loop_px(X.matrix, Y.matrix, camera)
+        add = ~inl & ~_outliers(loop, inl, outlier_factor, outlier_min_px)
+        if not add.any():
+            break
+        inl |= add
     rms = reprojection_rms(setup, X, Y, views, camera)
-    thr = max(outlier_min_px, outlier_factor * float(np.median(rms)))
-    outlier = rms > thr
-    if outlier.any() and (~outlier).sum() >= 3:
-        inl = [v for v, o in zip(views, outlier) if not o]
-        X, Y = refine(setup, X, Y, inl, camera)
-        rms = reprojection_rms(setup, X, Y, views, camera)
-    else:
-        outlier[:] = False
+    outlier = ~inl
+    init_inl = init if inl.all() else opencv_solutions(setup, [v for v, c in zip(views, inl) if c])
     mm, deg = loop_residuals(setup, X, Y, views)
     per = [{"image": v.name, "n_corners": len(v.det), "pnp_rms_px": round(v.pnp_rms_px, 4),
-            "reproj_rms_px": round(float(r), 4), "residual_mm": round(float(a), 4), "residual_deg": round(float(b), 5),
-            "outlier": bool(o)} for v, r, a, b, o in zip(views, rms, mm, deg, outlier)]
-    inl = ~outlier
-    return HandEyeResult(setup, X, Y, f"{method}+refine", camera, per, float(mm[inl].mean()), float(deg[inl].mean()),
-                         float(np.sqrt(np.mean(rms[inl] ** 2))), init, skipped or [], time.perf_counter() - t0)
+            "reproj_rms_px": round(float(r), 4), "loop_px": round(float(lp), 4), "residual_mm": round(float(a), 4),
+            "residual_deg": round(float(b), 5), "outlier": bool(o)}
+           for v, r, lp, a, b, o in zip(views, rms, loop, mm, deg, outlier)]
+    start = "subset" if method.startswith("subset") else method
+    return HandEyeResult(setup, X, Y, f"{start}+refine", camera, per, float(mm[inl].mean()), float(deg[inl].mean()),
+                         float(np.sqrt(np.mean(rms[inl] ** 2))), init, skipped or [], time.perf_counter() - t0,
+                         init_inl)
 
 
 def _check_motion(views: list[View]) -> None:
@@ -263,21 +339,6 @@ def _check_motion(views: list[View]) -> None:
     axes = np.array([a / np.linalg.norm(a) for a, g in zip(axes, ang) if g > 2.0])
     if len(axes) < 2 or np.linalg.matrix_rank(axes, tol=0.05) < 2:
         raise InputError("all robot rotations are about one axis; hand-eye calibration needs two different axes")
-
-
-# --- intrinsics ---------------------------------------------------------------------------------------------
-def calibrate_intrinsics(dets: list[Detection], width: int, height: int, fix_k3: bool = True) -> tuple[Camera, float]:
-    """Camera intrinsics from ChArUco detections (``cv2.calibrateCamera``); returns (camera, RMS px)."""
-    import cv2
-
-    dets = [d for d in dets if len(d) >= MIN_CORNERS]
-    if len(dets) < 3:
-        raise InputError(f"intrinsics calibration needs at least 3 views with the board, got {len(dets)}")
-    obj = [d.xyz.astype(np.float32).reshape(-1, 1, 3) for d in dets]
-    img = [d.uv.astype(np.float32).reshape(-1, 1, 2) for d in dets]
-    flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
-    rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, (width, height), None, None, flags=flags)
-    return Camera(K, width, height, dist.reshape(-1)[:5]), float(rms)
 
 
 # --- files --------------------------------------------------------------------------------------------------
