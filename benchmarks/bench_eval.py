@@ -167,20 +167,23 @@ def gt_rows(root: Path, targets: list, level_of, rng) -> list:
     return rows
 
 
-def compare(pp: dict, bt: dict | None) -> None:
+BOP19_TIMINGS = ("vsd", "mssd", "mspd")  # partpose's share of the work bop_toolkit does (plus loading, matching)
+
+
+def compare(pp: dict, bt: dict | None, label: str = "partpose") -> None:
     for name, p in pp.items():
-        s = p["scores"]
-        print(f"{name}: partpose   " + "  ".join(f"{k} {s[k]:.6f}" for k, _ in SCORE_KEYS) + f"  {p['time_s']:.2f} s")
+        s, pad = p["scores"], " " * len(name)
+        print(f"{name}: {label:24s}" + "  ".join(f"{k} {s[k]:.6f}" for k, _ in SCORE_KEYS) + f"  {p['time_s']:6.2f} s")
         if bt is None:
             continue
         b = bt[name]
-        print(f"{' ' * len(name)}  bop_toolkit" + "  ".join(f"{k} {b['scores'][k]:.6f}" for k, _ in SCORE_KEYS)
-              + f"  {b['time_s']:.2f} s (errors {b['errors_s']:.2f} s)")
+        print(f"{pad}  {'bop_toolkit':24s}" + "  ".join(f"{k} {b['scores'][k]:.6f}" for k, _ in SCORE_KEYS)
+              + f"  {b['time_s']:6.2f} s (error calculation {b['errors_s']:.2f} s)")
         d = [abs(a - c) for k in p["vsd"] for a, c in zip(p["vsd"][k], b["vsd"].get(k, []))]
-        print(f"{' ' * len(name)}  |dAR| max {max(abs(s[k] - b['scores'][k]) for k, _ in SCORE_KEYS):.2e}; "
-              f"per-target |dVSD| max {max(d, default=float('nan')):.2e} over {len(p['vsd'])} targets x 10 taus; "
-              f"time bop_toolkit / partpose {b['time_s'] / p['time_s']:.1f}x (errors only "
-              f"{b['errors_s'] / p['time_s']:.1f}x)")
+        print(f"{pad}  |dAR| max {max(abs(s[k] - b['scores'][k]) for k, _ in SCORE_KEYS):.2e}; per-target |dVSD| "
+              f"max {max(d, default=float('nan')):.2e}, mean {np.mean(d) if d else float('nan'):.2e} over "
+              f"{len(p['vsd'])} targets x 10 taus; time bop_toolkit / partpose {b['time_s'] / p['time_s']:.1f}x "
+              f"(bop_toolkit's error calculation alone / partpose {b['errors_s'] / p['time_s']:.1f}x)")
 
 
 def bench(args) -> int:
@@ -188,6 +191,7 @@ def bench(args) -> int:
 
     src = args.dataset
     targets = json.loads((src / "test_targets_bop19.json").read_text())
+    other = next(c for c in ("bop_toolkit", "geometric") if c != args.convention)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         root = make_layout(src, tmp / "data", targets, zero_depth=True)
@@ -204,11 +208,15 @@ def bench(args) -> int:
         if args.bop_toolkit:
             bt = run_bop_toolkit(args.bop_toolkit, args.bop_python, tmp / "data", [csv], tmp)
         else:
-            print("bop_toolkit not given (--bop-toolkit SRC --bop-python PY): partpose's numbers only")
-        compare(pp, bt)
+            print("bop_toolkit not installed / not given (--bop-toolkit SRC --bop-python PY): partpose's numbers only")
+        compare(pp, bt, f"partpose ({args.convention})")
         p = pp[csv.name]
-        print(f"partpose: {1000 * p['time_s'] / n_img:.0f} ms / image; per metric (s): " + ", ".join(
-            f"{k} {v:.2f}" for k, v in sorted(p["timings"].items(), key=lambda kv: -kv[1])))
+        core = sum(v for k, v in p["timings"].items() if k in BOP19_TIMINGS)
+        print(f"partpose: {1000 * p['time_s'] / n_img:.0f} ms / image in all; VSD + MSSD + MSPD errors {core:.2f} s"
+              + (f" (bop_toolkit's error calculation / that: {bt[csv.name]['errors_s'] / core:.1f}x)" if bt else "")
+              + "; per metric (s): " + ", ".join(f"{k} {v:.2f}" for k, v in
+                                                 sorted(p["timings"].items(), key=lambda kv: -kv[1])))
+        compare(run_partpose(root, [csv], vsd_pixel_convention=other), bt, f"partpose ({other})")
         print(f"load {os.getloadavg()[0]:.2f} (1-min average) after the run")
     return 0
 

@@ -23,7 +23,7 @@ MINI = REPO / "examples" / "lmo_mini"
 FIXTURE = json.loads((Path(__file__).parent / "vsd_bop_toolkit.json").read_text())
 #: bop_toolkit reads its depth renders back from a 24-bit z-buffer (partpose: float32 z), a few um apart: a
 #: handful of pixels of a target can fall on the other side of a tau. The masks themselves are identical.
-VSD_TOL = 2e-3
+VSD_TOL = 1e-3
 
 
 def _renderer(w, h):

@@ -399,6 +399,7 @@ class _Matcher:
         """-> (matched est index per valid GT (N,), -1 = miss, mask (N,) of GTs in ``subset``)."""
         out, mask = [], []
         ths = np.asarray(ths, dtype=np.float64).reshape(-1)
+        single_pos, single_err = [], []  # one estimate, one GT (the common case): compared at once below
         for g, vidx in zip(self.groups, self.valid_idx):
             if not len(vidx):
                 continue
@@ -408,12 +409,18 @@ class _Matcher:
                 out += [-1] * len(vidx)
                 continue
             e = errfn(g)
-            if e.shape[:2] == (1, 1):  # one estimate, one GT (the common case): no search needed
-                out.append(0 if bool(np.all(e.reshape(-1) < ths)) else -1)
+            if e.shape[:2] == (1, 1):
+                single_pos.append(len(out))
+                single_err.append(e.reshape(-1))
+                out.append(-1)
                 continue
             m = match_poses(e, ths, g.gt_valid)
             out += [int(m[j]) for j in vidx]
-        return np.array(out, dtype=int), np.array(mask, dtype=bool)
+        out = np.array(out, dtype=int)
+        if single_pos:  # matched (index 0) when every error element is below its threshold
+            hit = np.all(np.stack(single_err) < ths, axis=1)
+            out[np.asarray(single_pos)[hit]] = 0
+        return out, np.array(mask, dtype=bool)
 
     def recalls(self, errfn, ths, subset=None):
         """-> (total recall or None, {obj_id: recall or None})."""
