@@ -172,3 +172,18 @@ def test_pixel_conventions_on_a_square():
     with pytest.raises(ValueError):
         pe.vsd_camera(K, 640, 480, "centre")
     r.release()
+
+
+def test_options_checked_and_bop_toolkit_gt_validity(mini):
+    from partpose.data.bop import BopDataset
+    from partpose.data.catalog import Catalog
+    from partpose.eval.bop19 import EvalOptions, _valid_gts, evaluate
+
+    ds = BopDataset(mini)
+    with pytest.raises(InputError, match="pixel convention"):
+        evaluate(ds, [], Catalog.from_dir(ds.models_eval_dir), EvalOptions(vsd_pixel_convention="centre"))
+    visib = [0.05, 0.9, 0.3, 0.02]
+    assert _valid_gts(visib, 0.1, 2).tolist() == [False, True, True, False]
+    # bop_toolkit's visib_gt_min = -1: the inst_count most visible, however little they show
+    assert _valid_gts(visib, -1, 3).tolist() == [True, True, True, False]
+    assert _valid_gts(visib, -1, 0).tolist() == [False] * 4
