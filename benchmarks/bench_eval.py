@@ -206,7 +206,10 @@ def bench(args) -> int:
         pp = run_partpose(root, [csv], vsd_pixel_convention=args.convention)
         bt = None
         if args.bop_toolkit:
-            bt = run_bop_toolkit(args.bop_toolkit, args.bop_python, tmp / "data", [csv], tmp)
+            try:
+                bt = run_bop_toolkit(args.bop_toolkit, args.bop_python, tmp / "data", [csv], tmp)
+            except (OSError, RuntimeError) as e:  # no such Python, missing packages, no EGL, ...
+                print(f"bop_toolkit could not run ({e}); partpose's numbers only")
         else:
             print("bop_toolkit not installed / not given (--bop-toolkit SRC --bop-python PY): partpose's numbers only")
         compare(pp, bt, f"partpose ({args.convention})")
