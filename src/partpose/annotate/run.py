@@ -5,7 +5,7 @@ Every step's time is kept (``timings``, s) for the benchmark."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -171,7 +171,7 @@ def _depth_path(seq, images, kept, cw, catalog, obj_ids, settings, pairs, t, qui
 
 def _multiview_path(seq, images, kept, cw, catalog, obj_ids, settings, pairs, t, quiet):
     from partpose.annotate.fusion import Fused
-    from partpose.annotate.multiview import foreground, refine_silhouettes, visual_hull
+    from partpose.annotate.multiview import foreground, init_from_hull, refine_silhouettes, visual_hull
 
     mv = settings.multiview
     t0 = time.perf_counter()
@@ -185,20 +185,12 @@ def _multiview_path(seq, images, kept, cw, catalog, obj_ids, settings, pairs, t,
     t["foreground"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     hull = visual_hull(labels, [cw[i] for i in kept], seq.camera, seq.board.size_mm, mv)
-    if len(hull) < 100:
-        raise InputError(f"{seq.root}: the parts could not be told apart from the board in the images (visual hull "
-                         f"of {len(hull)} voxels)")
-    import open3d as o3d
-
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(hull))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(4 * mv.hull_voxel_mm, 30))
-    pcd.orient_normals_to_align_with_direction(np.array([0.0, 0.0, -1.0]))
-    pcd.orient_normals_consistent_tangent_plane(12)
-    nrm = np.asarray(pcd.normals)
     t["visual_hull"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    al = align_depth(hull, nrm, catalog, obj_ids, seq.board.size_mm, settings.align, pairs)
-    init = {a.obj_id: a.world_from_obj for a in al}
+    # a rough start is enough (the silhouettes refine it): a coarser "fine" ICP
+    hull_align = replace(settings.align, board_clearance_mm=0.0, claim_mm=mv.hull_claim_mm, model_points=20000,
+                         fine_voxel_mm=2.0)
+    init = init_from_hull(hull, catalog, obj_ids, seq.board.size_mm, hull_align, pairs)
     t["hull_registration"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     bar = _Bar(mv.rounds, "silhouettes", quiet)
@@ -206,4 +198,5 @@ def _multiview_path(seq, images, kept, cw, catalog, obj_ids, settings, pairs, t,
     bar.close()
     t["silhouette_alignment"] = time.perf_counter() - t0
     fig["init_world_from_obj"] = {str(o): p.to_list16() for o, p in init.items()}
-    return poses, fig, Fused(hull, nrm, np.full_like(hull, 0.6), None)
+    pts = np.concatenate(hull.components()) if hull.components() else np.zeros((0, 3))
+    return poses, fig, Fused(pts, np.zeros_like(pts), np.full_like(pts, 0.6), None)
