@@ -39,13 +39,13 @@ def check_units(diameter: float, units: str = "mm", name: str = "model") -> None
         raise InputError(f"{name}: diameter {diameter:g} {units} is implausibly large for a part.{hint}")
 
 
-def compute_model_info(vertices) -> dict:
-    """BOP models_info entry (mm) for a vertex array (N, 3)."""
+def compute_model_info(vertices, diameter: float | None = None) -> dict:
+    """BOP models_info entry (mm) for a vertex array (N, 3); ``diameter`` (mm) when already known."""
     v = np.asarray(vertices, dtype=np.float64)
     mn, mx = v.min(axis=0), v.max(axis=0)
     info = {f"min_{a}": float(mn[i]) for i, a in enumerate("xyz")}
     info.update({f"size_{a}": float(mx[i] - mn[i]) for i, a in enumerate("xyz")})
-    info["diameter"] = float(_diameter(v))
+    info["diameter"] = float(_diameter(v) if diameter is None else diameter)
     return info
 
 
@@ -184,7 +184,7 @@ def load_mesh(path, obj_id: int = 0, units: str = "mm", info: dict | None = None
             uv = np.asarray(visual.uv, dtype=np.float32)
             texture = np.asarray(img.convert("RGB"), dtype=np.uint8)
     normals = np.asarray(trimesh.Trimesh(v, mesh.faces, process=False).vertex_normals, dtype=np.float32)
-    model_info = compute_model_info(v)
+    model_info = compute_model_info(v, diam * (1000.0 if units == "m" else 1.0))  # the hull diameter once
     if info:
         # keep symmetries (and the published diameter) from models_info.json
         model_info.update({k: info[k] for k in info if k.startswith("symmetries") or k == "diameter"})
