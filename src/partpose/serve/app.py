@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import html
+import math
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -213,11 +214,46 @@ ERRORS = {
 
 # ----------------------------------------------------------------------------------------------- app
 def _validation_message(exc: RequestValidationError) -> str:
+    """One line, one entry per field. A field that may be a file part or a text value (``Union[UploadFile, ...]``)
+    fails once per branch; only the value branch's message is shown (the file branch only says "not a file")."""
+    by_field: dict[str, list[str]] = {}
+    for e in exc.errors():
+        loc = [str(x) for x in e.get("loc", ()) if x != "body"]
+        field = loc[0] if loc else "request"
+        by_field.setdefault(field, []).append(str(e.get("msg", "invalid")))
     parts = []
-    for e in exc.errors()[:5]:
-        loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body")
-        parts.append(f"{loc or 'request'}: {e.get('msg', 'invalid')}")
+    for field, msgs in list(by_field.items())[:5]:
+        msgs = [m for m in msgs if "Expected UploadFile" not in m] or msgs
+        parts.append(f"{field}: {'; '.join(dict.fromkeys(msgs))}")
     return "; ".join(parts) or "invalid request"
+
+
+async def form_text(part: UploadFile | str | None, name: str) -> str | None:
+    """A text form field sent either as a plain value or as a file part (``curl -F camera=@camera.json``)."""
+    if part is None or isinstance(part, str):
+        return part
+    data = await part.read()
+    if not data.strip():
+        raise RequestError(f"{name}: the file part {part.filename!r} is empty", 422)
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise RequestError(f"{name}: the file part {part.filename!r} is not UTF-8 text", 422) from None
+
+
+async def form_positive_float(part: UploadFile | float | None, name: str) -> float | None:
+    """A positive number sent as a plain value (validated by FastAPI) or as a file part (parsed here)."""
+    if part is None or isinstance(part, (int, float)):
+        return part
+    text = await form_text(part, name)
+    try:
+        value = float(text.strip())
+    except ValueError:
+        raise RequestError(f"{name}: the file part {part.filename!r} is not a number ({text.strip()[:40]!r})",
+                           422) from None
+    if not math.isfinite(value) or value <= 0:
+        raise RequestError(f"{name}: must be a positive number, got {value:g} (file part {part.filename!r})", 422)
+    return value
 
 
 def create_app(service: PoseService, settings: ServeSettings = ServeSettings(), twin=None) -> FastAPI:
@@ -278,13 +314,15 @@ def create_app(service: PoseService, settings: ServeSettings = ServeSettings(), 
     async def estimate(
         request: Request,
         image: Annotated[UploadFile, File(description="colour image, PNG or JPEG")],
-        camera: Annotated[str, Form(description='intrinsics JSON: {"cam_K": 9 numbers | "fx","fy","cx","cy", '
-                                    '"width", "height", "dist"?, "depth_scale"?}',
-                                    examples=[CAMERA_EXAMPLE])],
+        camera: Annotated[UploadFile | str, Form(
+            description='intrinsics JSON, as a text field or a file part (`-F camera=@camera.json`): {"cam_K": 9 '
+            'numbers | "fx","fy","cx","cy", "width", "height", "dist"?, "depth_scale"?}', examples=[CAMERA_EXAMPLE])],
         depth: Annotated[UploadFile, File(description="optional depth PNG (uint16, value * depth_scale = mm)")] = None,
-        depth_scale: Annotated[float, Form(gt=0, description="mm per depth unit (default: camera's, else 1)")] = None,
-        base_from_gripper: Annotated[str, Form(description="eye-in-hand cells: robot pose at capture, JSON "
-                                                      "list of 16 numbers row-major, mm")] = None,
+        depth_scale: Annotated[UploadFile | Annotated[float, Field(gt=0)] | None, Form(
+            description="mm per depth unit (default: camera's, else 1); a number or a file part holding one")] = None,
+        base_from_gripper: Annotated[UploadFile | str | None, Form(
+            description="eye-in-hand cells: robot pose at capture, JSON list of 16 numbers row-major, mm; text or "
+            "a file part")] = None,
     ):
         t0 = time.perf_counter()
         for name, up in (("image", image), ("depth", depth)):
@@ -293,6 +331,9 @@ def create_app(service: PoseService, settings: ServeSettings = ServeSettings(), 
             ct = (up.content_type or "").split(";")[0].strip().lower()
             if ct not in IMAGE_TYPES and ct not in ("", "application/octet-stream"):
                 raise RequestError(f"{name}: content type {ct!r} is not image/png or image/jpeg", 415)
+        camera = await form_text(camera, "camera")
+        depth_scale = await form_positive_float(depth_scale, "depth_scale")
+        base_from_gripper = await form_text(base_from_gripper, "base_from_gripper")
         img_bytes = await image.read()
         depth_bytes = await depth.read() if depth is not None else None
         ticket = request.scope.get("state", {}).get("ticket")
