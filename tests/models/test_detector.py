@@ -98,3 +98,44 @@ def test_detector_output_shapes(attention):
     assert out["heatmap"].shape == (1, 3, 24, 32)
     assert out["size"].shape == out["offset"].shape == (1, 2, 24, 32)
     assert out["keypoints"].shape == (1, 18, 24, 32)
+
+
+def test_training_targets_decode_to_the_gt_visible_boxes_and_keypoints(tmp_path):
+    """Without augmentation the crop is the image scaled by input_scale about its centre: decoding the targets gives
+    the GT visible boxes (of mask_visib, as continuous edges) and the projected keypoints in camera pixels."""
+    from partpose.data.bop import BopDataset
+    from partpose.data.catalog import Catalog
+    from partpose.geometry.camera import project_points
+    from partpose.train.data import AugmentConfig
+    from partpose.train.detect_data import DetectTrainSet
+    from partpose.train.fixture import make_fixture
+
+    root = make_fixture(tmp_path / "fx", n_images=1, width=320, height=240)
+    cat = Catalog.from_dir(root / "models")
+    kps = {o: np.asarray(cat[o].keypoints) for o in cat.obj_ids}
+    cfg = DetectorConfig(pretrained=False, input_scale=0.5, crop_size=(160, 120), num_keypoints=9)
+    ds = DetectTrainSet(root, cat.obj_ids, kps, cfg, augment=AugmentConfig(enabled=False), mosaic_p=0.0)
+    s = ds[0]
+    hw = (120 // 4, 160 // 4)
+    dets = decode(_perfect_outputs(s, cfg, hw), cfg, top_k=1, min_score=0.5)[0]
+    bop = BopDataset(root, "train_synth")
+    cam = bop.camera(0, 0)
+    import cv2
+
+    gts = {}
+    for g in bop.gt(0, 0):
+        ys, xs = np.nonzero(cv2.imread(str(bop.mask_path(0, 0, g.gt_index)), cv2.IMREAD_GRAYSCALE) > 127)
+        if len(xs):
+            gts[g.obj_id] = (g, [xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5])
+    assert len(dets) == len(gts) > 0
+    shift = np.array([320 / 2 - (160 / 2 - 0.5) / 0.5, 240 / 2 - (120 / 2 - 0.5) / 0.5])  # crop -> camera offset
+    errs = []
+    for d in dets:
+        g, box = gts[cat.obj_ids[d.channel]]
+        got = np.asarray(d.box_xyxy) + np.tile(shift, 2)  # decode gives crop px / s; + the crop's offset
+        # edges of the half-resolution instance map: within one network pixel (2 camera px) of the full-res box
+        np.testing.assert_allclose(got, box, atol=2.0)
+        errs += list(got - box)
+        uv = project_points(kps[g.obj_id], g.cam_from_obj, cam)
+        np.testing.assert_allclose(np.asarray(d.keypoints_xy) + shift, uv, atol=1e-3)
+    assert abs(np.mean(errs)) < 0.5  # no half-pixel convention bias (edges vs first-pixel indices)

@@ -100,7 +100,7 @@ class DetectTrainSet(KeypointTrainSet):
             ys, xs = np.nonzero(inst == k + 1)
             if len(xs) < MIN_VISIBLE_PX:
                 continue
-            boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
+            boxes.append([xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5])  # edges; centres at ints
             keep_cls.append(cls[k])
             keep_kps.append(kps[k])
         st = self.cfg.out_stride
