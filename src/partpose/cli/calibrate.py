@@ -60,11 +60,11 @@ def main_handeye(config: HandEyeConfig) -> int:
     write_json_atomic(config.out, d)
     con = Console()
     t = Table(title=f"hand-eye {res.setup}: {res.x_name} ({res.method}, {res.seconds:.1f} s)")
-    for c in ("image", "corners", "reproj px", "loop mm", "loop deg", "outlier"):
+    for c in ("image", "corners", "reproj px", "loop px", "loop mm", "loop deg", "outlier"):
         t.add_column(c)
     for p in res.per_image:
-        t.add_row(p["image"], str(p["n_corners"]), f"{p['reproj_rms_px']:.3f}", f"{p['residual_mm']:.3f}",
-                  f"{p['residual_deg']:.4f}", "yes" if p["outlier"] else "")
+        t.add_row(p["image"], str(p["n_corners"]), f"{p['reproj_rms_px']:.3f}", f"{p['loop_px']:.3f}",
+                  f"{p['residual_mm']:.3f}", f"{p['residual_deg']:.4f}", "yes" if p["outlier"] else "")
     con.print(t)
     for s in res.skipped:
         con.print(f"skipped {s['image']}: {s['reason']}")
