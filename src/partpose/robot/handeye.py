@@ -8,10 +8,11 @@ Unknowns (both solved, mm):
   per view ``cam_from_board_i = X^-1 @ base_from_gripper_i @ Y``.
 
 This is the loop ``A_i Y = X B_i`` of seed 004 (Eq. 4-5). Seed 004 minimises the loop-closure difference; we
-start from the best OpenCV solution (``calibrateHandEye`` all methods, ``calibrateRobotWorldHandEye`` both
-methods) and refine X and Y jointly on the corner reprojection error of all views (robust Huber loss, 1 px),
-which weighs each view by what the camera actually measured. Views whose RMS reprojection error is far above
-the others are flagged as outliers and the refinement is repeated without them.
+take the OpenCV solutions (``calibrateHandEye`` all methods, ``calibrateRobotWorldHandEye`` both methods) and
+Park on minimal 3-view sets as hypotheses, keep the one with the least median loop error in px (LMedS), and
+refine X and Y jointly on the corner reprojection error (robust Huber loss, 1 px), which weighs each view by
+what the camera actually measured. Views with a wrong robot pose reading are found by a forward search (each
+view judged by a fit it is not part of) and left out (``solve``; docs/robot.md has the numbers).
 """
 
 from __future__ import annotations
