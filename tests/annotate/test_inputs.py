@@ -72,7 +72,7 @@ def test_board_dictionary_does_not_match_the_images(seq_copy, models_dir, tmp_pa
 
 def test_board_squares_do_not_match_the_images(seq_copy, models_dir, tmp_path):
     b = json.loads((seq_copy / "board.json").read_text())
-    b["squares_x"], b["squares_y"] = 10, 14
+    b["squares_x"], b["squares_y"] = b["squares_y"], b["squares_x"]  # transposed: another marker layout
     (seq_copy / "board.json").write_text(json.dumps(b))
     _fails(seq_copy, models_dir, tmp_path, r"board.json: .*(does not match the images|not found)")
 
@@ -95,6 +95,7 @@ def test_missing_files_and_unknown_part(seq_copy, models_dir, tmp_path):
         load_sequence(seq_copy)
     shutil.rmtree(seq_copy / "depth")
     _fails(seq_copy, models_dir, tmp_path, r"no model for obj_id 99", ids=(1, 99))
+    _fails(seq_copy, models_dir, tmp_path, r"each part once", ids=(1, 1))
     (seq_copy / "board.json").unlink()
     with pytest.raises(InputError, match=r"board.json: board file not found"):
         load_sequence(seq_copy)

@@ -47,11 +47,12 @@ def expected_board(board, camera, cam_from_world, board_img=None):
     """(H, W) float expected grey image of the board and (H, W) bool region where it is known."""
     from partpose.robot.synthetic import render_board_view
 
+    board_img = board.image(10.0) if board_img is None else board_img
     grey = render_board_view(board, camera, cam_from_world, supersample=2, image_noise=0.0, background=0,
                              _board_img=board_img).astype(np.float32)
     # the known region: board + its one-square white border (render_board_view pads it), from a flat render
     region = render_board_view(board, camera, cam_from_world, supersample=1, image_noise=0.0, background=0,
-                               _board_img=np.full_like(board_img, 255) if board_img is not None else None) > 128
+                               _board_img=np.full_like(board_img, 255)) > 128
     return grey, region
 
 

@@ -127,7 +127,7 @@ def estimate_poses(dets: list[Detection], names: list[str], board: BoardSpec, ca
     _require(frames, cfg, "after the corner count")
     offsets = np.zeros((len(board.corners_mm), 3))
     cost = {}
-    for _round in range(2):
+    for _round in range(3):  # adjust, drop outlier frames, adjust again
         keep = [i for i, f in enumerate(frames) if not f.dropped]
         poses, offsets, cost = bundle_adjust([dets[i] for i in keep], [frames[i].cam_from_world for i in keep],
                                              board, camera, cfg)

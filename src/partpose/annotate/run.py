@@ -76,6 +76,8 @@ def annotate(sequence_dir, models_dir, obj_ids, out, settings: AnnotateSettings 
     obj_ids = [int(o) for o in obj_ids]
     if not obj_ids:
         raise InputError("--obj-ids: give at least one object id")
+    if len(set(obj_ids)) != len(obj_ids):
+        raise InputError(f"--obj-ids: each part once (one instance per object), got {obj_ids}")
     for o in obj_ids:
         if o not in catalog:
             raise InputError(f"{models_dir}: no model for obj_id {o} (it has {catalog.obj_ids})")

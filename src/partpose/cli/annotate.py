@@ -38,6 +38,7 @@ class ExampleConfig:
     height: int = arg(480, help="image height (px)")
     obj_ids: str = arg("1,5,6", help="LM-O parts placed on the board (examples/lmo_mini/models)")
     depth: bool = arg(True, help="write depth/ (with the synth sensor noise model)")
+    models: Path | None = arg(None, help="models folder holding the --obj-ids (default: examples/lmo_mini/models)")
 
 
 def parse_ids(text: str | None, flag: str = "--obj-ids") -> list[int]:
@@ -81,6 +82,8 @@ def main(config: Config) -> int:
 
 
 def main_example(config: ExampleConfig) -> int:
+    from dataclasses import replace
+
     from partpose.annotate.example import ExampleConfig as Ex
     from partpose.annotate.example import make_example, write_example
     from partpose.annotate.writer import check_out, staged
@@ -88,13 +91,15 @@ def main_example(config: ExampleConfig) -> int:
     ids = parse_ids(config.obj_ids)
     cfg = Ex(n_frames=config.frames, width=config.width, height=config.height,
              f_px=600.0 * config.width / 640.0, obj_ids=tuple(ids), depth=config.depth)
+    if config.models is not None:
+        cfg = replace(cfg, models_dir=config.models)
     check_out(config.out)
     seq = make_example(cfg, seed=config.seed)
     with staged(config.out) as tmp:
         write_example(seq, tmp, cfg.depth_scale)
     o = config.out
     print(f"wrote {config.frames} frames of parts {ids} on a board to {o} (truth in {o}/truth/); try:\n"
-          f"  partpose annotate --sequence {o} --models examples/lmo_mini/models --obj-ids {config.obj_ids} "
+          f"  partpose annotate --sequence {o} --models {cfg.models_dir} --obj-ids {config.obj_ids} "
           f"--out {o}_bop\n  partpose eval {o}_bop {o}/truth/results.csv --out {o}_eval")
     return 0
 
@@ -109,6 +114,8 @@ def _runner(cls, fn):
 def add_subcommands(parser: argparse.ArgumentParser) -> None:
     """The bare form (``partpose annotate --sequence ...``) and ``partpose annotate example --out DIR``."""
     parser.description = HELP
+    parser.usage = ("partpose annotate --sequence DIR --models DIR --obj-ids 1,5 --out DATASET [options]\n"
+                    "       partpose annotate example --out DIR [--seed S] [options]")
     add_dataclass_arguments(parser, Config)
     parser.set_defaults(_run=_runner(Config, main))
     sub = parser.add_subparsers(dest="subverb", metavar="SUBVERB", required=False)
