@@ -38,24 +38,31 @@ def _reprojection_png(path: Path, frames) -> None:
 
 
 def _scene_png(path: Path, points, world_from_obj, catalog) -> None:
+    """Top and side views of the scene; points above the board coloured by their distance to the nearest
+    registered CAD surface point (a right registration leaves no part point far from its model)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from scipy.spatial import cKDTree
 
     rng = np.random.default_rng(0)
-    p = points[rng.choice(len(points), min(len(points), 40000), replace=False)] if len(points) else points
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    p = points[rng.choice(len(points), min(len(points), 60000), replace=False)] if len(points) else points
+    cad = np.concatenate([P.apply(catalog[o].sample_points(20000, seed=0)) for o, P in world_from_obj.items()])
+    d, _ = cKDTree(cad).query(p)
+    above = p[:, 2] < -2.0
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5))
+    sc = None
     for ax, (a, b, name) in zip(axes, ((0, 1, "top (x, y)"), (0, 2, "side (x, z; z into the board)"))):
-        ax.scatter(p[:, a], p[:, b], s=0.2, c="#888888")
-        for k, (o, P) in enumerate(world_from_obj.items()):
-            m = P.apply(catalog[o].sample_points(3000, seed=0))
-            ax.scatter(m[:, a], m[:, b], s=0.3, color=np.array(COLORS[k % len(COLORS)]) / 255, label=f"obj {o}")
+        ax.scatter(p[~above, a], p[~above, b], s=0.2, c="#bbbbbb")
+        sc = ax.scatter(p[above, a], p[above, b], s=0.5, c=d[above], cmap="turbo", vmin=0.0, vmax=5.0)
+        for o, P in world_from_obj.items():
+            c = P.apply(catalog[o].vertices.mean(axis=0)[None])[0]
+            ax.annotate(f"obj {o}", (c[a], c[b]), color="black", fontsize=9, ha="center")
         ax.set_aspect("equal")
         ax.set_title(name)
-        ax.legend(markerscale=20, loc="upper right")
-    fig.suptitle("fused scene (grey) with the registered CAD models (colour), board frame, mm")
-    fig.tight_layout()
+    fig.colorbar(sc, ax=axes, label="distance to the registered CAD (mm)", shrink=0.8)
+    fig.suptitle("fused scene (board frame, mm): grey = board, colour = distance of the part points to the CAD")
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
