@@ -38,3 +38,27 @@ def test_bare_form_runs_and_reports_bad_ids(small_dir, models_dir, tmp_path, cap
                "--out", str(tmp_path / "o")])
     assert rc == 2 and "nope: sequence folder not found" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_bare_form_drops_a_frame_without_board_and_reports_it(small_dir, models_dir, tmp_path, capsys):
+    import shutil
+
+    import cv2
+    import numpy as np
+
+    from partpose.data.bop import BopDataset
+
+    seq = tmp_path / "seq"
+    shutil.copytree(small_dir, seq)
+    cv2.imwrite(str(seq / "rgb" / "000005.png"), np.full((240, 320, 3), 90, np.uint8))
+    out = tmp_path / "bop"
+    rc = main(["annotate", "--sequence", str(seq), "--models", str(models_dir), "--obj-ids", "1", "--out", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "dropped 000005: only 0 board corners found (needs 6)" in printed and "7 of 8 frames kept" in printed
+    assert BopDataset(out).image_ids(1) == [0, 1, 2, 3, 4, 6, 7]
+    meta = json.loads((out / "annotate.json").read_text())
+    assert meta["frames"][5]["dropped"].startswith("only 0 board corners") and not meta["frames"][4]["dropped"]
+    report = (out / "report" / "report.md").read_text()
+    assert "| 000005 | 5 | 0 | - | - |  | only 0 board corners found (needs 6) |" in report
+    assert report.count("| 0000") == 8
