@@ -80,3 +80,28 @@ def test_board_never_found_names_the_board_file():
     grey = [np.full((480, 640), 128, np.uint8)] * 3
     with pytest.raises(InputError, match="board.json: the board is not found in any frame"):
         estimate_poses([empty] * 3, ["a", "b", "c"], EXAMPLE_BOARD, CAM, PoseConfig(), grey, "seq/board.json")
+
+
+def test_board_correction_absorbs_a_bowed_print():
+    """A print bowed by 1.5 mm: the rigid board leaves reprojection above the 0.2 px noise floor (0.28 px per
+    corner) and tilts the cameras; the adjusted board corrections bring both down."""
+    rng = np.random.default_rng(0)
+    views = _views(20, rng)
+    X = EXAMPLE_BOARD.corners_mm
+    w = EXAMPLE_BOARD.size_mm[0]
+    bowed = X + np.outer(-1.5 * (1 - (2 * X[:, 0] / w - 1) ** 2), [0, 0, 1])
+    dets = []
+    for v in views:
+        uv = project(v.apply(bowed), CAM.K)
+        ids = np.flatnonzero((uv[:, 0] > 0) & (uv[:, 0] < 639) & (uv[:, 1] > 0) & (uv[:, 1] < 479))
+        dets.append(Detection(ids, uv[ids] + rng.normal(0, 0.2, (len(ids), 2)), X[ids]))
+    names = [str(i) for i in range(20)]
+    rigid = estimate_poses(dets, names, EXAMPLE_BOARD, CAM, PoseConfig(refine_board=False))
+    adj = estimate_poses(dets, names, EXAMPLE_BOARD, CAM, PoseConfig(refine_board=True))
+    assert adj.ba_cost["final_rms_px"] < 0.3 < rigid.ba_cost["final_rms_px"]
+
+    def mean_deg(r):
+        return np.mean([board_centre_error(r.frames[i].cam_from_world, views[i], EXAMPLE_BOARD)[1] for i in r.kept])
+
+    assert mean_deg(adj) < 0.8 * mean_deg(rigid)
+    assert np.abs(rigid.board_offsets_mm).max() == 0.0 < np.abs(adj.board_offsets_mm).max()
