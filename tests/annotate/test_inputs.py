@@ -108,3 +108,16 @@ def test_existing_output_is_not_overwritten(small_dir, models_dir, tmp_path):
     with pytest.raises(InputError, match="already exists and is not empty"):
         annotate(small_dir, models_dir, [1, 6], out, quiet=True)
     assert (out / "keep.txt").read_text() == "x"
+
+
+def test_models_in_metres(small_dir, models_dir, tmp_path):
+    import open3d as o3d
+
+    m = o3d.io.read_triangle_mesh(str(models_dir / "obj_000001.ply"))
+    m.scale(0.001, center=(0, 0, 0))
+    (tmp_path / "models_m").mkdir()
+    o3d.io.write_triangle_mesh(str(tmp_path / "models_m" / "obj_000001.ply"), m)
+    out = tmp_path / "out"
+    with pytest.raises(InputError, match=r"obj_000001.ply: diameter 0.1\d* mm is implausibly small .* must be in mm"):
+        annotate(small_dir, tmp_path / "models_m", [1], out, quiet=True)
+    assert not out.exists()

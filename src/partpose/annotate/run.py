@@ -81,7 +81,11 @@ def annotate(sequence_dir, models_dir, obj_ids, out, settings: AnnotateSettings 
     for o in obj_ids:
         if o not in catalog:
             raise InputError(f"{models_dir}: no model for obj_id {o} (it has {catalog.obj_ids})")
-        check_units(catalog[o].diameter, "mm", name=f"{models_dir}: obj_id {o}")
+        try:
+            check_units(catalog[o].diameter, "mm", name=f"{models_dir}: obj_id {o}")
+        except InputError as e:  # the dataset's models/ are copies of these files: they must be mm (BOP)
+            raise InputError(f"{str(e).split(' It looks like')[0]} The models must be in mm (BOP): scale the "
+                             "model files by 1000 if they are in metres.") from None
     pairs = read_pairs(pairs_path) if pairs_path is not None else None
     t["load"] = time.perf_counter() - t0
     n = len(seq)
