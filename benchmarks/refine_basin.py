@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     ap.add_argument("--flips", action="store_true")
     ap.add_argument("--no-rgb", action="store_true", help="with --depth: refine on depth alone")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--config", type=str, default="{}", help='RefineConfig overrides as JSON, e.g. {"reg_rot": 1e4}')
+    ap.add_argument("--config", type=str, default="{}", help='RefineConfig overrides as JSON, e.g. {"reg_rot": 1e4, "lines": {"alpha": 0.45}}')
     ap.add_argument("--out", type=Path, default=None, help="folder for basin.json + basin.png")
     a = ap.parse_args(argv)
 
@@ -95,6 +95,10 @@ def main(argv=None) -> int:
     cat = Catalog.from_dir(ds.models_dir)
     ecat = Catalog.from_dir(ds.models_eval_dir) if ds.models_eval_dir.is_dir() else cat
     over = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.config).items()}
+    if isinstance(over.get("lines"), dict):
+        from partpose.estimators.contour import LineConfig
+
+        over["lines"] = LineConfig(**over["lines"])
     refiner = RegionRefiner(RefineConfig(flips=a.flips, **over), log=lambda m: print(m, file=sys.stderr))
     verifier = PoseVerifier()
     conf_err = []  # (confidence, MSSD / d) of the verifier's pick
@@ -152,6 +156,14 @@ def main(argv=None) -> int:
               "recall_mssd_0.3d": float(np.sum(acc & (ce[:, 1] < 0.3)) / max(np.sum(ce[:, 1] < 0.3), 1)),
               "right_median": float(np.median(right)) if len(right) else None,
               "wrong_median": float(np.median(wrong)) if len(wrong) else None}
+    # precision / recall if the threshold were another (the RGB-only calibration comes from renders)
+    vstats["sweep"] = [{"threshold": float(t), "returned": int(np.sum(ce[:, 0] >= t)),
+                        "precision_mssd_0.3d": float(np.mean(ce[ce[:, 0] >= t, 1] < 0.3)) if np.any(ce[:, 0] >= t) else None,
+                        "recall_mssd_0.3d": float(np.sum((ce[:, 0] >= t) & (ce[:, 1] < 0.3)) / max(np.sum(ce[:, 1] < 0.3), 1))}
+                       for t in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)]
+    for sw in vstats["sweep"]:
+        print(f"  threshold {sw['threshold']:.1f}: returned {sw['returned']}, precision {sw['precision_mssd_0.3d']}, "
+              f"recall {sw['recall_mssd_0.3d']:.3f}")
     print(f"verifier (all levels, its pick): threshold {thr:.2f}, returned {vstats['returned']}/{len(ce)}, precision "
           f"(MSSD < 0.3 d) {vstats['precision_mssd_0.3d']}, recall {vstats['recall_mssd_0.3d']:.3f}; median "
           f"confidence right (< 0.1 d) {vstats['right_median']}, wrong (> 0.3 d) {vstats['wrong_median']}")
@@ -163,7 +175,7 @@ def main(argv=None) -> int:
 
         a.out.mkdir(parents=True, exist_ok=True)
         (a.out / "basin.json").write_text(json.dumps({"depth": a.depth, "images": len(ims), "table": table,
-                                                      "verifier": vstats,
+                                                      "verifier": vstats, "config": json.loads(a.config),
                                                       "ms_per_hypothesis": 1000 * t_ref / max(n_ref, 1)}, indent=1))
         fig, axs = plt.subplots(1, 4, figsize=(16, 3.4))
         x = np.arange(len(levels))

@@ -88,6 +88,23 @@ def test_rgb_refinement_reduces_the_error(scene):
     assert add_mm(cat, p) < 0.5 * add_mm(cat, start)
 
 
+@pytest.mark.parametrize("factor", [0.97, 1.03])
+def test_rgb_refinement_recovers_the_distance(scene, factor):
+    """RGB only, the start 3 % (21 mm) off along the viewing ray: the silhouette's size gives the distance back
+    (the old regularisation along the ray, 1 / mm^2 and 3 fine steps, left 10-14 mm)."""
+    cat, rgb, _ = scene
+    ref = RegionRefiner(RefineConfig(viewpoints=VIEWS))
+    vm = ref.viewpoint_model(cat, OBJ)
+    centre = GT.apply(vm.centre[None].astype(np.float64))[0]
+    ray = centre / np.linalg.norm(centre)
+    start = Pose(GT.R, GT.t + (factor - 1.0) * centre)
+    p = refined(ref.refine(Observation(rgb, CAM), cat, one(start)))
+    along_mm = float((p.apply(vm.centre[None].astype(np.float64))[0] - centre) @ ray)
+    assert abs((factor - 1.0) * np.linalg.norm(centre)) > 20
+    assert abs(along_mm) < 5.0
+    assert add_mm(cat, p) < 5.0
+
+
 def test_verifier_prefers_the_true_pose(scene):
     cat, rgb, depth = scene
     ver = PoseVerifier(VerifyConfig(viewpoints=VIEWS))

@@ -41,12 +41,15 @@ class RefineConfig:
     radius shrinks with the scale: ``depth_radius_frac_d[k]`` x the diameter."""
 
     scales_px: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
-    iterations: tuple[int, ...] = (4, 4, 4, 3)
-    lines: LineConfig = field(default_factory=LineConfig)
+    iterations: tuple[int, ...] = (4, 4, 4, 10)  # the distance converges slowly: more steps at the finest scale
+    lines: LineConfig = field(default_factory=lambda: LineConfig(alpha=0.36))  # SRT3D's amplitude: less confident
+    # per-line distributions (0.45: basin 15 deg / 20 mm / 3 % ADD(-S) 0.1 d 0.31 vs 0.37 on 10 LM-O images)
     damping: float = 0.5  # Levenberg-Marquardt: H + damping diag(H), each direction damped by its own information
     reg_rot: float = 1e4
     reg_trans_mm: float = 1.0
-    huber_px: float = 4.0  # robust region residual (occluders, clutter)
+    reg_ray_mm: float | None = 0.1  # Tikhonov along the viewing ray (None: reg_trans_mm); weaker: the contour's
+    # information about the distance is ~100x smaller than across the ray, 1 / mm^2 froze it (3 % start: 7 % fixed)
+    huber_px: float = 1.5  # robust region residual x the scale (occluders, clutter; 4: 0.25 vs 0.31 on 10 images)
     use_depth: bool = True
     depth_sigma_mm: float = 2.0  # weight of the depth term relative to the region term (1 px^2 variance)
     depth_radius_frac_d: tuple[float, ...] = (0.15, 0.08, 0.04, 0.03)
@@ -129,7 +132,8 @@ class RegionRefiner:
                 H, b = T.T @ H @ T, T.T @ b
                 H += np.diag(np.diag(H)) * c.damping
                 H[:3, :3] += np.eye(3) * c.reg_rot
-                H[3:, 3:] += np.eye(3) * c.reg_trans_mm
+                H[3:, 3:] += np.diag([c.reg_trans_mm, c.reg_trans_mm,
+                                      c.reg_trans_mm if c.reg_ray_mm is None else c.reg_ray_mm])
                 try:
                     delta = T @ np.linalg.solve(H, b)
                 except np.linalg.LinAlgError:
