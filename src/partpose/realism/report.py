@@ -50,10 +50,10 @@ def ablation_rows(runs: list[Path], synthetic: list[np.ndarray], real: list[np.n
 
 
 def markdown(rows: list[dict], note: str = "") -> str:
-    out = ["| image set | n | PSNR dB vs real | SSIM vs real | KID to real (x1e3, +- std) | PSNR / SSIM vs own input |"
+    out = ["| image set | n | PSNR dB vs real | SSIM vs real | KID to real (+- std over subsets) | PSNR / SSIM vs own input |"
            " steps | train s |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         inp = f"{r['psnr_to_input_db']:.2f} / {r['ssim_to_input']:.3f}" if "psnr_to_input_db" in r else ""
-        out.append(f"| {r['name']} | {r['n']} | {r['psnr_db']:.2f} | {r['ssim']:.3f} | {1e3 * r['kid']:.2f} +- "
-                   f"{1e3 * r['kid_std']:.2f} | {inp} | {r.get('steps', '')} | {r.get('train_s', '')} |")
+        out.append(f"| {r['name']} | {r['n']} | {r['psnr_db']:.2f} | {r['ssim']:.3f} | {r['kid']:.3g} +- "
+                   f"{r['kid_std']:.2g} | {inp} | {r.get('steps', '')} | {r.get('train_s', '')} |")
     return "\n".join(out) + ("\n\n" + note if note else "") + "\n"
