@@ -29,7 +29,8 @@ def read_curve(run_dir) -> dict:
                 continue
             dev[int(r["images_seen"])] = {k: r[k] for k in ("images_seen", "add01_mean", "add01_per_object", "add_0.3d",
                                                               "add_0.5d", "proj2d_5px", "proj2d_20px", "proj2d_50px",
-                                                              "detected") if k in r}
+                                                              "detected", "det_recall", "ap50", "kp_sigma_px",
+                                                              "det_per_object") if k in r}
         elif r.get("kind") == "train":
             tr[int(r["images_seen"])] = {k: v for k, v in r.items() if k not in ("kind", "step", "time")}
     return {"dev": [dev[k] for k in sorted(dev)], "train": [tr[k] for k in sorted(tr)]}
@@ -58,7 +59,7 @@ def plot(curve: dict, path, title: str = "") -> None:
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
     d = curve["dev"]
     ax[0].plot([r["images_seen"] for r in d], [r["add01_mean"] for r in d], "o-", label="ADD(-S) 0.1d")
-    for k in ("add_0.3d", "proj2d_20px", "proj2d_50px"):
+    for k in ("add_0.3d", "proj2d_20px", "proj2d_50px", "det_recall", "ap50"):  # det_*: the part detector
         pts = [(r["images_seen"], r[k]) for r in d if k in r]
         if pts:
             ax[0].plot(*zip(*pts), ".--", label=k)
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default="")
     a = ap.parse_args(argv)
     c = read_curve(a.run)
-    extra = ("add_0.3d", "proj2d_20px", "proj2d_50px", "detected")
+    extra = ("add_0.3d", "proj2d_20px", "proj2d_50px", "detected", "det_recall", "ap50", "kp_sigma_px")
     print(f"{'images':>8} {'ADD(-S)0.1d':>12} " + " ".join(f"{k:>11}" for k in extra) + "  per object ADD(-S) 0.1d")
     for r in c["dev"]:
         per = " ".join(f"{k}:{v:.2f}" for k, v in r["add01_per_object"].items())

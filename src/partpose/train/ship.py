@@ -56,7 +56,28 @@ DENSE_RECIPE = {
              "inference come from the shipped keypoint model's instance masks.",
 }
 
-RECIPES = {"keypoint": RECIPE, "dense": DENSE_RECIPE}
+DETECTOR_RECIPE = {
+    "data": [
+        "partpose synth --models examples/lmo_mini/models --out /work/data/det_flying --images 1600 --seed 21 "
+        "--scene flying --workers 2",
+        "partpose synth --models examples/lmo_mini/models --out /work/data/det_paste --images 1500 --seed 22 "
+        "--scene paste --paste-bank 48 --parts-per-scene 8 --workers 2",
+        "/work/data/det_union/train_synth/00000{0..3}: symlinks to det_flying/00000{0,1} and det_paste/00000{0,1}; "
+        "models -> examples/lmo_mini/models (the 8 LM-O parts)",
+    ],
+    "train": "partpose train --data /work/data/det_union --out /work/runs/det_lmo --config det_lite0 "
+             "--max-images 30000 --batch-size 8 --workers 1 --threads 1 --dev-data ../shared/data/lmo "
+             "--dev-every-images 3000 --crops-per-image 1 --ckpt-every-s 240 --no-progress",
+    "schedule_history": [
+        "0-400 images: --max-images 30000 (machine loaded by 3 other jobs: 2.5-3.5 img/s)",
+        "400-1360: --max-images 20000 (resumed from last.pt; training process given scheduler priority)",
+        "1360-end: --max-images 30000 (5.5 img/s)",
+    ],
+    "notes": "renders only (no real images); the 40 LM-O test images are used for the dev curve only (box recall, "
+             "AP50, ADD(-S) of yolo-keypoints). 2-core CPU box, one thread.",
+}
+
+RECIPES = {"keypoint": RECIPE, "dense": DENSE_RECIPE, "detector": DETECTOR_RECIPE}
 
 
 def ship(run, weights_name: str = "weights_last.pt", name: str = "keypointnet_lmo", recipe: dict = RECIPE) -> Path:
@@ -70,8 +91,10 @@ def ship(run, weights_name: str = "weights_last.pt", name: str = "keypointnet_lm
     shutil.copyfile(run / weights_name, dst)
     payload = torch.load(dst, map_location="cpu", weights_only=False)
     curve = read_curve(run)
-    meta = {"weights": dst.name, "source": str(run / weights_name), "preset": payload["config"]["name"],
-            "obj_ids": payload["obj_ids"], "images_seen": payload["extra"].get("images_seen"),
+    extra = payload.get("extra", payload)  # the detector keeps its extras at the top level
+    meta = {"weights": dst.name, "source": str(run / weights_name),
+            "preset": payload["config"].get("name", extra.get("preset")),
+            "obj_ids": payload["obj_ids"], "images_seen": extra.get("images_seen"),
             "size_bytes": dst.stat().st_size, "recipe": recipe, "learning_curve_dev_add01": curve["dev"],
             "train_loss_smoothed": smooth_train(curve["train"], 2000)}
     (ASSETS / f"{name}.json").write_text(json.dumps(meta, indent=1))
