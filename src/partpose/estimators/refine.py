@@ -36,8 +36,8 @@ from partpose.render.viewpoints import SparseViewpointModel, ViewpointCache, Vie
 @dataclass(frozen=True)
 class RefineConfig:
     """Coarse to fine: ``iterations[k]`` Gauss-Newton steps with line step ``scales_px[k]``. Each step is damped
-    Levenberg-Marquardt style (``damping`` x diag(H)) plus small Tikhonov terms ``reg_rot`` (per rad^2) and
-    ``reg_trans_mm`` (per mm^2). The depth term's correspondence
+    Levenberg-Marquardt style (``damping`` x diag(H)) plus small Tikhonov terms ``reg_rot`` (per rad^2),
+    ``reg_trans_mm`` (per mm^2, across the viewing ray) and ``reg_ray_mm`` (along it). The depth term's correspondence
     radius shrinks with the scale: ``depth_radius_frac_d[k]`` x the diameter."""
 
     scales_px: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
@@ -47,8 +47,10 @@ class RefineConfig:
     damping: float = 0.5  # Levenberg-Marquardt: H + damping diag(H), each direction damped by its own information
     reg_rot: float = 1e4
     reg_trans_mm: float = 1.0
-    reg_ray_mm: float | None = 0.1  # Tikhonov along the viewing ray (None: reg_trans_mm); weaker: the contour's
-    # information about the distance is ~100x smaller than across the ray, 1 / mm^2 froze it (3 % start: 7 % fixed)
+    reg_ray_mm: float | None = 0.1  # Tikhonov along the viewing ray (None: reg_trans_mm); weaker: the contour
+    # hardly measures the distance, 1 / mm^2 froze it (LM-O, 3 % start: 7 % corrected). LM-O basin ADD(-S) 0.1 d at
+    # 5 deg/5 mm/1 % and 15 deg/20 mm/3 %, 10 images: 1.0: 0.79 / 0.19, 0.3: 0.76 / 0.32, 0.1: 0.69 / 0.43
+    # (docs/refine.md)
     huber_px: float = 1.5  # robust region residual x the scale (occluders, clutter; 4: 0.25 vs 0.31 on 10 images)
     use_depth: bool = True
     depth_sigma_mm: float = 2.0  # weight of the depth term relative to the region term (1 px^2 variance)
