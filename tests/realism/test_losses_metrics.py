@@ -96,3 +96,27 @@ def test_kid_unbiased_near_zero_for_same_distribution_and_positive_for_shift():
     assert min(vals) < 0 < max(vals)
     far = kid(rng.normal(size=(60, 8)), rng.normal(size=(50, 8)) + 1.0, subsets=10, subset_size=40)[0]
     assert far > 10 * np.std(vals)
+
+
+def _impulse_centroid_offset(g, h=64, c=20):
+    """Centroid of the response to a 2x2 block centred at (2c + 0.5, 2c + 0.5) px, minus that centre, with every
+    conv an averaging kernel: a centred architecture gives ~0 (only the borders pull)."""
+    for m in g.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.constant_(m.weight, 1.0 / (m.in_channels * m.kernel_size[0] * m.kernel_size[1]))
+            nn.init.zeros_(m.bias)
+    g.eval()
+    x = torch.full((1, 3, h, h), -1.0)
+    x[..., 2 * c:2 * c + 2, 2 * c:2 * c + 2] = 1.0
+    with torch.no_grad():
+        d = (g(x) - g(torch.full_like(x, -1.0))).abs().sum(1)[0]
+    ys, xs = torch.meshgrid(torch.arange(h).float(), torch.arange(h).float(), indexing="ij")
+    return float((d * xs).sum() / d.sum()) - (2 * c + 0.5), float((d * ys).sum() / d.sum()) - (2 * c + 0.5)
+
+
+def test_generator_does_not_shift_content():
+    # a 3x3 stride-2 encoder with nearest upsampling moved content by 1.4 px in x and y (measured); labels would
+    # no longer fit the translated image
+    for att in (False, True):
+        dx, dy = _impulse_centroid_offset(ResnetGenerator(ngf=8, blocks=1, attention=att))
+        assert abs(dx) < 0.15 and abs(dy) < 0.15

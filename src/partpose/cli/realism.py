@@ -97,17 +97,21 @@ def main_apply(config: ApplyConfig) -> int:
 def main_report(config: ReportConfig) -> int:
     import torch
 
-    from partpose.data.io import write_json_atomic, write_text_atomic
+    from partpose.data.io import read_image, write_json_atomic, write_text_atomic
     from partpose.realism.patches import read_all, real_image_paths, subset, synthetic_image_paths
     from partpose.realism.report import ablation_rows, markdown
 
     torch.set_num_threads(config.threads)
-    synth = read_all(subset(synthetic_image_paths(config.synthetic), config.images, config.seed))
+    paths = subset(synthetic_image_paths(config.synthetic), config.images, config.seed)
+    synth = read_all(paths)
+    masks = [[read_image(m, "gray") > 127 for m in sorted((p.parent.parent / "mask_visib").glob(f"{p.stem}_*.png"))]
+             for p in paths]
     real = read_all(real_image_paths(config.real))
-    rows = ablation_rows(list(config.runs), synth, real)
+    rows = ablation_rows(list(config.runs), synth, real, masks)
     note = (f"{len(synth)} synthetic images of {config.synthetic} (seed {config.seed}), {len(real)} real images of "
             f"{config.real}. PSNR/SSIM: image i vs real image i mod {len(real)} (unpaired). KID: unbiased "
-            f"polynomial-kernel MMD^2 on EfficientNet-Lite0 features. " + REAL_NOTE)
+            f"polynomial-kernel MMD^2 on EfficientNet-Lite0 features. Shift: phase correlation input vs output; "
+            f"mask-edge kept: edge strength on visible-mask boundaries after / before translation. " + REAL_NOTE)
     md = markdown(rows, note)
     write_text_atomic(config.out, md)
     write_json_atomic(Path(config.out).with_suffix(".json"), {"rows": rows, "note": note})

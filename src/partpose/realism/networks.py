@@ -72,7 +72,7 @@ class ResBlock(nn.Module):
 
 
 class ResnetGenerator(nn.Module):
-    """c7s1-ngf, d2ngf, d4ngf, ``blocks`` x R4ngf, [hybrid attention], u2ngf, ungf, c7s1-3, tanh.
+    """c7s1-ngf, d2ngf, d4ngf (4x4 stride 2), ``blocks`` x R4ngf, [hybrid attention], u2ngf, ungf, c7s1-3, tanh.
     Upsampling is nearest + 3x3 conv (no transposed-conv checkerboard). (B,3,H,W) -> (B,3,H,W)."""
 
     def __init__(self, ngf: int = 32, blocks: int = 3, attention: bool = False):
@@ -81,7 +81,9 @@ class ResnetGenerator(nn.Module):
                                    nn.ReLU(inplace=True)]
         ch = ngf
         for _ in range(2):
-            layers += [nn.Conv2d(ch, ch * 2, 3, stride=2, padding=1), nn.InstanceNorm2d(ch * 2), nn.ReLU(inplace=True)]
+            # k4 s2 p1: output i is centred on input 2i + 0.5, where nearest x2 upsampling puts it back (k3 s2 p1
+            # would centre on 2i: a built-in half-pixel shift per level that moves content against the labels)
+            layers += [nn.Conv2d(ch, ch * 2, 4, stride=2, padding=1), nn.InstanceNorm2d(ch * 2), nn.ReLU(inplace=True)]
             ch *= 2
         layers += [ResBlock(ch) for _ in range(blocks)]
         if attention:
