@@ -17,8 +17,11 @@ from partpose.realism.translate import apply_dataset, geometry_check, translate_
 def _tiny_bop(root: Path) -> Path:
     """2 scenes, 2 images each (one png, one jpg, odd sizes), masks, depth, labels, a model file."""
     rng = np.random.default_rng(0)
-    (root / "models").mkdir(parents=True)
-    (root / "models" / "models_info.json").write_text('{"1": {"diameter": 10.0}}')
+    shared = root.parent / "shared_models"  # models/ as a symlink, as the paste datasets have it
+    shared.mkdir(parents=True)
+    (shared / "models_info.json").write_text('{"1": {"diameter": 10.0}}')
+    root.mkdir(parents=True)
+    (root / "models").symlink_to(shared, target_is_directory=True)
     for scene, (h, w) in ((0, (50, 70)), (1, (64, 64))):
         sd = root / "train_synth" / f"{scene:06d}"
         gt, cam, info = {}, {}, {}
@@ -45,8 +48,10 @@ def test_apply_keeps_labels_byte_identical_and_sizes(tmp_path):
     init_weights(g)
     out = tmp_path / "out"
     rep = apply_dataset(g.eval(), data, out, progress=False)
-    src = sorted(p.relative_to(data) for p in data.rglob("*") if p.is_file())
-    assert len(src) == 2 * (2 * 4 + 3) + 1 and rep["images_translated"] == 4
+    src = sorted(p.relative_to(data) for p in data.rglob("*") if p.is_file())  # rglob does not enter models/
+    assert len(src) == 2 * (2 * 4 + 3) and rep["images_translated"] == 4
+    assert (out / "models").is_symlink() and rep["symlinks_kept"] == ["models"]
+    src.append(Path("models") / "models_info.json")
     for rel in src:
         a, b = data / rel, out / rel
         assert b.is_file(), rel

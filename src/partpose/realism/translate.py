@@ -69,6 +69,19 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copy2(src, dst)
 
 
+def _walk(root: Path) -> tuple[list[Path], list[Path]]:
+    """(regular files, symlinks) under ``root``, sorted; symlinked folders are not entered."""
+    files, links = [], []
+    for d, dirs, names in os.walk(root):
+        for n in dirs + names:
+            p = Path(d) / n
+            if p.is_symlink():
+                links.append(p)
+            elif n in names:
+                files.append(p)
+    return sorted(files), sorted(links)
+
+
 def _is_rgb(rel: Path) -> bool:
     return len(rel.parts) >= 2 and rel.parts[-2] == "rgb" and rel.suffix.lower() in IMAGE_EXTS
 
@@ -85,7 +98,7 @@ def apply_dataset(generator, data: Path, out: Path, scenes: list[int] | None = N
         raise InputError(f"{out}: output must not be inside the input dataset")
     if out.exists() and any(out.iterdir()):
         raise InputError(f"{out}: exists and is not empty")
-    files = sorted(p for p in data.rglob("*") if p.is_file())
+    files, links = _walk(data)
 
     def keep(rel: Path) -> bool:  # <split>/<scene>/... filtered by --scenes; everything else kept
         if scenes is None or len(rel.parts) < 3 or not rel.parts[1].isdigit():
@@ -96,6 +109,11 @@ def apply_dataset(generator, data: Path, out: Path, scenes: list[int] | None = N
     rgb = [p for p in files if _is_rgb(p.relative_to(data))]
     if not rgb:
         raise InputError(f"{data}: no <split>/<scene>/rgb images to translate")
+    for p in links:  # e.g. models -> a shared models folder: the same link (to its resolved target)
+        if keep(p.relative_to(data)):
+            dst = out / p.relative_to(data)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            dst.symlink_to(p.resolve(), target_is_directory=p.is_dir())
     for p in files:
         if not _is_rgb(p.relative_to(data)):
             _link_or_copy(p, out / p.relative_to(data))
@@ -112,6 +130,7 @@ def apply_dataset(generator, data: Path, out: Path, scenes: list[int] | None = N
     eb = np.array([c["edge_ratio_before"] for c in checks])
     ea = np.array([c["edge_ratio_after"] for c in checks])
     report = {"source": str(data), "images_translated": len(rgb), "files_linked_or_copied": len(files) - len(rgb),
+              "symlinks_kept": [str(p.relative_to(data)) for p in links],
               "shift_px_median": float(np.median(shift)), "shift_px_max": float(shift.max()),
               "edge_ratio_before_mean": float(np.nanmean(eb)) if np.isfinite(eb).any() else None,
               "edge_ratio_after_mean": float(np.nanmean(ea)) if np.isfinite(ea).any() else None}
