@@ -175,3 +175,19 @@ def test_dense_occlusion_losses_switch_on_after_half(fixture_root):
         assert (float(late["mi2d"]) > 0 and float(late["mc3d"]) > 0) == expect_on
         extra = float((late["loss"] - early["loss"]).detach())
         assert extra == pytest.approx(float(late["mi2d"] + late["mc3d"]) if expect_on else 0.0, rel=1e-5, abs=1e-6)
+
+
+def test_detector_trains_and_continues_from_exported_weights(fixture_root, tmp_path):
+    """The detector preset trains two steps; a new run started from its exported weights begins with exactly them."""
+    from partpose.models.detector import load_detector_weights
+    from partpose.train.loop import TrainConfig, train
+
+    cfg = dict(data=fixture_root, preset="det_lite0", batch_size=2, max_images=4, num_workers=0, dev_every_images=0,
+               progress=False, warmup_images=1, crops_per_image=1, overrides={"pretrained": False})
+    res = train(TrainConfig(out=tmp_path / "a", **cfg))
+    assert res["step"] == 2 and np.isfinite(res["last"]["loss"])
+    first = load_detector_weights(tmp_path / "a" / "weights_last.pt")
+    train(TrainConfig(out=tmp_path / "b", **{**cfg, "max_images": 0}, init_weights=tmp_path / "a" / "weights_last.pt"))
+    again = load_detector_weights(tmp_path / "b" / "weights_last.pt")
+    sa, sb = first.state_dict(), again.state_dict()
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)

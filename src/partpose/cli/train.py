@@ -38,6 +38,8 @@ class Config:
     seed: int = arg(0, help="random seed")
     limit_images: int = arg(0, help="train on the first N images only, fixed list (equal-budget comparisons)")
     progress: bool = arg(True, help="show a progress bar")
+    init_weights: Path | None = arg(None, help="start from exported weights (e.g. src/partpose/assets/weights/"
+                                    "detector_lmo.pt) in a new --out: the schedule restarts, the optimiser is fresh")
 
 
 def main(config: Config) -> int:
@@ -67,7 +69,7 @@ def main(config: Config) -> int:
                             ckpt_every_s=config.ckpt_every_s, dev_data=config.dev_data,
                             dev_every_images=config.dev_every_images, device=config.device, seed=config.seed,
                             overrides=overrides, limit_items=config.limit_images, progress=config.progress,
-                            crops_per_image=config.crops_per_image))
+                            crops_per_image=config.crops_per_image, init_weights=config.init_weights))
     import os
 
     if int(os.environ.get("RANK", "0")) != 0:

@@ -41,6 +41,7 @@ class TrainConfig:
     progress: bool = True
     limit_items: int = 0  # use only the first N training images (tests)
     crops_per_image: int = 2  # consecutive crops from one decoded image (amortises decoding on CPU)
+    init_weights: Path | None = None  # exported weights (e.g. the shipped ones) to start from; no optimiser state
 
 
 def _dist_info():
@@ -106,9 +107,19 @@ def train(cfg: TrainConfig) -> dict:
             raise InputError(f"{ckpt_path}: a {state.get('family', 'keypoint')} checkpoint, not {task.family} "
                              f"({cfg.preset}); use another --out")
         task.restore(state)
-    model = task.build_model(resumed=state is not None)
+    model = task.build_model(resumed=state is not None or cfg.init_weights is not None)
     if state is not None:
         model.load_state_dict(state["model"])
+    elif cfg.init_weights is not None:  # continue a shipped model in a new run (a warm restart of the schedule)
+        blob = torch.load(cfg.init_weights, map_location="cpu", weights_only=False)
+        sd = blob.get("state_dict") if isinstance(blob, dict) else None
+        if sd is None or blob.get("obj_ids") != obj_ids:
+            raise InputError(f"{cfg.init_weights}: not exported weights of a {task.family} network for objects "
+                             f"{obj_ids}")
+        try:
+            model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()})
+        except RuntimeError as e:
+            raise InputError(f"{cfg.init_weights}: does not fit the {cfg.preset} network ({str(e)[:200]})") from None
     model = model.to(device)
     if device.type == "cpu":
         model = model.to(memory_format=torch.channels_last)
