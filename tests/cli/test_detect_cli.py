@@ -84,3 +84,15 @@ def test_bad_input_is_one_clear_line(args, msg, tmp_path, capsys):
     assert cli(["detect", *args]) == 2
     err = capsys.readouterr().err
     assert msg in err and "Traceback" not in err
+
+
+def test_shipped_detector_loads_and_finds_parts_on_the_bundled_frame(tmp_path):
+    """The default weights (no --weights) load, know the 8 LM-O parts and report boxes inside the image."""
+    rc = cli(["detect", "--image", str(LMO_MINI / "test" / "000002" / "rgb" / "000003.png"), "--out",
+              str(tmp_path / "o"), "--models", str(LMO_MINI / "models")])
+    assert rc == 0
+    recs = json.loads((tmp_path / "o" / "detections.json").read_text())
+    assert len(recs) >= 4 and {r["category_id"] for r in recs} <= {1, 5, 6, 8, 9, 10, 11, 12}
+    for r in recs:
+        x, y, w, h = r["bbox"]
+        assert 0 <= x and 0 <= y and x + w <= 640.5 and y + h <= 480.5 and w > 0 and h > 0

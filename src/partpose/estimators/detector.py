@@ -29,13 +29,12 @@ class DetectorStageConfig:
     pnp_reproj_px: float = 12.0
 
 
-DEFAULT_DETECTOR_WEIGHTS = "detector_lmo.pt"
+DEFAULT_DETECTOR_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "weights" / "detector_lmo.pt"
 
 
 def default_weights_path() -> Path:
-    from importlib.resources import files
-
-    return Path(str(files("partpose.assets").joinpath("weights", DEFAULT_DETECTOR_WEIGHTS)))
+    """The shipped LM-O detector (``docs/detect.md``)."""
+    return DEFAULT_DETECTOR_WEIGHTS
 
 
 def network_input(rgb: np.ndarray, input_scale: float) -> np.ndarray:
