@@ -8,7 +8,7 @@ import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
-from partpose.cli.config import add_dataclass_arguments, arg, config_from_namespace
+from partpose.cli.config import add_dataclass_arguments, add_subverbs, arg, runner
 
 HELP = "Label a board sequence (rgb/, depth/, camera.json, board.json) as a BOP dataset; 'example' writes one."
 
@@ -104,22 +104,12 @@ def main_example(config: ExampleConfig) -> int:
     return 0
 
 
-def _runner(cls, fn):
-    def run(ns):
-        return fn(config_from_namespace(cls, ns))
-
-    return run
-
-
 def add_subcommands(parser: argparse.ArgumentParser) -> None:
     """The bare form (``partpose annotate --sequence ...``) and ``partpose annotate example --out DIR``."""
     parser.description = HELP
     parser.usage = ("partpose annotate --sequence DIR --models DIR --obj-ids 1,5 --out DATASET [options]\n"
                     "       partpose annotate example --out DIR [--seed S] [options]")
     add_dataclass_arguments(parser, Config)
-    parser.set_defaults(_run=_runner(Config, main))
-    sub = parser.add_subparsers(dest="subverb", metavar="SUBVERB", required=False)
-    p = sub.add_parser("example", help="write a rendered sequence with its truth", description=(
-        "Render a board sequence of LM-O parts (truth in OUT/truth/)"))
-    add_dataclass_arguments(p, ExampleConfig)
-    p.set_defaults(_run=_runner(ExampleConfig, main_example))
+    parser.set_defaults(_run=runner(Config, main))
+    add_subverbs(parser, [("example", ExampleConfig, main_example, "write a rendered board sequence of LM-O parts "
+                           "with its truth (in OUT/truth/)")], required=False)

@@ -6,7 +6,7 @@ import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
-from partpose.cli.config import add_dataclass_arguments, arg, config_from_namespace
+from partpose.cli.config import add_subverbs, arg
 
 HELP = "Calibrate the robot cell: hand-eye (eye-in-hand / eye-to-hand), camera intrinsics, example data."
 
@@ -129,20 +129,9 @@ def main_example(config: ExampleConfig) -> int:
     return 0
 
 
-def _runner(cls, fn):
-    def run(ns):
-        return fn(config_from_namespace(cls, ns))
-
-    return run
-
-
 def add_subcommands(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="subverb", metavar="SUBVERB", required=True)
-    for name, cls, fn, help_ in (
+    add_subverbs(parser, (
         ("handeye", HandEyeConfig, main_handeye, "hand-eye calibration from ChArUco images and robot poses"),
         ("intrinsics", IntrinsicsConfig, main_intrinsics, "camera intrinsics from ChArUco images"),
         ("example", ExampleConfig, main_example, "write a synthetic calibration set with known answer"),
-    ):
-        p = sub.add_parser(name, help=help_, description=help_)
-        add_dataclass_arguments(p, cls)
-        p.set_defaults(_run=_runner(cls, fn))
+    ))

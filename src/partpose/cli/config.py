@@ -144,3 +144,23 @@ def config_from_namespace(cls, ns: argparse.Namespace):
         elif tp is Path:
             vals[k] = Path(v)
     return cls(**vals)
+
+
+def runner(cls, fn):
+    """An argparse ``_run`` callback: the namespace -> ``cls`` config -> ``fn(config)``."""
+
+    def run(ns):
+        return fn(config_from_namespace(cls, ns))
+
+    return run
+
+
+def add_subverbs(parser: argparse.ArgumentParser, subverbs, required: bool = True):
+    """Sub-verbs ``(name, Config class, main, help)`` of a verb (``partpose calibrate handeye`` ...), each with its
+    dataclass arguments. -> the subparsers action."""
+    sub = parser.add_subparsers(dest="subverb", metavar="SUBVERB", required=required)
+    for name, cls, fn, help_ in subverbs:
+        p = sub.add_parser(name, help=help_, description=help_)
+        add_dataclass_arguments(p, cls)
+        p.set_defaults(_run=runner(cls, fn))
+    return sub

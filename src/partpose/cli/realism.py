@@ -7,7 +7,7 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-from partpose.cli.config import add_dataclass_arguments, arg, config_from_namespace
+from partpose.cli.config import add_subverbs, arg
 
 HELP = "Sim-to-real translation of renders (CycleGAN + gradient loss + hybrid attention): train, apply, report."
 PRESET_NAMES = ["cyclegan", "cyclegan+grad", "cyclegan+attn", "seed000"]
@@ -119,20 +119,9 @@ def main_report(config: ReportConfig) -> int:
     return 0
 
 
-def _runner(cls, fn):
-    def run(ns):
-        return fn(config_from_namespace(cls, ns))
-
-    return run
-
-
 def add_subcommands(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="subverb", metavar="SUBVERB", required=True)
-    for name, cls, fn, help_ in (
+    add_subverbs(parser, (
         ("train", TrainConfig, main_train, "train an unpaired renders -> real translation on patches (resumable)"),
         ("apply", ApplyConfig, main_apply, "write a BOP dataset with translated images, labels untouched"),
         ("report", ReportConfig, main_report, "PSNR / SSIM / KID of renders, translated renders and real images"),
-    ):
-        p = sub.add_parser(name, help=help_, description=help_)
-        add_dataclass_arguments(p, cls)
-        p.set_defaults(_run=_runner(cls, fn))
+    ))
