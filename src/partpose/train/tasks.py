@@ -19,10 +19,14 @@ class KeypointTask:
                                                   for k, v in overrides.items()})
         self.keypoints = {oid: np.asarray(catalog[oid].keypoints, dtype=np.float64) for oid in catalog.obj_ids}
 
-    def restore(self, state: dict) -> None:
+    @staticmethod
+    def _config_from_dict(d: dict):
         from partpose.models.pvnet import KeypointNetConfig
 
-        self.mcfg = KeypointNetConfig.from_dict(state["config"])
+        return KeypointNetConfig.from_dict(d)
+
+    def restore(self, state: dict) -> None:
+        self.mcfg = self._config_from_dict(state["config"])
         self.keypoints = {int(k): np.asarray(v) for k, v in state["keypoints"].items()}
 
     def state(self) -> dict:
@@ -147,9 +151,10 @@ def all_presets() -> list[str]:
     return [*PRESETS, *DENSE_PRESETS, *DETECTOR_PRESETS]
 
 
-class DetectTask:
-    """The keypoint detector (seed 000, ``models/detector.py``). Dev evaluation: recall of the visible GT boxes
-    (visib_fract >= 0.1, IoU >= 0.5, top box per part and image) and AP50 on the dev images."""
+class DetectTask(KeypointTask):
+    """The keypoint detector (seed 000, ``models/detector.py``): the keypoint task's state, restore and forward
+    with its own network, data, losses and export. Dev evaluation: recall of the visible GT boxes (visib_fract >=
+    0.1, IoU >= 0.5, top box per part and image) and AP50 on the dev images."""
 
     family = "detector"
 
@@ -163,14 +168,11 @@ class DetectTask:
         self.mcfg = self.mcfg.replace(num_keypoints=len(next(iter(self.keypoints.values()))))
         self.mosaic_p = mosaic_p
 
-    def restore(self, state: dict) -> None:
+    @staticmethod
+    def _config_from_dict(d: dict):
         from partpose.models.detector import DetectorConfig
 
-        self.mcfg = DetectorConfig.from_dict(state["config"])
-        self.keypoints = {int(k): np.asarray(v) for k, v in state["keypoints"].items()}
-
-    def state(self) -> dict:
-        return {"config": self.mcfg.to_dict(), "keypoints": {k: v.tolist() for k, v in self.keypoints.items()}}
+        return DetectorConfig.from_dict(d)
 
     def build_model(self, resumed: bool):
         from partpose.models.detector import KeypointDetector
@@ -182,14 +184,6 @@ class DetectTask:
 
         return DetectTrainSet(data, self.catalog.obj_ids, self.keypoints, self.mcfg, split=split, augment=augment,
                               seed=seed, items=items, mosaic_p=self.mosaic_p)
-
-    def forward(self, model, batch, device):
-        import torch
-
-        x = batch["image"].to(device, non_blocking=True).float()
-        if device.type == "cpu":
-            x = x.contiguous(memory_format=torch.channels_last)
-        return model(x)
 
     def losses(self, model, out, batch, device, progress: float) -> dict:
         from partpose.models.detector_head import detector_losses
