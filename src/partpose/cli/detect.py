@@ -107,48 +107,22 @@ def _camera_for(rgb):
 
 
 def _dataset(config: Config, stage) -> int:
-    from tqdm import tqdm
-
-    from partpose.data.bop import BopDataset
-    from partpose.data.catalog import Catalog
     from partpose.data.io import write_json_atomic
     from partpose.errors import InputError
-    from partpose.estimators.base import Observation
-    from partpose.eval.detection import DetBox, GtBox, average_precision, top_box_recall
+    from partpose.train.deveval import detection_scores
 
-    root = config.dataset
-    if not (root / config.split).is_dir():
-        raise InputError(f"{root / config.split}: split folder not found")
-    ds = BopDataset(root, config.split)
-    catalog = Catalog.from_dir(config.models or ds.models_dir)
-    if (root / "test_targets_bop19.json").exists():
-        images = sorted({(t.scene_id, t.im_id) for t in ds.targets()})
-    else:
-        images = [(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)]
-    if not images:
-        raise InputError(f"{root / config.split}: no images")
-    recs, dets, gts, times = [], [], [], []
-    for sid, im in tqdm(images, desc="detect", unit="img"):
-        obs = Observation(ds.rgb(sid, im), ds.camera(sid, im))
-        t0 = time.perf_counter()
-        found = stage.detect(obs, catalog)
-        dt = time.perf_counter() - t0
-        times.append(dt)
-        recs += _records(found, sid, im, dt)
-        dets += [DetBox(sid, im, r["category_id"], tuple(r["bbox"]), r["score"]) for r in recs[-len(found):]] \
-            if found else []
-        if (ds.scene_dir(sid) / "scene_gt_info.json").exists():
-            for g, info in zip(ds.gt(sid, im), ds.gt_info(sid, im), strict=True):
-                gts.append(GtBox(sid, im, g.obj_id, tuple(float(v) for v in info["bbox_visib"]),
-                                 float(info["visib_fract"])))
+    if not (config.dataset / config.split).is_dir():
+        raise InputError(f"{config.dataset / config.split}: split folder not found")
+    per_image: list = []
+    res = detection_scores(stage, config.dataset, config.split, models=config.models, records=per_image,
+                           progress=True)
+    recs = [r for sid, im, found, dt in per_image for r in _records(found, sid, im, dt)]
     config.out.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(config.out, recs)
-    print(f"{len(recs)} detections on {len(images)} images ({1000 * sum(times) / len(times):.0f} ms per image); "
-          f"wrote {config.out}")
-    if gts:
-        rec = top_box_recall(dets, gts)
-        ap = average_precision(dets, gts)
+    ms = 1000 * sum(dt for *_, dt in per_image) / len(per_image)
+    print(f"{len(recs)} detections on {len(per_image)} images ({ms:.0f} ms per image); wrote {config.out}")
+    if res["n_gt"]:
         print(f"recall of the visible GT boxes (visib_fract >= 0.1, IoU >= 0.5, top box per part): "
-              f"{rec['recall']:.3f} of {rec['n_gt']}; AP50 {ap['ap']:.3f}")
-        print("per part: " + ", ".join(f"{o}: {r:.2f}" for o, r in rec["per_object"].items()))
+              f"{res['recall']:.3f} of {res['n_gt']}; AP50 {res['ap50']:.3f}")
+        print("per part: " + ", ".join(f"{o}: {r:.2f}" for o, r in res["per_object"].items()))
     return 0

@@ -98,30 +98,45 @@ def proj2d_error(pose_est: Pose, pose_gt: Pose, pts: np.ndarray, camera) -> floa
                                 axis=1).mean())
 
 
-def detection_scores(detector, root, split: str = "test", max_images: int = 0, top_k_ap: int = 100) -> dict:
-    """A ``base.Detector`` over a BOP split's target images: top-box recall of the visible GT boxes (visib_fract >=
-    0.1, IoU >= 0.5), AP50 (COCO definition, ``eval.detection``) and seed 000's keypoint error sigma (Eq. 9: mean
-    pixel distance of the top detection's keypoints to the GT keypoint projections, over detected instances with
-    IoU >= 0.5), when the detections carry ``extras['keypoints_2d']``."""
+def detection_scores(detector, root, split: str = "test", max_images: int = 0, models=None,
+                     records: list | None = None, progress: bool = False) -> dict:
+    """A ``base.Detector`` over a BOP split's target images (all images without a targets file): top-box recall
+    of the visible GT boxes (visib_fract >= 0.1, IoU >= 0.5), AP50 (COCO definition, ``eval.detection``) and seed
+    000's keypoint error sigma (Eq. 9: mean pixel distance of the top detection's keypoints to the GT keypoint
+    projections, over detected instances with IoU >= 0.5) when the detections carry ``extras['keypoints_2d']``.
+    Scenes without ``scene_gt_info.json`` are detected but not scored. ``records``: a list that receives
+    ``(scene_id, im_id, detections, seconds)`` per image; ``models``: the models folder (default: the dataset's)."""
+    import time
+
+    from tqdm import tqdm
+
     from partpose.data.bop import BopDataset
     from partpose.data.catalog import Catalog
+    from partpose.errors import InputError
     from partpose.estimators.base import Observation
     from partpose.eval.detection import DetBox, GtBox, average_precision, iou_xywh, top_box_recall
     from partpose.geometry.camera import project_points
 
     ds = BopDataset(root, split)
-    catalog = Catalog.from_dir(ds.models_dir)
+    catalog = Catalog.from_dir(models or ds.models_dir)
     images = sorted({(t.scene_id, t.im_id) for t in ds.targets()}) if (ds.root / "test_targets_bop19.json").exists() \
         else [(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)]
     if max_images:
         images = images[:max_images]
+    if not images:
+        raise InputError(f"{ds.split_dir}: no images")
     dets, gts, kp_err = [], [], []
-    for sid, im in images:
+    for sid, im in tqdm(images, desc="detect", unit="img", disable=not progress):
         obs = Observation(ds.rgb(sid, im), ds.camera(sid, im))
+        t0 = time.perf_counter()
         found = detector.detect(obs, catalog)
+        if records is not None:
+            records.append((sid, im, found, time.perf_counter() - t0))
         for d in found:
             x, y, w, h = d.box_xywh
             dets.append(DetBox(sid, im, d.obj_id, (x + 0.5, y + 0.5, w, h), d.score))  # -> BOP first-pixel boxes
+        if not (ds.scene_dir(sid) / "scene_gt_info.json").exists():
+            continue
         for g, info in zip(ds.gt(sid, im), ds.gt_info(sid, im), strict=True):
             gb = GtBox(sid, im, g.obj_id, tuple(float(v) for v in info["bbox_visib"]), float(info["visib_fract"]))
             gts.append(gb)
