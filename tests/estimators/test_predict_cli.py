@@ -2,16 +2,18 @@
 registration preset through the CLI (known answer on rendered RGB-D), --min-score, bad input."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 from pipeline_cases import write_depth_dataset
 
+from partpose.errors import InputError
 from partpose.train.fixture import make_fixture
 
 POSE_KEYS = {"obj_id", "score", "confident", "cam_from_obj", "R", "t_mm", "source", "extras"}
 DOC_KEYS = {"image", "depth", "camera", "method", "models", "min_score", "confidence_threshold", "time_s", "timings_s",
-            "poses"}
+            "poses", "dropped"}
 
 
 @pytest.fixture(scope="module")
@@ -133,8 +135,9 @@ def test_predict_dataset_registration_csv_rows_are_right(rgbd, tmp_path):
 
 @pytest.mark.parametrize("method", ["rgb-keypoint", "rgb-dense"])
 def test_predict_dataset_rgb_csv_rows(tiny_weights, tmp_path, method):
-    """Untrained weights: the rows must still be valid BOP rows of the targets, in front of the camera, and the
-    same as predicting the images one by one (the runner and --image agree)."""
+    """Untrained weights find (meaningless) instances whose poses miss the image: the rows must be valid BOP rows of
+    the targets inside the working range -- here none -- and each image predicted alone returns the same poses
+    and lists every refused hypothesis with its reason (the runner and --image agree)."""
     from partpose.cli.main import main
     from partpose.data.results import read_results_csv
 
@@ -145,17 +148,60 @@ def test_predict_dataset_rgb_csv_rows(tiny_weights, tmp_path, method):
     assert main(["predict", "--dataset", str(root), "--out", str(out), *args]) == 0
     assert out.read_text().splitlines()[0] == "scene_id,im_id,obj_id,score,R,t,time"
     rows = read_results_csv(out)
-    assert rows, "no rows: the untrained fixture network found nothing"
     for r in rows:
-        assert r.obj_id in (1, 2) and 0 <= r.score <= 1 and np.isfinite(r.cam_from_obj.t).all()
+        assert r.obj_id in (1, 2) and 0 <= r.score <= 1 and 100 <= r.cam_from_obj.t[2] <= 3000
         assert np.allclose(r.cam_from_obj.R @ r.cam_from_obj.R.T, np.eye(3), atol=1e-5)
-    one = tmp_path / "one"
-    img = root / "test" / "000000" / "rgb" / f"{rows[0].im_id:06d}.png"
-    assert main(["predict", "--image", str(img), "--camera", str(root / "camera.json"), "--out", str(one),
-                 *args]) == 0
-    doc = json.loads((one / "poses.json").read_text())
-    mine = sorted((r.obj_id, round(r.score, 5)) for r in rows if r.im_id == rows[0].im_id)
-    assert sorted((p["obj_id"], round(p["score"], 5)) for p in doc["poses"]) == mine
+    seen = 0
+    for im_id in (0, 1):
+        one = tmp_path / f"one{im_id}"
+        img = root / "test" / "000000" / "rgb" / f"{im_id:06d}.png"
+        assert main(["predict", "--image", str(img), "--camera", str(root / "camera.json"), "--out", str(one),
+                     *args]) == 0
+        doc = json.loads((one / "poses.json").read_text())
+        mine = sorted((r.obj_id, round(r.score, 5)) for r in rows if r.im_id == im_id)
+        assert sorted((p["obj_id"], round(p["score"], 5)) for p in doc["poses"]) == mine
+        far = [d for d in doc["dropped"] if d["source"] == "working-range"]
+        assert all("working range" in d["reason"] or "misses the image" in d["reason"] for d in far)
+        seen += len(doc["poses"]) + len(far)
+    assert seen > 0, "the fixture network (class head forced to object 1) found nothing"
+
+
+def test_working_range_drops_far_and_outside_poses_with_reasons():
+    """The gate every pipeline ends with: a pose 177 m away, one behind the camera and one projecting beside the
+    image are refused with their reasons; a pose at 1 m in front of the camera, and one whose centre is just off
+    the image but whose part reaches into it, pass."""
+    from partpose.data.catalog import Catalog
+    from partpose.estimators.base import Observation, PoseEstimates
+    from partpose.estimators.pipeline import WorkingRange
+    from partpose.geometry.camera import Camera
+    from partpose.geometry.pose import Pose
+
+    cat = Catalog.from_dir(Path(__file__).resolve().parents[2] / "examples" / "lmo_mini" / "models")
+    oid = cat.obj_ids[0]
+    m = cat[oid]
+    c_obj = m.bbox_corners.mean(axis=0)
+    cam = Camera(np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]]), 640, 480)
+    obs = Observation(np.zeros((480, 640, 3), np.uint8), cam)
+
+    def at(centre_cam):  # identity rotation, the model's box centre at ``centre_cam`` (mm)
+        return Pose(np.eye(3), np.asarray(centre_cam, float) - c_obj)
+
+    r_px_1m = 600.0 * 0.5 * m.diameter / 1000.0
+    x_edge = (640 - 320 + 0.8 * r_px_1m) / 600.0 * 1000.0  # centre beyond the right border, sphere still inside
+    x_out = (640 - 320 + 1.2 * r_px_1m) / 600.0 * 1000.0
+    est = PoseEstimates()
+    for p in (at([0, 0, 1000]), at([0, 0, 177000]), at([0, 0, -500]), at([x_out, 0, 1000]), at([x_edge, 0, 1000])):
+        est.append(oid, p, 0.5, {"source": "test"})
+    got = WorkingRange().apply(obs, cat, est)
+    assert [round(float(p.t[0] + c_obj[0]), 3) for p in got.poses] == [0.0, round(x_edge, 3)]
+    reasons = [h.extras["reason"] for h in got.dropped]
+    assert len(reasons) == 3
+    assert "177000 mm outside the working range 100-3000" in reasons[0] and "-500 mm" in reasons[1]
+    assert "misses the image" in reasons[2]
+    wide = WorkingRange(0, 1e6).apply(obs, cat, PoseEstimates([at([0, 0, 177000])], [oid], [0.5], [{}]))
+    assert len(wide) == 1
+    with pytest.raises(InputError, match="min < max"):
+        WorkingRange(3000, 100)
 
 
 def test_predict_bad_input_is_one_line_error(tmp_path, capsys):

@@ -54,6 +54,10 @@ class Config:
                                   "the verifier's calibrated threshold for the +refine presets, 0 for the others; "
                                   "--min-score 0 keeps every pose, e.g. for BOP scoring)")
     threads: int = arg(1, help="CPU threads of torch and OpenCV (1 is fastest on a busy 2-core machine)")
+    working_range_mm: tuple[float, float] = arg((100.0, 3000.0), metavar=("MIN", "MAX"),
+                                                help="the camera's working range: poses whose object centre is "
+                                                "nearer or farther (mm) are never returned, with or without a "
+                                                "verifier; so are poses that project outside the image")
 
 
 def method_name(config: Config, has_depth: bool) -> str:
@@ -69,7 +73,10 @@ def make_estimator(name: str, config: Config, catalog):
     from partpose.errors import InputError
     from partpose.estimators.pipeline import make_pipeline
 
+    from partpose.estimators.pipeline import WorkingRange
+
     over = {}
+    wr = WorkingRange(*(float(v) for v in config.working_range_mm))
     if config.detector_weights is not None:
         over["detector_weights"] = config.detector_weights
     if config.dense_pose != "patch":
@@ -81,7 +88,8 @@ def make_estimator(name: str, config: Config, catalog):
 
         over["voting"] = VotingConfig(pnp=config.pnp)
     try:
-        return make_pipeline(name, catalog, weights=config.weights, threads=max(int(config.threads), 1), **over)
+        return make_pipeline(name, catalog, weights=config.weights, threads=max(int(config.threads), 1),
+                             working_range=wr, **over)
     except TypeError as e:
         opts = ", ".join(f"--{k.replace('_', '-')}" for k in over) or "--weights"
         raise InputError(f"--method {name} does not take {opts} ({e})") from None
@@ -193,7 +201,9 @@ def poses_document(est, *, image, depth, camera, method: str, time_s: float, mod
     (the verifier's threshold; null without a verifier), ``time_s``, ``timings_s`` (per stage), ``poses``: best
     first, each ``obj_id``, ``score``, ``confident`` (score >= confidence_threshold; null without a verifier),
     ``cam_from_obj`` (16 numbers row-major, mm), ``R`` (9, row-major), ``t_mm`` (3), ``source`` and ``extras`` (the
-    stage's details, JSON types only). ``partpose grasp`` refuses poses below ``confidence_threshold``."""
+    stage's details, JSON types only); ``dropped``: the hypotheses a stage refused and why (each ``obj_id``,
+    ``t_mm``, ``source``, ``reason``: outside the working range or the image, no contour, a better hypothesis...).
+    ``partpose grasp`` refuses poses below ``confidence_threshold``."""
     order = sorted(range(len(est)), key=lambda i: -est.scores[i])
     poses = []
     for i in order:
@@ -205,7 +215,9 @@ def poses_document(est, *, image, depth, camera, method: str, time_s: float, mod
     return {"image": str(image), "depth": None if depth is None else str(depth), "camera": camera.to_dict(),
             "method": method, "models": None if models is None else str(models), "min_score": float(min_score),
             "confidence_threshold": threshold, "time_s": float(time_s),
-            "timings_s": {k: float(v) for k, v in est.timings.items()}, "poses": poses}
+            "timings_s": {k: float(v) for k, v in est.timings.items()}, "poses": poses,
+            "dropped": [{"obj_id": int(h.obj_id), "t_mm": [float(v) for v in h.cam_from_obj.t],
+                         "source": str(h.source), "reason": str(h.extras.get("reason", ""))} for h in est.dropped]}
 
 
 def draw_overlay(image, est, camera, catalog):
@@ -340,5 +352,9 @@ def main(config: Config) -> int:
     write_json_atomic(out / "poses.json", doc)
     write_image_atomic(out / "overlay.png", draw_overlay(obs.image, res, obs.camera, catalog))
     print_table(doc, n_below=len(everything) - len(res))
+    far = [d for d in doc["dropped"] if d["source"] == "working-range"]
+    if far:
+        print(f"  {len(far)} pose(s) never returned: " + "; ".join(f"obj {d['obj_id']} {d['reason']}" for d in far[:4])
+              + (" ..." if len(far) > 4 else ""))
     print(f"wrote {out / 'poses.json'} and {out / 'overlay.png'}")
     return 0

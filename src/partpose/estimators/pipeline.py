@@ -15,21 +15,75 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from partpose.errors import InputError
-from partpose.estimators.base import Detection2D, Detector, Observation, PoseEstimates, PoseEstimator, Refiner, Verifier
+from partpose.estimators.base import (Detection2D, Detector, Observation, PoseEstimates, PoseEstimator, PoseHypothesis,
+                                      Refiner, Verifier)
 
 #: Stage timings every pipeline reports in ``PoseEstimates.timings`` (seconds; 0.0 for an absent stage). The coarse
 #: stage's own timings follow as ``coarse.<name>``.
 STAGES = ("detect", "coarse", "refine", "verify", "total")
 
 
+@dataclass(frozen=True)
+class WorkingRange:
+    """The last gate of every pipeline, verified or not: a pose whose object centre is nearer than ``min_depth_mm``
+    or farther than ``max_depth_mm`` from the camera (along its optical axis), or whose bounding sphere (the model's
+    box centre, radius half the diameter) projects entirely outside the image, is never returned; it moves to
+    ``PoseEstimates.dropped`` with ``extras['reason']``. A network's pose 177 m away is not an answer, confident or
+    not."""
+
+    min_depth_mm: float = 100.0
+    max_depth_mm: float = 3000.0
+
+    def __post_init__(self):
+        if not (0 <= self.min_depth_mm < self.max_depth_mm):
+            raise InputError(f"working range: need 0 <= min < max depth, got {self.min_depth_mm:g}-"
+                             f"{self.max_depth_mm:g} mm")
+
+    def reason(self, observation: Observation, catalog, obj_id: int, cam_from_obj) -> str | None:
+        """Why ``cam_from_obj`` (mm) of ``obj_id`` cannot be returned, or None."""
+        centre_obj, radius = np.zeros(3), 0.0
+        if catalog is not None and obj_id in catalog:
+            m = catalog[obj_id]
+            centre_obj = m.bbox_corners.mean(axis=0)
+            radius = 0.5 * m.diameter
+        c = cam_from_obj.R @ centre_obj + cam_from_obj.t
+        if not np.all(np.isfinite(c)):
+            return "pose is not finite"
+        if not (self.min_depth_mm <= c[2] <= self.max_depth_mm):
+            return (f"distance {c[2]:.0f} mm outside the working range {self.min_depth_mm:g}-{self.max_depth_mm:g} "
+                    "mm")
+        cam = observation.camera
+        uv = cam.K[:2, :2] @ (c[:2] / c[2]) + cam.K[:2, 2]
+        r_px = float(max(cam.K[0, 0], cam.K[1, 1])) * radius / c[2]
+        if (uv[0] + r_px < 0 or uv[1] + r_px < 0 or uv[0] - r_px > cam.width or uv[1] - r_px > cam.height):
+            return f"projection misses the image (centre at {uv[0]:.0f}, {uv[1]:.0f} px)"
+        return None
+
+    def apply(self, observation: Observation, catalog, estimates: PoseEstimates) -> PoseEstimates:
+        """``estimates`` without the poses that fail :meth:`reason` (those appended to ``dropped``)."""
+        keep = []
+        for i, (oid, pose, score, extras) in enumerate(estimates):
+            why = self.reason(observation, catalog, oid, pose)
+            if why is None:
+                keep.append(i)
+            else:
+                estimates.dropped.append(PoseHypothesis(oid, pose, float(score), "working-range",
+                                                        {**extras, "reason": why}))
+        return estimates if len(keep) == len(estimates) else estimates.select(keep)
+
+
 class Pipeline:
     """``detector`` (optional: without it the coarse stage finds its own objects) -> ``coarse`` -> each of
-    ``refiners`` -> ``verifier`` (optional). ``estimate`` follows the ``PoseEstimator`` protocol; detections passed
-    to it replace the detector's. Each estimate keeps the ``extras['source']`` of the stage that made it."""
+    ``refiners`` -> ``verifier`` (optional) -> ``working_range`` (:class:`WorkingRange`; None switches it off).
+    ``estimate`` follows the ``PoseEstimator`` protocol; detections passed to it replace the detector's. Each
+    estimate keeps the ``extras['source']`` of the stage that made it."""
 
     def __init__(self, coarse: PoseEstimator, detector: Detector | None = None, refiners: Sequence[Refiner] = (),
-                 verifier: Verifier | None = None, name: str = "pipeline"):
+                 verifier: Verifier | None = None, name: str = "pipeline",
+                 working_range: WorkingRange | None = WorkingRange()):
         for what, obj, proto in (("coarse", coarse, PoseEstimator), ("detector", detector, Detector),
                                  ("verifier", verifier, Verifier), *(("refiner", r, Refiner) for r in refiners)):
             if obj is not None and not isinstance(obj, proto):
@@ -39,6 +93,7 @@ class Pipeline:
         self.refiners = tuple(refiners)
         self.verifier = verifier
         self.name = name
+        self.working_range = working_range
 
     @property
     def min_score(self) -> float:
@@ -67,6 +122,8 @@ class Pipeline:
         t["refine"] = t3 - t2
         if self.verifier is not None:
             est = self.verifier.verify(observation, catalog, est)
+        if self.working_range is not None:
+            est = self.working_range.apply(observation, catalog, est)
         t4 = time.perf_counter()
         t["verify"] = t4 - t3
         t["total"] = t4 - t0
@@ -143,10 +200,20 @@ def set_threads(threads: int | None) -> None:
         cv2.setNumThreads(int(threads))
 
 
-def make_pipeline(name: str, catalog, weights=None, threads: int | None = None, **overrides) -> Pipeline:
-    """The preset ``name`` built for ``catalog`` (weights load on first use); ``overrides`` go to its factory."""
+def make_pipeline(name: str, catalog, weights=None, threads: int | None = None,
+                  working_range: WorkingRange | None = None, **overrides) -> Pipeline:
+    """The preset ``name`` built for ``catalog`` (weights load on first use); ``overrides`` go to its factory.
+    ``working_range`` replaces the default :class:`WorkingRange` (0.1-3 m), the verifier's range included."""
     p = get_preset(name)
     set_threads(threads)
     pipe = p.factory(catalog, weights=weights, **overrides)
     pipe.name = name
+    if working_range is not None:
+        pipe.working_range = working_range
+        cfg = getattr(pipe.verifier, "config", None)
+        if cfg is not None and hasattr(cfg, "min_depth_mm"):  # one range for the verifier's drop and the gate
+            import dataclasses
+
+            pipe.verifier.config = dataclasses.replace(cfg, min_depth_mm=working_range.min_depth_mm,
+                                                       max_depth_mm=working_range.max_depth_mm)
     return pipe
