@@ -71,9 +71,7 @@ def method_name(config: Config, has_depth: bool) -> str:
 def make_estimator(name: str, config: Config, catalog):
     """The preset pipeline with the CLI's options (only those set away from their defaults are passed on)."""
     from partpose.errors import InputError
-    from partpose.estimators.pipeline import make_pipeline
-
-    from partpose.estimators.pipeline import WorkingRange
+    from partpose.estimators.pipeline import WorkingRange, make_pipeline
 
     over = {}
     wr = WorkingRange(*(float(v) for v in config.working_range_mm))

@@ -18,8 +18,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from partpose.errors import InputError
-from partpose.estimators.base import (Detection2D, Detector, Observation, PoseEstimates, PoseEstimator, PoseHypothesis,
-                                      Refiner, Verifier)
+from partpose.estimators.base import (
+    Detection2D,
+    Detector,
+    Observation,
+    PoseEstimates,
+    PoseEstimator,
+    PoseHypothesis,
+    Refiner,
+    Verifier,
+)
 
 #: Stage timings every pipeline reports in ``PoseEstimates.timings`` (seconds; 0.0 for an absent stage). The coarse
 #: stage's own timings follow as ``coarse.<name>``.
