@@ -75,6 +75,7 @@ class RegistrationEstimator:
             if with_mask:
                 out.extend(self.masked.estimate(observation, with_mask))
             out.extend(self.maskfree.estimate(observation, sorted({d.obj_id for d in detections if d.mask is None})))
+        _number_groups(out)
         out.timings["total"] = time.perf_counter() - t0
         return out
 
@@ -88,3 +89,15 @@ class RegistrationEstimator:
         if self.catalog is None:
             raise InputError("the registration estimator needs a catalog (at construction or in estimate)")
         return [int(o) for o in self.catalog.obj_ids]
+
+
+def _number_groups(est: PoseEstimates) -> None:
+    """With multi-hypothesis output (``maskfree.hypotheses`` > 1) every estimate gets a unique ``extras['group']``
+    shared only by the hypotheses of one object (the refine and verify stages keep the best of each group); the
+    mask-free pipeline numbers its groups per call, the masked estimates have none."""
+    if not any("group" in ex for ex in est.extras):
+        return
+    new: dict = {}
+    for i, ex in enumerate(est.extras):
+        key = ("g", ex["group"]) if "group" in ex else ("i", i)
+        ex["group"] = new.setdefault(key, len(new))

@@ -27,6 +27,14 @@ from partpose.estimators.registration.scoring import (
     observed_normals,
     score_extras,
 )
+from partpose.estimators.registration.segments import (
+    SegmentConfig,
+    above_table_mask,
+    candidate_segments,
+    explained_pixels,
+    point_labels,
+    segment_image,
+)
 from partpose.geometry.pose import Pose
 
 
@@ -56,6 +64,12 @@ class MaskFreeConfig:
     prescore_top: int = 8  # score that are not already among them (thin / occluded parts get few votes)
     symmetric_clusters: bool = True  # pose clustering merges symmetric equivalents (models_info symmetries)
     icp_radius_frac_d: float = 0.8  # ICP target: scene points within this x d of the hypothesis' origin
+    segments: SegmentConfig = SegmentConfig()  # second hypothesis source for weakly found objects (segments.py)
+    hypotheses: int = 1  # estimates per object: the best and up to this - 1 distinct runners-up (extras["group"]
+    # shared, for a refine + verify stage to choose from; without a verifier keep 1)
+    hypotheses_min_ratio: float = 0.5  # runners-up scoring at least this x the best ...
+    hypotheses_distinct_frac_d: float = 0.1  # ... and this x d or ``hypotheses_distinct_deg`` from every kept one
+    hypotheses_distinct_deg: float = 20.0
 
 
 class Scene:
@@ -110,18 +124,101 @@ class MaskFreePipeline(Pipeline):
         observation.require_depth("mask-free registration")
         height = self.config.plane_height_frac_d * max(self.models.catalog[o].diameter for o in ids)
         scene = self.scene(observation, height)
+        best, took, every = {}, {}, {}
         for oid in ids:
-            out.extend(self.estimate_one(observation, oid, scene))
+            t0 = time.perf_counter()
+            every[oid] = self.candidates(observation, oid, scene)
+            best[oid] = max(every[oid], key=lambda q: q[1].score) if every[oid] else None
+            took[oid] = time.perf_counter() - t0
+        if self.config.segments.enabled:
+            self._segment_pass(observation, scene, ids, best, took, every)
+        for g, oid in enumerate(ids):
+            one = self._result(oid, best[oid], took[oid])
+            if self.config.hypotheses > 1:
+                one.extras[0]["group"] = g
+                for p, ds, tag in self.runners_up(oid, best[oid], every[oid]):
+                    one.append(oid, p, float(ds.score), dict(score_extras(ds), time=0.0, source="registration",
+                                                            mode="maskfree", hypothesis=tag, group=g, runner_up=True))
+            out.extend(one)
+        return out
+
+    def runners_up(self, obj_id: int, best, cands) -> list:
+        """Up to ``hypotheses`` - 1 candidates other than ``best``, best score first, each scoring at least
+        ``hypotheses_min_ratio`` x the best and distinct (``hypotheses_distinct_*``) from the ones kept before."""
+        c = self.config
+        if best is None:
+            return []
+        d = self.models.catalog[obj_id].diameter
+        cos_r = np.cos(np.radians(c.hypotheses_distinct_deg))
+        kept, out = [best[0]], []
+        for q in sorted(cands, key=lambda q: -q[1].score):
+            if len(out) >= c.hypotheses - 1 or q[1].score < c.hypotheses_min_ratio * best[1].score:
+                break
+            if any(np.linalg.norm(q[0].t - k.t) < c.hypotheses_distinct_frac_d * d
+                   and (np.trace(q[0].R.T @ k.R) - 1) / 2 > cos_r for k in kept):
+                continue
+            kept.append(q[0])
+            out.append(q)
         return out
 
     def estimate_one(self, observation: Observation, obj_id: int, scene: Scene) -> PoseEstimates:
-        """``candidates``; the best-scoring pose with its score (identity with score 0 when there is none)."""
+        """``candidates``; the best-scoring pose with its score (identity with score 0 when there is none). No
+        segment pass (that needs the other objects' results: ``estimate``)."""
         t0 = time.perf_counter()
         cands = self.candidates(observation, obj_id, scene)
-        pose, ds, hypothesis = max(cands, key=lambda q: q[1].score) if cands else (Pose.identity(), None, "")
-        ex = dict(score_extras(ds), time=time.perf_counter() - t0, source="registration", mode="maskfree",
-                  hypothesis=hypothesis)
+        best = max(cands, key=lambda q: q[1].score) if cands else None
+        return self._result(obj_id, best, time.perf_counter() - t0)
+
+    @staticmethod
+    def _result(obj_id: int, best, took_s: float) -> PoseEstimates:
+        pose, ds, hypothesis = best if best is not None else (Pose.identity(), None, "")
+        ex = dict(score_extras(ds), time=took_s, source="registration", mode="maskfree", hypothesis=hypothesis)
         return PoseEstimates([pose], [int(obj_id)], [0.0 if ds is None else float(ds.score)], [ex])
+
+    def _segment_pass(self, observation: Observation, scene: Scene, ids, best: dict, took: dict, every: dict) -> None:
+        """For each object whose best score is below ``segments.below_score``: PPF voting per image segment
+        (``segments.py``) in the segments that the well-found objects' poses do not explain; a better-scoring
+        segment hypothesis (``hypothesis`` "segment") replaces the object's best. Updates ``best``, ``took`` and
+        ``every`` (the candidates per object)."""
+        sc = self.config.segments
+        score = {o: (best[o][1].score if best[o] is not None else 0.0) for o in ids}
+        weak = [o for o in ids if score[o] < sc.below_score]
+        if not weak or len(scene.points) < 10:
+            return
+        t0 = time.perf_counter()
+        cam, depth = observation.camera, observation.depth
+        labels = segment_image(observation, above_table_mask(scene.points, cam, depth.shape), sc)
+        strong = [o for o in ids if score[o] >= sc.explain_score]
+        explained = explained_pixels(self.models.renderer, [(o, best[o][0]) for o in strong], depth, cam,
+                                     [self.config.score.tau(self.models.catalog[o].diameter) for o in strong])
+        shared = (time.perf_counter() - t0) / len(weak)
+        for oid in weak:
+            t1 = time.perf_counter()
+            cands = self.segment_candidates(observation, oid, scene, labels, explained)
+            every[oid] = every[oid] + cands
+            if cands:
+                top = max(cands, key=lambda q: q[1].score)
+                if top[1].score > score[oid]:
+                    best[oid] = top
+            took[oid] += shared + time.perf_counter() - t1
+
+    def segment_candidates(self, observation: Observation, obj_id: int, scene: Scene, labels: np.ndarray,
+                           explained: np.ndarray | None = None) -> list[tuple[Pose, DepthScore, str]]:
+        """PPF voting inside each ``candidate_segments`` segment of ``labels`` (H, W) int (pairs within the
+        segment), its ``segments.clusters`` heaviest clusters refined and scored (``refine_and_score``)."""
+        c, sc = self.config, self.config.segments
+        m = self.models.get(obj_id).model
+        pm = self.ppf_model(obj_id)
+        sv = scene.voxelised(c.ppf.model_voxel_frac_d * m.diameter)
+        lab = point_labels(sv.points, labels, observation.camera)
+        syms = m.symmetries[:: max(1, len(m.symmetries) // 36)] if c.symmetric_clusters and m.symmetric else None
+        poses = []
+        for k, idx in enumerate(candidate_segments(sv.points, lab, labels, explained, m.diameter, sc)):
+            rng = np.random.default_rng(obj_id + 7919 * c.seed + 104729 * k)
+            hyps = pm.match(sv.points[idx], sv.normals[idx], sc.max_refs, rng)
+            hyps = [h for h in hyps if h[0].t[2] > self.cloud.min_depth_mm]
+            poses += [p for p, _ in cluster_poses(hyps, m.diameter, max_clusters=sc.clusters, symmetries=syms)]
+        return self.refine_and_score(observation, obj_id, scene, poses, "segment")
 
     def scene(self, observation: Observation, max_height_mm: float | None = None) -> Scene:
         """The search region: the scene cloud (2 mm voxels) without the dominant plane (the table): points on the
@@ -208,12 +305,11 @@ class MaskFreePipeline(Pipeline):
         score. Returns every refined hypothesis as (cam_from_obj, DepthScore, "ppf"), unsorted."""
         c = self.config
         md = self.models.get(obj_id)
-        m, vox = md.model, md.voxel_mm
+        m = md.model
         if len(scene.points) < 10:
             return []
         pm = self.ppf_model(obj_id)
         scene_v = scene.voxelised(c.ppf.model_voxel_frac_d * m.diameter)
-        scene_icp = scene.voxelised(vox)
         nrm, plane = scene.normals, scene.plane
         hyps = pm.match(scene_v.points, scene_v.normals, c.refs, np.random.default_rng(obj_id + 7919 * c.seed))
         hyps = [h for h in hyps if h[0].t[2] > self.cloud.min_depth_mm]
@@ -229,19 +325,32 @@ class MaskFreePipeline(Pipeline):
             clusters = clusters[: c.clusters]
         if not clusters:
             return []
+        cands = self.refine_and_score(observation, obj_id, scene, [p for p, _ in clusters], "ppf")
+        if not cands:
+            p = clusters[0][0]
+            cands.append((p, self.score(obj_id, p, observation, scene.normals, scene.plane), "ppf"))
+        return cands
+
+    def refine_and_score(self, observation: Observation, obj_id: int, scene: Scene, poses, tag: str
+                         ) -> list[tuple[Pose, DepthScore, str]]:
+        """Each pose ICP-refined (occlusion-aware with ``icp_occlusion``) against the search-region points within
+        ``icp_radius_frac_d`` x d of it (poses with fewer than 10 such points are skipped), then scored."""
         from scipy.spatial import cKDTree
 
+        c = self.config
+        md = self.models.get(obj_id)
+        m, vox = md.model, md.voxel_mm
+        scene_icp = scene.voxelised(vox)
+        if not poses or len(scene_icp.points) < 10:
+            return []
         tree = cKDTree(scene_icp.points)
         occ = observation.depth if c.icp_occlusion else None
         tau = c.score.tau(m.diameter)
         cands = []
-        for p, _w in clusters:
+        for p in poses:
             idx = tree.query_ball_point(p.t, c.icp_radius_frac_d * m.diameter)
             if len(idx) < 10:
                 continue
             p = self.models.refine(obj_id, p, subset(scene_icp, idx), observation.camera, vox, None, occ, tau)
-            cands.append((p, self.score(obj_id, p, observation, nrm, plane), "ppf"))
-        if not cands:
-            p = clusters[0][0]
-            cands.append((p, self.score(obj_id, p, observation, nrm, plane), "ppf"))
+            cands.append((p, self.score(obj_id, p, observation, scene.normals, scene.plane), tag))
         return cands
