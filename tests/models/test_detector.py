@@ -84,6 +84,37 @@ def test_losses_are_finite_and_geiou_option_adds_a_term():
     assert worse["kp"] > 0.05 and worse["geiou"] > 0.01
 
 
+def test_dense_keypoint_targets_cover_the_cells_near_the_centre_inside_the_box():
+    """keypoint_radius_cells r: the centre cell first, then every cell within r of it whose centre lies in the box,
+    each with the centre cell's keypoint target; the loss is 0 for outputs equal to the targets at those cells and
+    sees an error at an off-centre cell that the one-cell loss ignores."""
+    cfg = DetectorConfig(num_keypoints=3, keypoint_radius_cells=2)
+    hw = (32, 32)
+    boxes = np.array([[20.0, 20.0, 80.0, 70.0], [0.0, 0.0, 6.0, 6.0]])  # a 15x12-cell box; a box in a corner cell
+    kps = np.array([[[25.0, 30.0], [60.0, 25.0], [50.0, 65.0]], [[1.0, 1.0], [5.0, 1.0], [3.0, 5.0]]])
+    t = draw_targets(cfg, 2, hw, boxes, np.array([0, 1]), kps)
+    per = 25
+    first = np.nonzero(t["kp_mask"][:per])[0]
+    assert len(first) == 25 and t["kp_ind"][0] == t["ind"][0]
+    cells = {divmod(int(i), 32) for i in t["kp_ind"][:per]}
+    iy, ix = divmod(int(t["ind"][0]), 32)
+    assert cells == {(y, x) for y in range(iy - 2, iy + 3) for x in range(ix - 2, ix + 3)}
+    np.testing.assert_array_equal(t["kp_tgt"][:per], np.repeat(t["kps"][:1], per, axis=0))
+    # the 6x6 px box holds the centres (2 and 6 px) of cells 0 and 1 along each axis: 4 cells
+    assert t["kp_mask"][per:2 * per].sum() == 4
+    batch = {k: torch.from_numpy(v)[None] for k, v in t.items()}
+    out = _perfect_outputs(t, cfg, hw)
+    for j in np.nonzero(t["kp_mask"])[0]:
+        y, x = divmod(int(t["kp_ind"][j]), 32)
+        out["keypoints"][0, :, y, x] = torch.from_numpy(t["kp_tgt"][j])
+    assert float(detector_losses(out, batch, cfg)["kp"]) < 1e-7
+    y, x = divmod(int(t["kp_ind"][7]), 32)
+    out["keypoints"][0, :, y, x] += 1.0
+    assert float(detector_losses(out, batch, cfg)["kp"]) > 0.01
+    one = {k: v for k, v in batch.items() if not k.startswith("kp_")}
+    assert float(detector_losses(out, one, cfg)["kp"]) < 1e-7
+
+
 def test_attention_modules_keep_shapes_and_simam_is_parameter_free():
     x = torch.randn(2, 16, 9, 11)
     assert SimAM()(x).shape == x.shape and sum(p.numel() for p in SimAM().parameters()) == 0

@@ -41,6 +41,10 @@ class DetectorConfig:
     offset_weight: float = 1.0
     keypoint_weight: float = 1.0
     geiou_weight: float = 0.0  # seed 000 Eq. 4 on the keypoint polygons (convex hulls); 0 = plain L1 only
+    keypoint_radius_cells: int = 0  # keypoint offsets supervised at every cell within this Chebyshev radius of the
+    # centre cell (inside the box), not only at it: 0 = CenterNet (one cell per part). The shipped det_lite0's
+    # keypoint loss stayed at 0.31 for 30k crops, the level of predicting the box centre for every keypoint (0.325):
+    # one supervised cell per part per crop was too little signal on a CPU budget
     crop_size: tuple[int, int] = (320, 240)  # training crop (w, h) in network-input pixels
 
     def replace(self, **kw) -> DetectorConfig:
@@ -62,6 +66,7 @@ DETECTOR_PRESETS: dict[str, DetectorConfig] = {
     "det_lite0": DetectorConfig(),
     "det_lite0_seed000": DetectorConfig(attention="gam+simam", geiou_weight=1.0),
     "det_lite0_simam": DetectorConfig(attention="simam"),
+    "det_lite0_kpdense": DetectorConfig(keypoint_radius_cells=2),
 }
 
 

@@ -22,7 +22,10 @@ def draw_targets(cfg: DetectorConfig, num_classes: int, out_hw: tuple[int, int],
     """Dense + padded targets for one image. ``boxes_xyxy`` (N, 4) input px, ``classes`` (N,) heatmap channels,
     ``keypoints_xy`` (N, K, 2) input px (may lie outside the image). -> heatmap (C, h, w) float32 in [0, 1] and,
     per object slot, ``ind`` (flat cell), ``mask``, ``size`` (log w, h in cells), ``offset`` (centre - cell),
-    ``kps`` ((kp - centre) / sqrt(w h), flattened 2K)."""
+    ``kps`` ((kp - centre) / sqrt(w h), flattened 2K). With ``cfg.keypoint_radius_cells`` r > 0 also ``kp_ind``,
+    ``kp_mask``, ``kp_tgt``: the same keypoint targets at every cell within Chebyshev radius r of the centre cell and
+    inside the box (up to (2r + 1)^2 per part; the network reads the peak cell at inference, which is rarely
+    exactly the centre cell)."""
     h, w = out_hw
     s = cfg.out_stride
     k = cfg.num_keypoints
@@ -33,6 +36,11 @@ def draw_targets(cfg: DetectorConfig, num_classes: int, out_hw: tuple[int, int],
     offset = np.zeros((MAX_OBJECTS, 2), np.float32)
     kps = np.zeros((MAX_OBJECTS, 2 * k), np.float32)
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    r = int(cfg.keypoint_radius_cells)
+    per = (2 * r + 1) ** 2
+    kp_ind = np.zeros(MAX_OBJECTS * per, np.int64)
+    kp_mask = np.zeros(MAX_OBJECTS * per, np.float32)
+    kp_tgt = np.zeros((MAX_OBJECTS * per, 2 * k), np.float32)
     for i, (box, c, kp) in enumerate(zip(boxes_xyxy, classes, keypoints_xy, strict=True)):
         if i >= MAX_OBJECTS:
             break
@@ -49,7 +57,19 @@ def draw_targets(cfg: DetectorConfig, num_classes: int, out_hw: tuple[int, int],
         offset[i] = (cx - ix, cy - iy)
         centre = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
         kps[i] = ((kp - centre) / np.sqrt(max(bw * bh, 1.0))).reshape(-1)
-    return {"heatmap": hm, "ind": ind, "mask": mask, "size": size, "offset": offset, "kps": kps}
+        if r > 0:
+            # cells whose centre lies in the box (edges in cells: box / s), at most r from the centre cell
+            cx0, cx1 = max(ix - r, int(np.ceil(box[0] / s - 0.5)), 0), min(ix + r, int(np.floor(box[2] / s - 0.5)), w - 1)
+            cy0, cy1 = max(iy - r, int(np.ceil(box[1] / s - 0.5)), 0), min(iy + r, int(np.floor(box[3] / s - 0.5)), h - 1)
+            cells = [(ix, iy)] + [(x, y) for y in range(cy0, cy1 + 1) for x in range(cx0, cx1 + 1) if (x, y) != (ix, iy)]
+            for j, (x, y) in enumerate(cells[:per]):
+                kp_ind[i * per + j] = y * w + x
+                kp_mask[i * per + j] = 1.0
+                kp_tgt[i * per + j] = kps[i]
+    out = {"heatmap": hm, "ind": ind, "mask": mask, "size": size, "offset": offset, "kps": kps}
+    if r > 0:
+        out.update(kp_ind=kp_ind, kp_mask=kp_mask, kp_tgt=kp_tgt)
+    return out
 
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -131,7 +151,13 @@ def detector_losses(out: dict, batch: dict, cfg: DetectorConfig) -> dict[str, to
     size = (F.l1_loss(_gather(out["size"], batch["ind"]), batch["size"], reduction="none") * mw).sum() / n
     off = (F.l1_loss(_gather(out["offset"], batch["ind"]), batch["offset"], reduction="none") * mw).sum() / n
     kp_pred = _gather(out["keypoints"], batch["ind"])
-    kp = (F.smooth_l1_loss(kp_pred, batch["kps"], beta=0.05, reduction="none") * mw).sum() / (n * kp_pred.shape[-1])
+    if "kp_ind" in batch:  # dense: every cell near the centre (cfg.keypoint_radius_cells), each cell counted once
+        dense = _gather(out["keypoints"], batch["kp_ind"])
+        km = batch["kp_mask"]
+        kp = (F.smooth_l1_loss(dense, batch["kp_tgt"], beta=0.05, reduction="none") * km.unsqueeze(-1)).sum() / (
+            km.sum().clamp(min=1.0) * dense.shape[-1])
+    else:
+        kp = (F.smooth_l1_loss(kp_pred, batch["kps"], beta=0.05, reduction="none") * mw).sum() / (n * kp_pred.shape[-1])
     loss = hm + cfg.size_weight * size + cfg.offset_weight * off + cfg.keypoint_weight * kp
     res = {"loss": loss, "hm": hm, "size": size, "off": off, "kp": kp}
     if cfg.geiou_weight > 0:
