@@ -68,6 +68,26 @@ def test_apply_keeps_labels_byte_identical_and_sizes(tmp_path):
     assert only1["images_translated"] == 2 and not (tmp_path / "only1" / "train_synth" / "000000").exists()
 
 
+def test_apply_enters_symlinked_scenes_of_a_union_dataset(tmp_path):
+    """det_union's scenes are symlinks to other datasets' scenes: their images are translated, written as real
+    folders (the sources stay untouched); the models/ link stays a link."""
+    data = _tiny_bop(tmp_path / "data")
+    union = tmp_path / "union"
+    (union / "train_synth").mkdir(parents=True)
+    (union / "models").symlink_to(data / "models", target_is_directory=True)
+    (union / "train_synth" / "000005").symlink_to(data / "train_synth" / "000001", target_is_directory=True)
+    g = ResnetGenerator(ngf=8, blocks=1, attention=False)
+    init_weights(g)
+    before = (data / "train_synth" / "000001" / "rgb" / "000000.png").read_bytes()
+    rep = apply_dataset(g.eval(), union, tmp_path / "out", progress=False)
+    sd = tmp_path / "out" / "train_synth" / "000005"
+    assert rep["images_translated"] == 2 and rep["symlinks_kept"] == ["models"]
+    assert not sd.is_symlink() and (sd / "rgb").is_dir()
+    assert (sd / "scene_gt.json").read_bytes() == (data / "train_synth" / "000001" / "scene_gt.json").read_bytes()
+    assert (sd / "rgb" / "000000.png").read_bytes() != before
+    assert (data / "train_synth" / "000001" / "rgb" / "000000.png").read_bytes() == before
+
+
 def test_geometry_check_identity_and_shift():
     im = np.full((64, 80, 3), 40, np.uint8)
     im[20:44, 30:60] = 220

@@ -70,12 +70,18 @@ def _link_or_copy(src: Path, dst: Path) -> None:
 
 
 def _walk(root: Path) -> tuple[list[Path], list[Path]]:
-    """(regular files, symlinks) under ``root``, sorted; symlinked folders are not entered."""
+    """(regular files, symlinks) under ``root``, sorted. A symlinked scene folder (one with ``rgb/``, e.g. a union
+    dataset's ``train_synth/000002 -> other/train_synth/000000``) is entered: its images must be translated; other
+    symlinked folders (``models -> ...``) and files are kept as links."""
     files, links = [], []
     for d, dirs, names in os.walk(root):
         for n in dirs + names:
             p = Path(d) / n
-            if p.is_symlink():
+            if p.is_symlink() and p.is_dir() and (p / "rgb").is_dir():
+                sub_files, sub_links = _walk(p)
+                files += sub_files
+                links += sub_links
+            elif p.is_symlink():
                 links.append(p)
             elif n in names:
                 files.append(p)
