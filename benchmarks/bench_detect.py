@@ -2,7 +2,8 @@
 the 40 dev images), same run, one thread:
 
 - detection: recall of the visible GT boxes (visib_fract >= 0.1, IoU >= 0.5, top box per part and image) and AP50
-  for the detector and for the class-map blobs (``rgb-keypoint``'s detector);
+  for the detector (with and without its colour re-ranking) and for the class-map blobs (``rgb-keypoint``'s
+  detector);
 - seed 000's system (``yolo-keypoints``: keypoints + EPnP) and the dense network on either detector's boxes:
   ADD(-S) 0.1 d, Proj2D 5 px, seed 000's keypoint error sigma (Eq. 9, detected instances), time per image;
 - latency per 640x480 image: the detector alone and each pipeline.
@@ -54,9 +55,11 @@ def main(argv=None) -> int:
     ds = BopDataset(a.data, "test")
     catalog = Catalog.from_dir(ds.models_dir)
     detector = KeypointDetectorStage(DetectorStageConfig(a.weights))
+    plain = KeypointDetectorStage(DetectorStageConfig(a.weights, colour_rerank=0.0))
     classmap = KeypointStage()
     table = {"data": str(a.data), "weights": str(a.weights or "shipped"), "load": _load()}
-    for name, det in (("detector", detector), ("class-map (keypoint net)", classmap)):
+    for name, det in (("detector", detector), ("detector, no colour re-rank", plain),
+                      ("class-map (keypoint net)", classmap)):
         res, per_img = timed_detection(det, a.data)
         table[f"detect/{name}"] = {"recall": res["recall"], "ap50": res["ap50"], "n_gt": res["n_gt"],
                                    "kp_sigma_px": res["kp_sigma_px"], "s_per_image": per_img,
