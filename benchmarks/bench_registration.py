@@ -9,7 +9,8 @@ Gaussian noise growing with z^2, 2 % random + 50 % edge dropouts), visible masks
 i.e. perfect instance segmentation). Runs our estimator and a plain Open3D baseline (full-model FPFH at
 0.02 d voxels, RANSAC 100k iterations / 0.999, point-to-plane ICP) on the same masks in the same run.
 ``lmo``: test/000002 image 3 of ../shared/data/lmo: mask-free (honest default) and, labelled ORACLE, with masks
-derived from the GT poses (no mask folders exist in that dataset).
+derived from the GT poses (no mask folders exist in that dataset); ``--seed`` there is ``maskfree.seed``.
+``--no-segments``: mask-free without the per-segment search of weakly found objects (``registration/segments.py``).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -33,16 +35,19 @@ from partpose.estimators.registration import (  # noqa: E402
     FpfhRansacConfig,
     Icp,
     IcpConfig,
+    MaskFreeConfig,
     RegistrationConfig,
     RegistrationEstimator,
     make_point_set,
 )
+from partpose.estimators.registration.segments import SegmentConfig  # noqa: E402
 from partpose.geometry.rotations import rotation_angle_deg  # noqa: E402
 from partpose.render.raycast import RaycastRenderer  # noqa: E402
 from partpose.synth.depth_scenes import make_scene  # noqa: E402
 
 LMO = REPO.parent / "shared" / "data" / "lmo"
 JSON_OUT = None  # --json: per-object rows written here
+MASKFREE = MaskFreeConfig()  # mask-free settings (--no-segments, --seed for lmo)
 
 
 def add_s(est, gt, model) -> float:
@@ -170,7 +175,7 @@ def bench_synth_maskfree(n_scenes: int, per_scene: int, seed: int) -> None:
     matched to the nearest GT instance of that id (ADD(-S)); no RGB (depth-only score)."""
     cat = Catalog.from_dir(LMO / "models")
     models = [cat[o] for o in cat]
-    est = RegistrationEstimator(cat, RegistrationConfig())
+    est = RegistrationEstimator(cat, RegistrationConfig(maskfree=MASKFREE))
     gt_renderer = RaycastRenderer()
     rng = np.random.default_rng(seed)
     rows = []
@@ -253,7 +258,8 @@ def bench_lmo(oracle: bool) -> None:
     frame = Observation(ds.rgb(2, 3), ds.camera(2, 3), ds.depth(2, 3))
     gts = ds.gt(2, 3)
     assert sorted(g.obj_id for g in gts) == cat.obj_ids  # mask-free over the whole catalog = the 8 GT objects
-    est = RegistrationEstimator(cat, RegistrationConfig())
+    est = RegistrationEstimator(cat, RegistrationConfig(maskfree=MASKFREE))
+    print(f"segment pass {'on' if MASKFREE.segments.enabled else 'off'}, maskfree.seed {MASKFREE.seed}")
     t0 = time.perf_counter()
     res = est.estimate(frame)
     print(f"LM-O test/000002 image 3, MASK-FREE (table footprint, PPF + ICP, depth/normal/outline/colour score), {time.perf_counter() - t0:.1f} s total")
@@ -308,9 +314,12 @@ def main() -> int:
     ap.add_argument("--no-oracle", action="store_true")
     ap.add_argument("--maskfree", action="store_true", help="synth: mask-free mode instead of GT masks")
     ap.add_argument("--json", type=Path, default=None, help="synth/bin: write the per-object rows (JSON) here")
+    ap.add_argument("--no-segments", action="store_true", help="mask-free: no per-segment search (segments.py)")
     a = ap.parse_args()
-    global JSON_OUT
+    global JSON_OUT, MASKFREE
     JSON_OUT = a.json
+    MASKFREE = replace(MaskFreeConfig(), seed=a.seed if a.what == "lmo" else 0,
+                       segments=replace(SegmentConfig(), enabled=not a.no_segments))
     if not (LMO / "models").is_dir():
         print(f"{LMO} not found")
         return 1
