@@ -4,7 +4,8 @@ registration; mask-free search by point-pair features). See docs/registration.md
 
 Modules: ``points`` (point sets), ``strategies`` (FPFH-RANSAC, ICP), ``scoring`` (depth/colour agreement),
 ``views`` (view selection), ``models`` (per-model data, visible points, ICP rounds), ``masked`` / ``maskfree``
-(the two pipelines), ``ppf`` (point-pair-feature voting), ``estimator`` (``RegistrationEstimator``). Datasets run
+(the two pipelines), ``ppf`` (point-pair-feature voting), ``segments`` (RGB-D edge segments: the mask-free
+search's second hypothesis source), ``estimator`` (``RegistrationEstimator``). Datasets run
 through ``partpose.estimators.runner.predict_dataset`` as every estimator does.
 """
 
@@ -15,6 +16,7 @@ from partpose.estimators.registration.models import ModelConfig, ModelStore
 from partpose.estimators.registration.points import FeatureConfig, PointSet, make_point_set, subset
 from partpose.estimators.registration.ppf import PpfConfig
 from partpose.estimators.registration.scoring import DepthScore, DepthScoreConfig, DepthScorer, masked_confidence
+from partpose.estimators.registration.segments import SegmentConfig
 from partpose.estimators.registration.strategies import (
     FpfhRansac,
     FpfhRansacConfig,
@@ -28,6 +30,6 @@ __all__ = [
     "DepthScore", "DepthScoreConfig", "DepthScorer", "FeatureConfig", "FpfhRansac", "FpfhRansacConfig", "Icp",
     "IcpConfig", "MaskFreeConfig", "MaskFreePipeline", "MaskedConfig", "MaskedPipeline", "ModelConfig",
     "ModelStore", "NormalMapDescriptor", "PointSet", "PpfConfig", "RegistrationConfig", "RegistrationEstimator",
-    "RegistrationResult", "ViewSelectionConfig", "ViewSelector", "make_point_set", "mask_detections",
+    "RegistrationResult", "SegmentConfig", "ViewSelectionConfig", "ViewSelector", "make_point_set", "mask_detections",
     "masked_confidence", "shape_nms", "subset",
 ]

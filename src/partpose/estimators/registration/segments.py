@@ -2,11 +2,11 @@
 
 The global PPF search (``maskfree``) votes with reference points spread over the whole scene, so a part whose
 visible surface is small or half hidden gets few votes and no cluster near its pose (the LM-O egg box under a toy
-car: none within 0.3 d among 64 clusters). Here the above-table pixels are cut into segments at depth and colour
+car: none within 30 degrees of it among 64 clusters). Here the above-table pixels are cut into segments at depth and colour
 edges (connected components of the pixels between edges), and the voting is repeated per segment with pairs inside
-the segment only -- each segment's heaviest clusters are then refined and scored like the global ones. This is
-PPF on segmented scene parts as in Drost et al. ("Model Globally, Match Locally", Sec. 5: segment-restricted
-pairs) with the segmentation done by edges of the RGB-D image instead of a network.
+the segment only (instead of every scene point within d of the reference) -- each segment's heaviest clusters are
+then refined and scored like the global ones. The segments come from edges of the RGB-D image, not a network; a
+segmentation network's masks would go through the masked pipeline instead.
 
 It only runs for the objects whose best mask-free score is weak (``below_score``), over the largest segments of a
 plausible size that the confidently found objects do not already explain. All mm, camera frame; labels (H, W) int32
