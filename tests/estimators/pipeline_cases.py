@@ -196,8 +196,29 @@ def case_yolo_keypoints() -> Case:
                 bare=KeypointDetectorStage(model=net, keypoints={OBJ: kp}))
 
 
+def case_rgb_keypoint_zoom() -> Case:
+    """Class-map boxes (FakeKeypointNet) -> zoom-in crops -> the fake zoom network (zoom_fakes.py), told each crop's
+    geometry (keypoint_zoom.zoom_box / zoom_affine of the detector's boxes; test_keypoint_zoom.py checks that the
+    estimator cuts exactly those crops)."""
+    from zoom_fakes import FakeZoomKeypointNet
+
+    from partpose.estimators.keypoint import KeypointPoseEstimator
+    from partpose.estimators.keypoint_zoom import ZoomKeypointEstimator, zoom_affine, zoom_box
+
+    cat = _rgb_catalog()
+    kp = np.asarray(cat[OBJ].keypoints, np.float64)
+    detector = KeypointPoseEstimator(FakeKeypointNet(OBJ, kp, GT, CAMERA), {OBJ: kp})
+    obs = Observation(np.zeros((480, 640, 3), np.uint8), CAMERA)
+    net = FakeZoomKeypointNet(OBJ, kp, GT, CAMERA)
+    c = net.config
+    net.crop_from_full = lambda: [zoom_affine(zoom_box(d.box_xyxy, c.zoom_pad_scale, c.zoom_min_side_px),
+                                              c.crop_size) for d in detector.detect(obs, cat)]
+    return Case({"network": net, "keypoints": {OBJ: kp}, "detector": detector}, obs, cat, OBJ, GT, 1.0,
+                bare=ZoomKeypointEstimator(net, {OBJ: kp}, detector))
+
+
 CASES = {"rgb-keypoint": case_rgb_keypoint, "rgb-dense": case_rgb_dense, "rgbd-registration": case_rgbd_registration,
-         "yolo-keypoints": case_yolo_keypoints}
+         "yolo-keypoints": case_yolo_keypoints, "rgb-keypoint-zoom": case_rgb_keypoint_zoom}
 
 
 def write_depth_dataset(root, n_images: int = 2, seed: int = 11):

@@ -46,6 +46,16 @@ class KeypointNetConfig(ConfigMixin):
     input_scale: float = 0.5
     crop_size: tuple[int, int] = (160, 128)
     out_stride: int = 4
+    # zoom-in mode (docs/keypoint.md "Zoom-in crops"; train/zoom_data.py, estimators/keypoint_zoom.py): one detection
+    # per input, a square of side zoom_pad_scale x the box's longer side (>= zoom_min_side_px) cut from the FULL-
+    # resolution image and resized to crop_size (input_scale unused); training jitters the box centre by
+    # U(-/+ zoom_shift) x box w/h, the side by U(1 -/+ zoom_scale) and the angle by U(-/+ zoom_rot_deg)
+    zoom: bool = False
+    zoom_pad_scale: float = 1.2
+    zoom_min_side_px: float = 32.0
+    zoom_shift: float = 0.1
+    zoom_scale: float = 0.15
+    zoom_rot_deg: float = 15.0
 
 
 
@@ -58,6 +68,9 @@ PRESETS: dict[str, KeypointNetConfig] = {
                                           freeze_stem=True),
     "resnet18": KeypointNetConfig(name="resnet18", encoder="resnet18", pretrained=False),
     "resnet18_cbam": KeypointNetConfig(name="resnet18_cbam", encoder="resnet18", pretrained=False, cbam=True),
+    # 192 px crops, box x 1.2: one stride-4 cell is 1.95 full-res px for LM-O's median box (78 px)
+    "lite0_zoom": KeypointNetConfig(name="lite0_zoom", freeze_stem=True, zoom=True, input_scale=1.0,
+                                    crop_size=(192, 192)),
 }
 
 

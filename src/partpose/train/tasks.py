@@ -140,6 +140,12 @@ def make_task(preset: str, overrides: dict, catalog, **kw):
         return DetectTask(preset, overrides, catalog)
     if preset in DENSE_PRESETS:
         return DenseTask(preset, overrides, catalog, **kw)
+    from partpose.models.pvnet import PRESETS
+
+    if overrides.get("zoom", preset in PRESETS and PRESETS[preset].zoom):  # zoom-in crops (train/zoom_data.py)
+        from partpose.train.zoom_data import ZoomKeypointTask
+
+        return ZoomKeypointTask(preset, overrides, catalog)
     return KeypointTask(preset, overrides, catalog)
 
 
