@@ -160,3 +160,20 @@ def test_predict_cli_without_weights_is_a_one_line_error(tmp_path, capsys):
                str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 2 and "no zoom-in keypoint weights are shipped yet" in err and "Traceback" not in err
+
+
+def test_zoom_weights_are_refused_by_the_whole_image_estimator(tmp_path):
+    import torch
+
+    from partpose.estimators.keypoint import KeypointPoseEstimator
+    from partpose.models import KeypointNet, save_weights
+    from partpose.models.pvnet import PRESETS
+
+    torch.manual_seed(0)
+    w = tmp_path / "zoom.pt"
+    save_weights(w, KeypointNet(PRESETS["lite0_zoom"].replace(pretrained=False), [OBJ]),
+                 {OBJ: np.asarray(_rgb_catalog()[OBJ].keypoints, np.float64)})
+    with pytest.raises(InputError, match="zoom-in keypoint network.*rgb-keypoint-zoom"):
+        KeypointPoseEstimator.from_weights(w)
+    est = ZoomKeypointEstimator.from_weights(w)  # and the zoom estimator takes them
+    assert est.model.config.zoom and est.model.config.crop_size == (192, 192) and list(est.keypoints) == [OBJ]

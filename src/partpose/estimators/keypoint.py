@@ -75,6 +75,11 @@ class KeypointPoseEstimator:
         from partpose.models.pvnet import load_weights
 
         model, payload = load_weights(path or DEFAULT_WEIGHTS)
+        if getattr(model.config, "zoom", False):
+            from partpose.errors import InputError
+
+            raise InputError(f"{path}: a zoom-in keypoint network (trained on detection crops): use --method "
+                             "rgb-keypoint-zoom")
         if device is not None:
             model = model.to(device)
         model = model.to(memory_format=torch.channels_last)
