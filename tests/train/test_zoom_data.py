@@ -147,3 +147,19 @@ def test_jittered_sample_through_vote_and_pnp_gives_the_gt_pose(fx):
     assert n >= 10 and conf > 0.99 and inl.min() > 0.99 and np.abs(mean - uv).max() < 0.01
     pose, _ = solve_pnp(cat[oid].keypoints, mean, bop.camera(0, 1).K, cov=cov)
     assert add(pose.R, pose.t, g.cam_from_obj.R, g.cam_from_obj.t, np.asarray(cat[oid].vertices, np.float64)) < 1.0
+
+
+def test_dev_metrics_score_both_box_sources(tmp_path):
+    """The training loop's dev point (called every --dev-every-images of a long run): ADD(-S) with the shipped part
+    detector's boxes and with the GT boxes, over every dev target."""
+    from partpose.data.catalog import Catalog
+    from partpose.train.tasks import make_task
+
+    dev = make_fixture(tmp_path / "dev", n_images=2, split="test", seed=5, with_targets=True)
+    cat = Catalog.from_dir(dev / "models")
+    task = make_task("lite0_zoom", {"crop_size": (64, 64), "pretrained": False}, cat)
+    torch.manual_seed(0)
+    rec = task.dev_metrics(task.build_model(resumed=False), dev)
+    assert rec["n_targets"] == 4 and set(rec["add01_oracle_per_object"]) == {1, 2}
+    for k in ("score", "add01_mean", "add01_oracle_mean", "detected"):
+        assert 0.0 <= rec[k] <= 1.0, k
