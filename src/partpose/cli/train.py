@@ -18,8 +18,9 @@ class Config:
     data: Path = arg(help="BOP dataset folder from `partpose synth` (with models/ and the train split)")
     out: Path = arg(help="run folder: last.pt (resume), weights_*.pt, metrics.jsonl")
     config: str = arg("lite0", help="model preset: keypoint lite0, lite0_cbam, lite0_gates, lite0_cbam_gates, "
-                                   "resnet18, resnet18_cbam; dense dense_lite0, dense_lite0_noocc, dense_resnet18; "
-                                   "part detector det_lite0, det_lite0_simam, det_lite0_seed000 (GAM+SimAM+GeIoU)")
+                                   "resnet18, resnet18_cbam, lite0_zoom (zoom-in box crops); dense dense_lite0, "
+                                   "dense_lite0_noocc, dense_resnet18; part detector det_lite0, det_lite0_simam, "
+                                   "det_lite0_seed000 (GAM+SimAM+GeIoU), det_lite0_kpdense (dense keypoint targets)")
     models: Path | None = arg(None, help="models folder (default: DATA/models)")
     split: str = arg("train_synth", help="training split folder inside DATA")
     batch_size: int = arg(8, help="images per step (per process)")
