@@ -51,14 +51,29 @@ def pose_metrics(est, gt, md, K):
     return add, mssd, mspd
 
 
+def pose_metrics_ext(est, gt, md, K):
+    """``pose_metrics`` plus the rotation error in degrees (to the closest symmetric twin) and the signed distance
+    error along the viewing ray as a fraction of the distance (+: too far)."""
+    rot = min(np.degrees(np.arccos(np.clip((np.trace(est.R.T @ gt.R @ S.R) - 1) / 2, -1, 1)))
+              for S in md["syms"])
+    c_gt = gt.apply(md["centre"][None])[0]
+    ray = c_gt / np.linalg.norm(c_gt)
+    along = float((est.apply(md["centre"][None])[0] - c_gt) @ ray / np.linalg.norm(c_gt))
+    return (*pose_metrics(est, gt, md, K), rot, along)
+
+
 def summarize(rows):
     from partpose.eval.bop19 import MSPD_THS, MSSD_THS
 
     a = np.array([r[0] for r in rows])
     s = np.array([r[1] for r in rows])
     p = np.array([r[2] for r in rows])
+    rot = np.array([r[3] for r in rows])
+    along = np.array([r[4] for r in rows])
     return {"add_s_0.1d": float(np.mean(a < 0.1)), "ar_mssd": float(np.mean([np.mean(s < t) for t in MSSD_THS])),
-            "ar_mspd": float(np.mean([np.mean(p < t) for t in MSPD_THS])), "n": len(rows)}
+            "ar_mspd": float(np.mean([np.mean(p < t) for t in MSPD_THS])), "n": len(rows),
+            "rot_deg_median": float(np.median(rot)), "along_abs_median_pct": float(100 * np.median(np.abs(along))),
+            "along_q25_q75_pct": [float(100 * np.quantile(along, 0.25)), float(100 * np.quantile(along, 0.75))]}
 
 
 def model_data(catalog, eval_catalog, oid, n=1000):
@@ -67,7 +82,7 @@ def model_data(catalog, eval_catalog, oid, n=1000):
     m = eval_catalog[oid]
     info = catalog.info(oid)
     return {"pts": m.sample_points(n, seed=0), "d": float(m.diameter), "syms": symmetry_transforms(info),
-            "symmetric": bool(m.symmetric)}
+            "symmetric": bool(m.symmetric), "centre": m.sample_points(n, seed=0).mean(axis=0)}
 
 
 def main(argv=None) -> int:
@@ -128,11 +143,11 @@ def main(argv=None) -> int:
                 n_ref += 1
                 refined = [p for p, e in zip(out.poses, out.extras) if e.get("hypothesis") == "refined"]
                 p1 = refined[0] if refined else p0
-                res[lv]["before"].append(pose_metrics(p0, g.cam_from_obj, mds[g.obj_id], cam.K))
-                res[lv]["after"].append(pose_metrics(p1, g.cam_from_obj, mds[g.obj_id], cam.K))
+                res[lv]["before"].append(pose_metrics_ext(p0, g.cam_from_obj, mds[g.obj_id], cam.K))
+                res[lv]["after"].append(pose_metrics_ext(p1, g.cam_from_obj, mds[g.obj_id], cam.K))
                 ver = verifier.verify(obs, cat, out)
                 p2, c2 = (ver.poses[0], ver.scores[0]) if len(ver) else (p0, 0.0)
-                m2 = pose_metrics(p2, g.cam_from_obj, mds[g.obj_id], cam.K)
+                m2 = pose_metrics_ext(p2, g.cam_from_obj, mds[g.obj_id], cam.K)
                 res[lv]["verified"].append(m2)
                 conf_err.append((c2, m2[1]))
     table = []
@@ -147,6 +162,11 @@ def main(argv=None) -> int:
         print(f"| {lv[0]:g} deg / {lv[1]:g} mm / {100 * lv[2]:g} % | {b['add_s_0.1d']:.3f} | {f['add_s_0.1d']:.3f} | "
               f"{v['add_s_0.1d']:.3f} | {b['ar_mssd']:.3f} | {f['ar_mssd']:.3f} | {v['ar_mssd']:.3f} | "
               f"{b['ar_mspd']:.3f} | {f['ar_mspd']:.3f} | {v['ar_mspd']:.3f} |")
+    for t in table:
+        b, f = t["before"], t["after"]
+        print(f"  {t['level']}: rotation median {b['rot_deg_median']:.1f} -> {f['rot_deg_median']:.1f} deg; |distance "
+              f"error| median {b['along_abs_median_pct']:.1f} -> {f['along_abs_median_pct']:.1f} %, quartiles "
+              f"{f['along_q25_q75_pct'][0]:+.1f} / {f['along_q25_q75_pct'][1]:+.1f} %")
     ce = np.array(conf_err) if conf_err else np.zeros((0, 2))
     thr = verifier.threshold
     acc = ce[:, 0] >= thr

@@ -7,7 +7,7 @@ import pytest
 
 from partpose.data.catalog import Catalog
 from partpose.estimators.base import Observation, PoseEstimates
-from partpose.estimators.refine import RefineConfig, RegionRefiner
+from partpose.estimators.refine import RefineConfig, RegionRefiner, ray_basis, tilted
 from partpose.estimators.verify import PoseVerifier, VerifyConfig
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose, half_turns_about
@@ -182,3 +182,48 @@ def test_a_pose_the_depth_image_contradicts_is_refused(scene):
     assert len(out.dropped) == 1 and "disagrees with the depth image" in out.dropped[0].extras["reason"]
     # without depth the same pose is scored, not refused
     assert len(ver.verify(Observation(rgb, CAM), cat, est)) == 2
+
+
+def test_tilted_starts_join_the_group_and_the_verifier_keeps_one(scene):
+    """``tilt_starts_deg``: four more hypotheses per angle (out-of-plane turns of the start), all in the estimate's
+    group; the verifier keeps one pose per group and it is at least as good as the plain refinement."""
+    cat, rgb, _ = scene
+    ref = RegionRefiner(RefineConfig(viewpoints=VIEWS, tilt_starts_deg=(10.0,)))
+    out = ref.refine(Observation(rgb, CAM), cat, one(perturbed(10, 10)))
+    tags = sorted(e["hypothesis"] for e in out.extras)
+    assert tags == ["refined", "start", "tilt0", "tilt1", "tilt2", "tilt3"]
+    assert {e["group"] for e in out.extras} == {0}
+    ver = PoseVerifier(VerifyConfig(viewpoints=VIEWS)).verify(Observation(rgb, CAM), cat, out)
+    assert len(ver) == 1 and len([d for d in ver.dropped if d.extras["reason"] == "a better hypothesis"]) == 5
+    plain = refined(out)
+    uv = lambda q: q.apply(cat[OBJ].sample_points(300, seed=2)) @ K.T  # noqa: E731
+    px = lambda q: np.linalg.norm(uv(q)[:, :2] / uv(q)[:, 2:] - uv(GT)[:, :2] / uv(GT)[:, 2:], axis=1).mean()  # noqa: E731
+    assert px(ver.poses[0]) < 0.25 * px(perturbed(10, 10))
+    assert px(ver.poses[0]) <= px(plain) + 0.5
+
+
+def test_local_histograms_option_refines_a_render(scene):
+    """``local_stages`` (local colour histograms at the finest scale) still brings the 2D error down by 4x."""
+    cat, rgb, _ = scene
+    ref = RegionRefiner(RefineConfig(viewpoints=VIEWS, local_stages=(False, False, False, True)))
+    start = perturbed(10, 10)
+    p = refined(ref.refine(Observation(rgb, CAM), cat, one(start)))
+    uv = lambda q: q.apply(cat[OBJ].sample_points(300, seed=2)) @ K.T  # noqa: E731
+    px = lambda q: np.linalg.norm(uv(q)[:, :2] / uv(q)[:, 2:] - uv(GT)[:, :2] / uv(GT)[:, 2:], axis=1).mean()  # noqa: E731
+    assert px(p) < 0.25 * px(start)
+
+
+def test_tilted_starts_are_out_of_plane_turns_about_the_centre():
+    pose = Pose(axis_angle_to_rotmat([0.3, -0.2, 1.0]), np.array([40.0, -30.0, 900.0]))
+    centre = np.array([1.0, 2.0, -3.0])
+    c = pose.apply(centre[None])[0]
+    ts = tilted(pose, centre, (10.0, 20.0))
+    assert len(ts) == 8
+    ray = ray_basis(c)[:, 2]
+    for i, p in enumerate(ts):
+        assert np.allclose(p.apply(centre[None])[0], c)
+        dR = p.R @ pose.R.T
+        ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+        assert abs(ang - (10.0 if i < 4 else 20.0)) < 1e-6
+        axis = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
+        assert abs(axis @ ray) < 1e-6 * np.linalg.norm(axis)  # about an axis across the viewing ray

@@ -23,10 +23,38 @@ import numpy as np
 BINS = 16
 
 
-def quantise(colors: np.ndarray) -> np.ndarray:
-    """uint8 RGB (..., 3) -> histogram bin index (...,) of ``BINS**3``."""
-    q = (colors.astype(np.int32) * BINS) >> 8
-    return (q[..., 0] * BINS + q[..., 1]) * BINS + q[..., 2]
+def quantise(colors: np.ndarray, bins: int = BINS) -> np.ndarray:
+    """uint8 RGB (..., 3) -> histogram bin index (...,) of ``bins**3``."""
+    q = (colors.astype(np.int32) * bins) >> 8
+    return (q[..., 0] * bins + q[..., 1]) * bins + q[..., 2]
+
+
+def local_posteriors(cols: np.ndarray, inside: np.ndarray, fg_half: np.ndarray, window: int, bins: int,
+                     prior: float) -> np.ndarray:
+    """Foreground posteriors (N, 2L) from histograms local to each line: the lines within ``window`` places along
+    the contour (the contour points are ordered; circular), ``bins**3`` colours, each local histogram smoothed by
+    ``prior`` pseudo-counts of the global one. Local statistics separate a part from a cluttered background where
+    one global model cannot (the localised histograms of RBOT, Tjaden et al. TPAMI 2019)."""
+    n = len(cols)
+    nb = bins**3
+    q = quantise(cols, bins)
+    idx = np.arange(n)[:, None] * nb + q
+    cf = np.bincount(idx[inside & fg_half], minlength=n * nb).reshape(n, nb).astype(np.float64)
+    cb = np.bincount(idx[inside & ~fg_half], minlength=n * nb).reshape(n, nb).astype(np.float64)
+
+    def windowed(c):
+        w = min(window, (n - 1) // 2)
+        cs = np.cumsum(np.concatenate([c[n - w:], c, c[:w]]), axis=0)
+        cs = np.concatenate([np.zeros((1, nb)), cs])
+        return cs[2 * w + 1:] - cs[:n]
+
+    wf, wb = windowed(cf), windowed(cb)
+    gf, gb = cf.sum(0), cb.sum(0)
+    gf /= max(gf.sum(), 1.0)
+    gb /= max(gb.sum(), 1.0)
+    pf_y = (np.take_along_axis(wf, q, 1) + prior * gf[q]) / (wf.sum(1, keepdims=True) + prior)
+    pb_y = (np.take_along_axis(wb, q, 1) + prior * gb[q]) / (wb.sum(1, keepdims=True) + prior)
+    return (pf_y + 1e-6) / (pf_y + pb_y + 2e-6)
 
 
 def point_jacobian(X_c: np.ndarray, centre_c: np.ndarray) -> np.ndarray:
@@ -61,6 +89,9 @@ class LineConfig:
     alpha: float = 0.45
     slope: float = 0.5
     min_fg_bg: int = 30  # lines need this many foreground and background samples in all to build histograms
+    local_window: int = 0  # > 0: histograms from the lines within this many places along the contour
+    local_bins: int = 8  # colour bins per channel of the local histograms
+    local_prior: float = 20.0  # pseudo-counts of the global histogram in each local one
 
 
 @dataclass
@@ -119,8 +150,11 @@ def measure_lines(image: np.ndarray, centres: np.ndarray, normals: np.ndarray, s
         hb /= hb.sum()
     else:
         hf, hb = histograms
-    pf_y, pb_y = hf[bins], hb[bins]
-    pf = (pf_y + 1e-6) / (pf_y + pb_y + 2e-6)
+    if config.local_window > 0 and histograms is None:
+        pf = local_posteriors(cols, inside, fg_half, config.local_window, config.local_bins, config.local_prior)
+    else:
+        pf_y, pb_y = hf[bins], hb[bins]
+        pf = (pf_y + 1e-6) / (pf_y + pb_y + 2e-6)
     pf = np.where(inside, pf, 0.5)
     # distribution over the contour position d (between samples, in steps) on each line
     x = np.arange(2 * L) - L + 0.5  # sample positions in steps

@@ -1,7 +1,7 @@
 """Training-free pose refinement: a CAD model aligned to one image (and its depth when present).
 
 ``RegionRefiner`` is the refine stage (``Refiner`` protocol): per estimate, a few hypotheses (the estimate and,
-optionally, its 180-degree flips about the model axes) are optimised by Gauss-Newton on
+optionally, its 180-degree flips about the model axes or starts tilted out of plane) are optimised by Gauss-Newton on
 
 - the region term of "SRT3D: A Sparse Region-Based 3D Object Tracking Approach for the Real World" (Stoiber et
   al., IJCV 2022): correspondence lines across the projected contour of a sparse viewpoint model
@@ -16,7 +16,7 @@ Hypotheses of one input estimate share ``extras['group']``; the verifier keeps t
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -44,21 +44,37 @@ class RefineConfig:
     iterations: tuple[int, ...] = (4, 4, 4, 10)  # the distance converges slowly: more steps at the finest scale
     lines: LineConfig = field(default_factory=lambda: LineConfig(alpha=0.36))  # SRT3D's amplitude: less confident
     # per-line distributions (0.45: basin 15 deg / 20 mm / 3 % ADD(-S) 0.1 d 0.31 vs 0.37 on 10 LM-O images)
-    damping: float = 0.5  # Levenberg-Marquardt: H + damping diag(H), each direction damped by its own information
-    reg_rot: float = 1e4
+    damping: float | tuple[float, ...] = 0.5  # Levenberg-Marquardt: H + damping diag(H), each direction damped by
+    # its own information; a tuple: one value per scale (the last for later scales), as ``reg_rot``
+    reg_rot: float | tuple[float, ...] = 1e4  # per rad^2; weaker at the coarse scales drifts more on LM-O
     reg_trans_mm: float = 1.0
     reg_ray_mm: float | None = 0.1  # Tikhonov along the viewing ray (None: reg_trans_mm); weaker: the contour
     # hardly measures the distance, 1 / mm^2 froze it (LM-O, 3 % start: 7 % corrected). LM-O basin ADD(-S) 0.1 d at
     # 5 deg/5 mm/1 % and 15 deg/20 mm/3 %, 10 images: 1.0: 0.79 / 0.19, 0.3: 0.76 / 0.32, 0.1: 0.69 / 0.43
     # (docs/refine.md)
+    local_stages: tuple[bool, ...] = ()  # per scale: colour histograms local to each line (``local_window`` lines
+    # either side) instead of one global pair. Off by default: a trade, not a gain. LM-O 40 images, ADD(-S) 0.1 d
+    # with (False, False, False, True): 5 deg 0.645 -> 0.686, 10 deg 0.505 -> 0.471, 15 deg 0.392 -> 0.382; from the
+    # GT itself (20 images) 0.68 -> 0.79; on a clean render the distance is recovered less (docs/refine.md)
+    local_window: int = 10
+    local_with_depth: bool = False  # local histograms also when the depth term is on (real RGB-D frame, 15 deg /
+    # 20 mm / 3 %: 5 of 8 within 0.1 d with them, 6 of 8 without: the depth term fixes the distance already)
+    min_var_px2: float = 1.0  # floor of a line's variance: min_var_px2 x (step / 2)^2
     huber_px: float = 1.5  # robust region residual x the scale (occluders, clutter; 4: 0.25 vs 0.31 on 10 images)
     use_depth: bool = True
     depth_sigma_mm: float = 2.0  # weight of the depth term relative to the region term (1 px^2 variance)
     depth_radius_frac_d: tuple[float, ...] = (0.15, 0.08, 0.04, 0.03)
     keep_start: bool = True  # the unrefined pose stays a hypothesis: the verifier can prefer it to a diverged one
     flips: bool = False  # also refine the 180-degree flips about the three model axes
+    tilt_starts_deg: tuple[float, ...] = ()  # also refine the start tilted by each angle about the two axes
+    # across the viewing ray, both ways (4 more hypotheses per angle; the verifier picks)
     max_step_mm: float = 50.0  # larger steps are clipped (a diverging hypothesis)
     viewpoints: ViewpointConfig = field(default_factory=ViewpointConfig)
+
+
+def per_scale(value, k: int) -> float:
+    """``value`` itself, or its ``k``-th entry (the last for later scales) when it is a tuple."""
+    return float(value[min(k, len(value) - 1)]) if isinstance(value, tuple) else float(value)
 
 
 def ray_basis(centre_c: np.ndarray) -> np.ndarray:
@@ -69,6 +85,19 @@ def ray_basis(centre_c: np.ndarray) -> np.ndarray:
     e1 = np.cross(r, a)
     e1 /= np.linalg.norm(e1)
     return np.stack([e1, np.cross(r, e1), r], axis=1)
+
+
+def tilted(pose: Pose, centre_obj: np.ndarray, angles_deg) -> list[Pose]:
+    """``pose`` rotated about its centre (object frame ``centre_obj``) by each angle about the two camera-frame
+    axes across the viewing ray, both ways: the out-of-plane rotations a contour constrains least."""
+    c = pose.apply(np.asarray(centre_obj, np.float64)[None])[0]
+    B = ray_basis(c)
+    out = []
+    for a in angles_deg:
+        for axis in (B[:, 0], -B[:, 0], B[:, 1], -B[:, 1]):
+            dR = axis_angle_to_rotmat(axis * np.radians(a))
+            out.append(Pose(dR @ pose.R, dR @ (pose.t - c) + c))
+    return out
 
 
 class RegionRefiner:
@@ -86,9 +115,10 @@ class RegionRefiner:
         return self.views.get(catalog[obj_id])
 
     # ---- one hypothesis ------------------------------------------------------------------------------------
-    def refine_pose(self, observation: Observation, vm: SparseViewpointModel, pose: Pose) -> tuple[Pose, dict]:
+    def refine_pose(self, observation: Observation, vm: SparseViewpointModel, pose: Pose,
+                    trace: list | None = None) -> tuple[Pose, dict]:
         """Gauss-Newton from ``pose``; -> refined pose and details (``iterations``, ``lines``, ``depth_inliers``,
-        ``reason`` when it had to stop)."""
+        ``reason`` when it had to stop). ``trace``: a list that gets ``(scale, pose)`` after every step."""
         c = self.config
         image = observation.image
         depth = observation.depth if (c.use_depth and observation.has_depth) else None
@@ -108,10 +138,13 @@ class RegionRefiner:
                     X, uv, n2, fg_len, bg_len, _ = projected_contour(vm, pose, K)
                     inimg = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h) & (X[:, 2] > 0)
                     if inimg.sum() >= 10:
-                        meas = measure_lines(image, uv[inimg], n2[inimg], scale, c.lines, fg_len_px=fg_len[inimg],
+                        local = (c.local_stages[k] if k < len(c.local_stages) else False) and (
+                            depth is None or c.local_with_depth)
+                        lc = replace(c.lines, local_window=c.local_window) if local else c.lines
+                        meas = measure_lines(image, uv[inimg], n2[inimg], scale, lc, fg_len_px=fg_len[inimg],
                                              bg_len_px=bg_len[inimg])
                         Hr, br, n_lines = region_system(X[inimg], n2[inimg], meas, centre_c, K[0, 0], K[1, 1], scale,
-                                                        huber_px=c.huber_px * scale)
+                                                        min_var_px2=c.min_var_px2, huber_px=c.huber_px * scale)
                         H += Hr
                         b += br
                 n_depth = 0
@@ -132,8 +165,8 @@ class RegionRefiner:
                 T = np.eye(6)
                 T[3:, 3:] = ray_basis(centre_c)
                 H, b = T.T @ H @ T, T.T @ b
-                H += np.diag(np.diag(H)) * c.damping
-                H[:3, :3] += np.eye(3) * c.reg_rot
+                H += np.diag(np.diag(H)) * per_scale(c.damping, k)
+                H[:3, :3] += np.eye(3) * per_scale(c.reg_rot, k)
                 H[3:, 3:] += np.diag([c.reg_trans_mm, c.reg_trans_mm,
                                       c.reg_trans_mm if c.reg_ray_mm is None else c.reg_ray_mm])
                 try:
@@ -148,6 +181,8 @@ class RegionRefiner:
                 pose = Pose(dR @ pose.R, dR @ (pose.t - centre_c) + centre_c + delta[3:])
                 info["iterations"] += 1
                 info["lines"] = n_lines
+                if trace is not None:
+                    trace.append((scale, pose))
         return pose, info
 
     # ---- the stage ----------------------------------------------------------------------------------------
@@ -167,6 +202,8 @@ class RegionRefiner:
             starts = [("refined", pose)]
             if self.config.flips:
                 starts += [(f"flip{i}", p) for i, p in enumerate(half_turns_about(pose, vm.centre))]
+            if self.config.tilt_starts_deg:
+                starts += [(f"tilt{i}", p) for i, p in enumerate(tilted(pose, vm.centre, self.config.tilt_starts_deg))]
             if self.config.keep_start:
                 out.append(oid, pose, score, {**ex, "group": int(ex.get("group", g)), "coarse_score": float(score),
                                               "hypothesis": "start"})
