@@ -74,6 +74,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "lmo")
     ap.add_argument("--weights", nargs="+", required=True, help="NAME=PATH detector weights, first one the reference")
+    ap.add_argument("--colour-rerank", type=float, default=None,
+                    help="DetectorStageConfig.colour_rerank for the box scores (default: the stage's; 0: off)")
     ap.add_argument("--boot", type=int, default=300, help="bootstrap resamples of the images")
     ap.add_argument("--out", type=Path, default=REPO / "out" / "bench_realism_detect")
     a = ap.parse_args(argv)
@@ -94,12 +96,13 @@ def main(argv=None) -> int:
         return 2
     ds = BopDataset(a.data, "test")
     catalog = Catalog.from_dir(ds.models_dir)
-    table = {"data": str(a.data), "load_start": _load(), "arms": {}}
+    table = {"data": str(a.data), "load_start": _load(), "colour_rerank": a.colour_rerank, "arms": {}}
     boots = {}
     for name, path in arms:
         t0 = time.perf_counter()
         records: list = []
-        det = KeypointDetectorStage(DetectorStageConfig(Path(path)))
+        kw = {} if a.colour_rerank is None else {"colour_rerank": a.colour_rerank}
+        det = KeypointDetectorStage(DetectorStageConfig(Path(path), **kw))
         res = detection_scores(det, a.data, records=records)
         hits = instance_hits(records, ds)
         assert len(hits) == res["n_gt"], (len(hits), res["n_gt"])  # the same instances as detection_scores
