@@ -138,6 +138,22 @@ class KeypointTrainSet:
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
+    def _load_cached(self, sid: int, im: int):
+        """``_load`` of the last image asked for again without decoding it (several crops per decoded image,
+        ``crops_per_image``)."""
+        key = (sid, im)
+        if getattr(self, "_cache_key", None) != key:
+            self._cache_key, self._cache = key, self._load(sid, im)
+        return self._cache
+
+    def _pick_visible(self, sid: int, im: int, gts, inst, min_visible_px: int, rng: np.random.Generator) -> int:
+        """Index of a random GT instance with at least ``min_visible_px`` pixels in the instance map ``inst``."""
+        counts = np.bincount(inst.ravel(), minlength=len(gts) + 1)[1:]
+        ok = [k for k in range(len(gts)) if counts[k] >= min_visible_px]
+        if not ok:
+            raise ValueError(f"image {sid}/{im}: no instance with {min_visible_px} visible pixels")
+        return int(ok[int(rng.integers(len(ok)))])
+
     def _load(self, sid: int, im: int):
         import cv2
 
@@ -194,12 +210,7 @@ class KeypointTrainSet:
 
         from partpose.geometry.camera import project_points
 
-        key = (sid, im)
-        if getattr(self, "_cache_key", None) == key:  # several crops per decoded image (crops_per_image)
-            rgb, cam, gts, inst = self._cache
-        else:
-            rgb, cam, gts, inst = self._load(sid, im)
-            self._cache_key, self._cache = key, (rgb, cam, gts, inst)
+        rgb, cam, gts, inst = self._load_cached(sid, im)
         a = self.aug
         H, W = rgb.shape[:2]
         # --- geometric: one affine map full-res pixel -> crop pixel (pixel-centre convention) -----------------

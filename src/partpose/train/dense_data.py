@@ -128,17 +128,8 @@ class DenseTrainSet(KeypointTrainSet):
     def _sample(self, sid: int, im: int, rng: np.random.Generator) -> dict:
         import cv2
 
-        key = (sid, im)
-        if getattr(self, "_cache_key", None) == key:
-            rgb, cam, gts, inst = self._cache
-        else:
-            rgb, cam, gts, inst = self._load(sid, im)
-            self._cache_key, self._cache = key, (rgb, cam, gts, inst)
-        counts = np.bincount(inst.ravel(), minlength=len(gts) + 1)[1:]
-        ok = [k for k in range(len(gts)) if counts[k] >= self.min_visible_px]
-        if not ok:
-            raise ValueError(f"image {sid}/{im}: no instance with {self.min_visible_px} visible pixels")
-        k = int(ok[int(rng.integers(len(ok)))])
+        rgb, cam, gts, inst = self._load_cached(sid, im)
+        k = self._pick_visible(sid, im, gts, inst, self.min_visible_px, rng)
         g = gts[k]
         ys, xs = np.nonzero(inst == k + 1)
         x0, x1, y0, y1 = xs.min() - 0.5, xs.max() + 0.5, ys.min() - 0.5, ys.max() + 0.5

@@ -67,17 +67,8 @@ class ZoomKeypointTrainSet(KeypointTrainSet):
         from partpose.estimators.keypoint_zoom import grid_from_full, zoom_affine
         from partpose.geometry.camera import project_points
 
-        key = (sid, im)
-        if getattr(self, "_cache_key", None) == key:  # several crops per decoded image (crops_per_image)
-            rgb, cam, gts, inst = self._cache
-        else:
-            rgb, cam, gts, inst = self._load(sid, im)
-            self._cache_key, self._cache = key, (rgb, cam, gts, inst)
-        counts = np.bincount(inst.ravel(), minlength=len(gts) + 1)[1:]
-        ok = [k for k in range(len(gts)) if counts[k] >= self.min_visible_px]
-        if not ok:
-            raise ValueError(f"image {sid}/{im}: no instance with {self.min_visible_px} visible pixels")
-        k = int(ok[int(rng.integers(len(ok)))])
+        rgb, cam, gts, inst = self._load_cached(sid, im)
+        k = self._pick_visible(sid, im, gts, inst, self.min_visible_px, rng)
         g = gts[k]
         a = self.aug
         box, jbox, angle = self.crop_for(inst == k + 1, rng if a.enabled else None)
