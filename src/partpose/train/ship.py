@@ -77,7 +77,23 @@ DETECTOR_RECIPE = {
              "AP50, ADD(-S) of yolo-keypoints). 2-core CPU box, one thread.",
 }
 
-RECIPES = {"keypoint": RECIPE, "dense": DENSE_RECIPE, "detector": DETECTOR_RECIPE}
+ZOOM_RECIPE = {
+    "data": DETECTOR_RECIPE["data"],
+    "init": "src/partpose/assets/weights/keypointnet_lmo.pt (the shipped whole-image keypoint network, 64k crops; "
+            "its RECIPE) -- the zoom network continues it on zoom-in crops",
+    "train": "partpose train --data /work/data/det_union --out /work/runs/lmo_lite0_zoom --config lite0_zoom "
+             "--init-weights src/partpose/assets/weights/keypointnet_lmo.pt --max-images 64000 --batch-size 8 "
+             "--workers 1 --threads 1 --ckpt-every-s 240 --dev-data ../shared/data/lmo --dev-every-images 8000",
+    "schedule_history": [
+        "0-24000 crops: session 5, the command above (14.5 crops/s alone on the 2-core box); stopped (SIGTERM) at "
+        "the end of the session",
+        "24000-64000: session 6, the same command resumed from last.pt",
+    ],
+    "notes": "renders only (no real images); the 40 LM-O test images are used for the dev curve only (part-detector "
+             "boxes and GT boxes). 192x192 crops, 1.95 px per output cell at the median LM-O box.",
+}
+
+RECIPES = {"keypoint": RECIPE, "dense": DENSE_RECIPE, "detector": DETECTOR_RECIPE, "zoom": ZOOM_RECIPE}
 
 
 def ship(run, weights_name: str = "weights_last.pt", name: str = "keypointnet_lmo", recipe: dict = RECIPE) -> Path:
