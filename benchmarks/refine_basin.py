@@ -114,6 +114,10 @@ def main(argv=None) -> int:
         from partpose.estimators.contour import LineConfig
 
         over["lines"] = LineConfig(**over["lines"])
+    if isinstance(over.get("edges"), dict):
+        from partpose.estimators.edges import EdgeConfig
+
+        over["edges"] = EdgeConfig(**over["edges"])
     refiner = RegionRefiner(RefineConfig(flips=a.flips, **over), log=lambda m: print(m, file=sys.stderr))
     verifier = PoseVerifier()
     conf_err = []  # (confidence, MSSD / d) of the verifier's pick

@@ -226,12 +226,17 @@ def depth_system(X_c: np.ndarray, n_c: np.ndarray, depth: np.ndarray, K: np.ndar
     return H, b, int(ok.sum()), float(ok.mean())
 
 
-def projected_contour(vm, pose, K: np.ndarray):
+def projected_contour(vm, pose, K: np.ndarray, outset_mm: float = 0.0):
     """Contour of ``vm`` (a ``render.viewpoints.SparseViewpointModel``) from its view closest to ``pose``
     (cam_from_obj): camera-frame points (N, 3), pixels (N, 2), outward image normals
-    (N, 2), the continuous foreground / background lengths (N,) px and the view index."""
+    (N, 2), the continuous foreground / background lengths (N,) px and the view index. ``outset_mm``: the points
+    moved that far outwards along their normals (the model's contour points are the centres of the silhouette's
+    boundary pixels, about half a pixel of the model's rendering inside the silhouette's edge)."""
     v = vm.closest_view(pose)
-    X = pose.apply(vm.contour_pts[v].astype(np.float64))
+    P = vm.contour_pts[v].astype(np.float64)
+    if outset_mm:
+        P = P + outset_mm * vm.contour_normals[v].astype(np.float64)
+    X = pose.apply(P)
     n3 = vm.contour_normals[v].astype(np.float64) @ pose.R.T
     z = np.maximum(X[:, 2], 1e-6)
     fx, fy = K[0, 0], K[1, 1]

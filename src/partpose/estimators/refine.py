@@ -8,7 +8,9 @@ optionally, its 180-degree flips about the model axes or starts tilted out of pl
   (``partpose.render.viewpoints``), colour histograms from the lines, a distribution over the contour position per
   line; coarse to fine (line step 8 -> 1 px);
 - the depth term of "Iterative Corresponding Geometry" (Stoiber et al., CVPR 2022) when the observation has
-  depth: point-to-plane distances of the visible model points, occluded points left out.
+  depth: point-to-plane distances of the visible model points, occluded points left out;
+- optionally (``edge_weight`` > 0) an edge term on the same lines (``partpose.estimators.edges``): the strongest
+  image gradient along each line that agrees with its normal, RAPID / shape-based-matching style.
 
 Hypotheses of one input estimate share ``extras['group']``; the verifier keeps the best of each group.
 """
@@ -28,6 +30,7 @@ from partpose.estimators.contour import (
     projected_contour,
     region_system,
 )
+from partpose.estimators.edges import EdgeConfig, ImageGradients, edge_system, measure_edges
 from partpose.geometry.pose import Pose, half_turns_about
 from partpose.geometry.rotations import axis_angle_to_rotmat
 from partpose.render.viewpoints import SparseViewpointModel, ViewpointCache, ViewpointConfig
@@ -69,6 +72,12 @@ class RefineConfig:
     tilt_starts_deg: tuple[float, ...] = ()  # also refine the start tilted by each angle about the two axes
     # across the viewing ray, both ways (4 more hypotheses per angle; the verifier picks)
     max_step_mm: float = 50.0  # larger steps are clipped (a diverging hypothesis)
+    contour_outset_px: float = 0.0  # the model's contour points moved outwards by this many pixels of its
+    # renders (0.5: to the silhouette's edge from the centres of its boundary pixels)
+    region_weight: float = 1.0  # the region term's weight (0: off, e.g. the edge term alone)
+    edge_weight: float | tuple[float, ...] = 0.0  # the edge term's weight (per scale as a tuple) relative to the
+    # region term; 0: off (the refiner as before the edge term, bit for bit)
+    edges: EdgeConfig = field(default_factory=EdgeConfig)
     viewpoints: ViewpointConfig = field(default_factory=ViewpointConfig)
 
 
@@ -110,21 +119,38 @@ class RegionRefiner:
         """``views``: a viewpoint-model cache to share with the verifier (default: a new one)."""
         self.config = config
         self.views = views if views is not None else ViewpointCache(config.viewpoints, log=log)
+        self._grads: ImageGradients | None = None
 
     def viewpoint_model(self, catalog, obj_id: int) -> SparseViewpointModel:
         return self.views.get(catalog[obj_id])
 
     # ---- one hypothesis ------------------------------------------------------------------------------------
+    def gradients(self, image: np.ndarray) -> ImageGradients:
+        """The edge term's image gradients, kept for the last image seen (the same array object: one image's
+        estimates come one ``refine`` call at a time in a benchmark loop; an image changed in place is not seen)."""
+        if self._grads is None or self._grads.image is not image:
+            self._grads = ImageGradients(image, self.config.edges)
+        return self._grads
+
+    def uses_edges(self) -> bool:
+        e = self.config.edge_weight
+        return any(x > 0 for x in (e if isinstance(e, tuple) else (e,)))
+
     def refine_pose(self, observation: Observation, vm: SparseViewpointModel, pose: Pose,
-                    trace: list | None = None) -> tuple[Pose, dict]:
-        """Gauss-Newton from ``pose``; -> refined pose and details (``iterations``, ``lines``, ``depth_inliers``,
-        ``reason`` when it had to stop). ``trace``: a list that gets ``(scale, pose)`` after every step."""
+                    trace: list | None = None, gradients: ImageGradients | None = None) -> tuple[Pose, dict]:
+        """Gauss-Newton from ``pose``; -> refined pose and details (``iterations``, ``lines``, ``edges``,
+        ``depth_inliers``, ``reason`` when it had to stop). ``trace``: a list that gets ``(scale, pose)`` after
+        every step; ``gradients``: the image's, shared between hypotheses (default: computed here when needed)."""
         c = self.config
         image = observation.image
+        if image is not None and gradients is None and self.uses_edges():
+            gradients = ImageGradients(image, c.edges)
         depth = observation.depth if (c.use_depth and observation.has_depth) else None
         K = observation.camera.K
         h, w = observation.camera.height, observation.camera.width
         info: dict = {"iterations": 0}
+        # one pixel of the viewpoint model's renders, in mm near the part's centre (the part spans 80 % of them)
+        outset_mm = c.contour_outset_px * vm.diameter_mm / (0.8 * c.viewpoints.image_px)
         for k, (scale, iters) in enumerate(zip(c.scales_px, c.iterations)):
             for _ in range(iters):
                 if pose.t[2] <= 0:
@@ -133,20 +159,31 @@ class RegionRefiner:
                 centre_c = pose.apply(vm.centre[None].astype(np.float64))[0]
                 H = np.zeros((6, 6))
                 b = np.zeros(6)
-                n_lines = 0
+                n_lines = n_edges = 0
                 if image is not None:
-                    X, uv, n2, fg_len, bg_len, _ = projected_contour(vm, pose, K)
+                    X, uv, n2, fg_len, bg_len, _ = projected_contour(vm, pose, K, outset_mm)
                     inimg = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h) & (X[:, 2] > 0)
                     if inimg.sum() >= 10:
-                        local = (c.local_stages[k] if k < len(c.local_stages) else False) and (
-                            depth is None or c.local_with_depth)
-                        lc = replace(c.lines, local_window=c.local_window) if local else c.lines
-                        meas = measure_lines(image, uv[inimg], n2[inimg], scale, lc, fg_len_px=fg_len[inimg],
-                                             bg_len_px=bg_len[inimg])
-                        Hr, br, n_lines = region_system(X[inimg], n2[inimg], meas, centre_c, K[0, 0], K[1, 1], scale,
-                                                        min_var_px2=c.min_var_px2, huber_px=c.huber_px * scale)
-                        H += Hr
-                        b += br
+                        meas = None
+                        if c.region_weight > 0:
+                            local = (c.local_stages[k] if k < len(c.local_stages) else False) and (
+                                depth is None or c.local_with_depth)
+                            lc = replace(c.lines, local_window=c.local_window) if local else c.lines
+                            meas = measure_lines(image, uv[inimg], n2[inimg], scale, lc, fg_len_px=fg_len[inimg],
+                                                 bg_len_px=bg_len[inimg])
+                            Hr, br, n_lines = region_system(X[inimg], n2[inimg], meas, centre_c, K[0, 0], K[1, 1],
+                                                            scale, min_var_px2=c.min_var_px2,
+                                                            huber_px=c.huber_px * scale)
+                            if c.region_weight != 1.0:
+                                Hr, br = Hr * c.region_weight, br * c.region_weight
+                            H += Hr
+                            b += br
+                        we = per_scale(c.edge_weight, k)
+                        if we > 0:
+                            He, be, n_edges = self._edge_block(gradients, scale, X[inimg], uv[inimg], n2[inimg],
+                                                               fg_len[inimg], bg_len[inimg], meas, centre_c, K, we)
+                            H += He
+                            b += be
                 n_depth = 0
                 if depth is not None:
                     v = vm.closest_view(pose)
@@ -157,7 +194,7 @@ class RegionRefiner:
                     H += Hd
                     b += bd
                     info["depth_inliers"] = frac
-                if n_lines == 0 and n_depth == 0:
+                if n_lines == 0 and n_edges == 0 and n_depth == 0:
                     info["reason"] = "no contour or depth measurement (the projection misses the image)"
                     return pose, info
                 # damp in a ray-aligned translation basis: the weak direction (along the viewing ray) is then one
@@ -181,9 +218,24 @@ class RegionRefiner:
                 pose = Pose(dR @ pose.R, dR @ (pose.t - centre_c) + centre_c + delta[3:])
                 info["iterations"] += 1
                 info["lines"] = n_lines
+                if n_edges:
+                    info["edges"] = n_edges
                 if trace is not None:
                     trace.append((scale, pose))
         return pose, info
+
+    def _edge_block(self, gradients, scale, X, uv, n2, fg_len, bg_len, meas, centre_c, K, weight):
+        """The edge term's Gauss-Newton blocks on the lines in the image (``meas``: the region term's
+        measurements of the same lines, the search's centre with ``edges.anchor="region"``)."""
+        ec = self.config.edges
+        anchor = None
+        if ec.anchor == "region" and meas is not None:
+            anchor = np.where(meas.valid & np.isfinite(meas.var_px2), meas.mean_px, np.nan)
+        em = measure_edges(gradients.at(scale), uv, n2, scale, self.config.lines.half_steps, ec, fg_len_px=fg_len,
+                           bg_len_px=bg_len, anchor_px=anchor, region_pf=None if meas is None else meas.pf,
+                           region_step_px=scale)
+        return edge_system(X, n2, em, centre_c, K[0, 0], K[1, 1], tukey_px=ec.tukey_px * max(1.0, scale),
+                           weight=weight)
 
     # ---- the stage ----------------------------------------------------------------------------------------
     def refine(self, observation: Observation, catalog, estimates: PoseEstimates) -> PoseEstimates:
@@ -194,6 +246,7 @@ class RegionRefiner:
             raise InputError("the region refiner needs an RGB image or depth")
         out = PoseEstimates(timings=dict(estimates.timings))
         out.dropped = list(estimates.dropped)
+        grads = self.gradients(observation.image) if (observation.has_rgb and self.uses_edges()) else None
         for g, (oid, pose, score, ex) in enumerate(estimates):
             if oid not in catalog:
                 out.dropped.append(PoseHypothesis(oid, pose, score, self.name, {**ex, "reason": "not in the catalog"}))
@@ -208,7 +261,7 @@ class RegionRefiner:
                 out.append(oid, pose, score, {**ex, "group": int(ex.get("group", g)), "coarse_score": float(score),
                                               "hypothesis": "start"})
             for tag, p0 in starts:
-                p, info = self.refine_pose(observation, vm, p0)
+                p, info = self.refine_pose(observation, vm, p0, gradients=grads)
                 extras = {**ex, "group": int(ex.get("group", g)), "coarse_score": float(score),
                           "hypothesis": tag, "refine": info}
                 if "reason" in info and info["iterations"] == 0:
