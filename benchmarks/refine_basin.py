@@ -114,10 +114,15 @@ def main(argv=None) -> int:
         from partpose.estimators.contour import LineConfig
 
         over["lines"] = LineConfig(**over["lines"])
-    if isinstance(over.get("edges"), dict):
-        from partpose.estimators.edges import EdgeConfig
+    for key in ("edges", "interior"):
+        if isinstance(over.get(key), dict):
+            from partpose.estimators.edges import EdgeConfig
 
-        over["edges"] = EdgeConfig(**over["edges"])
+            over[key] = EdgeConfig(**over[key])
+    if isinstance(over.get("interior_views"), dict):
+        from partpose.render.viewpoints import ViewpointConfig
+
+        over["interior_views"] = ViewpointConfig(**over["interior_views"])
     refiner = RegionRefiner(RefineConfig(flips=a.flips, **over), log=lambda m: print(m, file=sys.stderr))
     verifier = PoseVerifier()
     conf_err = []  # (confidence, MSSD / d) of the verifier's pick

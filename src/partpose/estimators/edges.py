@@ -199,3 +199,19 @@ def edge_system(X_c: np.ndarray, n_c2: np.ndarray, meas: EdgeMeasurements, centr
     H = (J * wt[:, None]).T @ J
     b = (J * wt[:, None]).T @ (-r)
     return H, b, int(keep.sum())
+
+
+def projected_interior(vm, pose, K: np.ndarray):
+    """Interior edge points of ``vm`` (a ``render.viewpoints.SparseViewpointModel`` built with ``n_interior`` > 0)
+    from its view closest to ``pose`` (cam_from_obj): camera-frame points (E, 3), pixels (E, 2) and unit image
+    directions across the edges (E, 2); empty when the view has none."""
+    v = vm.closest_view(pose)
+    k = int(vm.interior_count[v])
+    X = pose.apply(vm.interior_pts[v, :k].astype(np.float64))
+    n3 = vm.interior_normals[v, :k].astype(np.float64) @ pose.R.T
+    z = np.maximum(X[:, 2], 1e-6)
+    fx, fy = K[0, 0], K[1, 1]
+    uv = np.stack([X[:, 0] / z * fx + K[0, 2], X[:, 1] / z * fy + K[1, 2]], axis=1)
+    dn = np.stack([fx * (n3[:, 0] * z - X[:, 0] * n3[:, 2]), fy * (n3[:, 1] * z - X[:, 1] * n3[:, 2])], axis=1)
+    dn /= np.maximum(np.linalg.norm(dn, axis=1, keepdims=True), 1e-9)
+    return X, uv, dn

@@ -30,7 +30,7 @@ from partpose.estimators.contour import (
     projected_contour,
     region_system,
 )
-from partpose.estimators.edges import EdgeConfig, ImageGradients, edge_system, measure_edges
+from partpose.estimators.edges import EdgeConfig, ImageGradients, edge_system, measure_edges, projected_interior
 from partpose.geometry.pose import Pose, half_turns_about
 from partpose.geometry.rotations import axis_angle_to_rotmat
 from partpose.render.viewpoints import SparseViewpointModel, ViewpointCache, ViewpointConfig
@@ -78,6 +78,12 @@ class RefineConfig:
     edge_weight: float | tuple[float, ...] = 0.0  # the edge term's weight (per scale as a tuple) relative to the
     # region term; 0: off (the refiner as before the edge term, bit for bit)
     edges: EdgeConfig = field(default_factory=EdgeConfig)
+    interior_weight: float | tuple[float, ...] = 0.0  # the interior model edges' term (creases, inner occluding
+    # contours, vertex-colour edges of the CAD model matched to image gradients like the silhouette's); 0: off
+    interior: EdgeConfig = field(default_factory=lambda: EdgeConfig(search_frac=0.25))
+    interior_views: ViewpointConfig = field(default_factory=lambda: ViewpointConfig(n_views=500, n_interior=200))
+    # a second, coarser viewpoint model holds the interior edges (their 3D points, except inner occluding
+    # contours, do not depend on the view: 500 views suffice, and the 2000-view model stays as it is)
     viewpoints: ViewpointConfig = field(default_factory=ViewpointConfig)
 
 
@@ -120,6 +126,7 @@ class RegionRefiner:
         self.config = config
         self.views = views if views is not None else ViewpointCache(config.viewpoints, log=log)
         self._grads: ImageGradients | None = None
+        self._interior_views: ViewpointCache | None = None
 
     def viewpoint_model(self, catalog, obj_id: int) -> SparseViewpointModel:
         return self.views.get(catalog[obj_id])
@@ -132,15 +139,27 @@ class RegionRefiner:
             self._grads = ImageGradients(image, self.config.edges)
         return self._grads
 
-    def uses_edges(self) -> bool:
-        e = self.config.edge_weight
+    def interior_model(self, catalog, obj_id: int) -> SparseViewpointModel:
+        """The viewpoint model with interior edges (``RefineConfig.interior_views``), built on first use."""
+        if self._interior_views is None:
+            self._interior_views = ViewpointCache(self.config.interior_views, log=self.views.log)
+        return self._interior_views.get(catalog[obj_id])
+
+    def uses_interior(self) -> bool:
+        e = self.config.interior_weight
         return any(x > 0 for x in (e if isinstance(e, tuple) else (e,)))
 
+    def uses_edges(self) -> bool:
+        return any(x > 0 for e in (self.config.edge_weight, self.config.interior_weight)
+                   for x in (e if isinstance(e, tuple) else (e,)))
+
     def refine_pose(self, observation: Observation, vm: SparseViewpointModel, pose: Pose,
-                    trace: list | None = None, gradients: ImageGradients | None = None) -> tuple[Pose, dict]:
+                    trace: list | None = None, gradients: ImageGradients | None = None,
+                    vm_interior: SparseViewpointModel | None = None) -> tuple[Pose, dict]:
         """Gauss-Newton from ``pose``; -> refined pose and details (``iterations``, ``lines``, ``edges``,
         ``depth_inliers``, ``reason`` when it had to stop). ``trace``: a list that gets ``(scale, pose)`` after
-        every step; ``gradients``: the image's, shared between hypotheses (default: computed here when needed)."""
+        every step; ``gradients``: the image's, shared between hypotheses (default: computed here when needed);
+        ``vm_interior``: the model with interior edges (``interior_model``), needed when ``interior_weight`` > 0."""
         c = self.config
         image = observation.image
         if image is not None and gradients is None and self.uses_edges():
@@ -184,6 +203,18 @@ class RegionRefiner:
                                                                fg_len[inimg], bg_len[inimg], meas, centre_c, K, we)
                             H += He
                             b += be
+                    wi = per_scale(c.interior_weight, k)
+                    if wi > 0 and vm_interior is not None:
+                        Xi, uvi, n2i = projected_interior(vm_interior, pose, K)
+                        ini = (uvi[:, 0] >= 0) & (uvi[:, 0] < w) & (uvi[:, 1] >= 0) & (uvi[:, 1] < h) & (Xi[:, 2] > 0)
+                        em = measure_edges(gradients.at(scale), uvi[ini], n2i[ini], scale, c.lines.half_steps,
+                                           c.interior)
+                        Hi, bi, n_int = edge_system(Xi[ini], n2i[ini], em, centre_c, K[0, 0], K[1, 1],
+                                                    tukey_px=c.interior.tukey_px * max(1.0, scale), weight=wi)
+                        H += Hi
+                        b += bi
+                        n_edges += n_int
+                        info["interior"] = n_int
                 n_depth = 0
                 if depth is not None:
                     v = vm.closest_view(pose)
@@ -252,6 +283,7 @@ class RegionRefiner:
                 out.dropped.append(PoseHypothesis(oid, pose, score, self.name, {**ex, "reason": "not in the catalog"}))
                 continue
             vm = self.viewpoint_model(catalog, oid)
+            vmi = self.interior_model(catalog, oid) if self.uses_interior() else None
             starts = [("refined", pose)]
             if self.config.flips:
                 starts += [(f"flip{i}", p) for i, p in enumerate(half_turns_about(pose, vm.centre))]
@@ -261,7 +293,7 @@ class RegionRefiner:
                 out.append(oid, pose, score, {**ex, "group": int(ex.get("group", g)), "coarse_score": float(score),
                                               "hypothesis": "start"})
             for tag, p0 in starts:
-                p, info = self.refine_pose(observation, vm, p0, gradients=grads)
+                p, info = self.refine_pose(observation, vm, p0, gradients=grads, vm_interior=vmi)
                 extras = {**ex, "group": int(ex.get("group", g)), "coarse_score": float(score),
                           "hypothesis": tag, "refine": info}
                 if "reason" in info and info["iterations"] == 0:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import hashlib
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +37,13 @@ class ViewpointConfig:
     image_px: int = 256
     surface_samples: int = 30000
     seed: int = 0
+    n_interior: int = 0  # > 0: also this many interior edge points per view (creases, self-occlusion and
+    # vertex-colour edges inside the silhouette; the refiner's optional interior edge term); 0: none (and the cache
+    # key of the models without them is unchanged)
+    interior_crease_deg: float = 35.0  # normal change across a crease (degrees, between pixels 2 px apart)
+    interior_colour_canny: tuple[int, int] = (40, 90)  # Canny thresholds on the flat-lit vertex colours
+    interior_depth_frac_d: float = 0.04  # a depth step between neighbouring pixels above this x d: an inner
+    # occluding contour
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:
@@ -55,7 +62,9 @@ class SparseViewpointModel:
     direction); ``fg_dist_mm/bg_dist_mm[v]`` (N,) how far the silhouette continues inside / the background
     outside along the normal before another contour (SRT3D's continuous distances; lines are cut there);
     ``surface_pts/normals[v]`` (M, 3) visible surface points and outward normals. ``centre`` (3,) the bounding-box
-    centre, ``diameter_mm``."""
+    centre, ``diameter_mm``. Optional (``ViewpointConfig.n_interior`` > 0): ``interior_pts/normals[v]`` (E, 3)
+    points on the model's edges inside its silhouette and their directions across the edge (perpendicular to the
+    view direction, sign arbitrary), ``interior_count[v]`` how many of the E are real (the rest repeat them)."""
 
     obj_id: int
     diameter_mm: float
@@ -68,6 +77,9 @@ class SparseViewpointModel:
     surface_pts: np.ndarray
     surface_normals: np.ndarray
     build_s: float = 0.0
+    interior_pts: np.ndarray | None = None
+    interior_normals: np.ndarray | None = None
+    interior_count: np.ndarray | None = None
 
     def closest_view(self, cam_from_obj: Pose) -> int:
         """Index of the view whose direction is closest to the direction from the object centre to the camera."""
@@ -83,7 +95,10 @@ class SparseViewpointModel:
                             centre=self.centre, view_dirs=self.view_dirs, contour_pts=self.contour_pts,
                             contour_normals=self.contour_normals, fg_dist_mm=self.fg_dist_mm,
                             bg_dist_mm=self.bg_dist_mm, surface_pts=self.surface_pts,
-                            surface_normals=self.surface_normals, build_s=self.build_s)
+                            surface_normals=self.surface_normals, build_s=self.build_s,
+                            **({} if self.interior_pts is None else {
+                                "interior_pts": self.interior_pts, "interior_normals": self.interior_normals,
+                                "interior_count": self.interior_count}))
         os.replace(tmp, path)  # atomic: a reader never sees half a file
 
     @classmethod
@@ -91,9 +106,10 @@ class SparseViewpointModel:
         with np.load(path) as z:
             if int(z["version"]) != FORMAT_VERSION:
                 raise ValueError(f"{path}: viewpoint model format {int(z['version'])}, expected {FORMAT_VERSION}")
+            inner = [z[k] if k in z.files else None for k in ("interior_pts", "interior_normals", "interior_count")]
             return cls(int(z["obj_id"]), float(z["diameter_mm"]), z["centre"], z["view_dirs"], z["contour_pts"],
                        z["contour_normals"], z["fg_dist_mm"], z["bg_dist_mm"], z["surface_pts"], z["surface_normals"],
-                       float(z["build_s"]))
+                       float(z["build_s"]), *inner)
 
 
 def _resample_closed(poly: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -121,6 +137,7 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     import cv2
 
     from partpose.render import Renderer
+    from partpose.render.lighting import Lighting
 
     t0 = time.perf_counter()
     v = np.asarray(model.vertices, np.float64)
@@ -146,13 +163,33 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     march = np.arange(1, S)[None, :, None]  # px along the normal
     s_pts = np.zeros((V, M, 3), np.float32)
     s_nrm = np.zeros((V, M, 3), np.float32)
+    E = config.n_interior
+    flat = Lighting(ambient=1.0, lights=[])  # the vertex colours as they are
+    rng_e = np.random.default_rng(config.seed + 1)  # its own draws: the contour and surface points stay the same
+    i_pts, i_nrm, i_cnt = np.zeros((V, E, 3), np.float32), np.zeros((V, E, 3), np.float32), np.zeros(V, np.int32)
     K = cam.K
     for i, d in enumerate(dirs):
         eye = centre + d * dist
         up = (0.0, 0.0, 1.0) if abs(d[2]) < 0.99 else (0.0, 1.0, 0.0)
         obj_from_cam_R = look_at_rotmat(eye, centre, up)
         cam_from_obj = Pose(obj_from_cam_R, eye).inverse()
-        depth = r.render_depth([(key, cam_from_obj)], cam)
+        if E > 0:
+            out = r.render([(key, cam_from_obj)], cam, masks=False, lights=flat)
+            depth = out.depth
+            pix_e, nrm_e = interior_edges(depth, out.rgb, f, diameter, E, config, rng_e)
+            if len(pix_e):
+                pi = np.round(pix_e).astype(int)
+                # the nearer side of an edge (at an inner occluding contour the farther one is hidden)
+                zmin = -cv2.dilate(np.where(depth > 0, -depth, -np.inf).astype(np.float32), np.ones((3, 3), np.uint8))
+                z = zmin[pi[:, 1], pi[:, 0]]
+                xc = np.stack([(pix_e[:, 0] - K[0, 2]) * z / f, (pix_e[:, 1] - K[1, 2]) * z / f, z], axis=1)
+                k = len(pix_e)
+                sel = np.arange(E) % k
+                i_pts[i] = (xc @ obj_from_cam_R.T + eye)[sel].astype(np.float32)
+                i_nrm[i] = (np.concatenate([nrm_e, np.zeros((k, 1))], axis=1) @ obj_from_cam_R.T)[sel].astype(np.float32)
+                i_cnt[i] = k
+        else:
+            depth = r.render_depth([(key, cam_from_obj)], cam)
         mask = (depth > 0).astype(np.uint8)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         if contours:
@@ -203,8 +240,68 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
             progress(i + 1, V)
     if own:
         r.release()
+    inner = (i_pts, i_nrm, i_cnt) if E > 0 else (None, None, None)
     return SparseViewpointModel(int(model.obj_id), diameter, centre, dirs.astype(np.float32), c_pts, c_nrm,
-                                fg_d, bg_d, s_pts, s_nrm, time.perf_counter() - t0)
+                                fg_d, bg_d, s_pts, s_nrm, time.perf_counter() - t0, *inner)
+
+
+def interior_edges(depth: np.ndarray, rgb: np.ndarray, f: float, diameter: float, n: int, config: ViewpointConfig,
+                   rng) -> tuple[np.ndarray, np.ndarray]:
+    """Edge pixels inside the silhouette of one rendered view: inner occluding contours (depth steps), creases
+    (normals from the depth image turning by more than ``interior_crease_deg``) and vertex-colour edges (Canny
+    on the flat-lit colours, per channel); at least 3 px from the silhouette. -> up to ``n`` pixels (k, 2) drawn
+    at random and their unit directions across the edge (k, 2), from the second moments of the edge pixels
+    around each (edges that are not locally straight are left out)."""
+    import cv2
+
+    mask = depth > 0
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0  # >= 3 px inside
+    z = np.where(mask, depth, 0).astype(np.float32)
+    edge = np.zeros_like(mask)
+    edge[:-1] |= np.abs(np.diff(z, axis=0)) > config.interior_depth_frac_d * diameter
+    edge[:, :-1] |= np.abs(np.diff(z, axis=1)) > config.interior_depth_frac_d * diameter
+    # normals of the depth image (camera frame, px units: z / f mm per px)
+    zx = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    zy = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    s = np.maximum(z, 1e-6) / f
+    nrm = np.stack([-zx, -zy, s], axis=-1)
+    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    cos_t = np.cos(np.radians(config.interior_crease_deg))
+    crease = np.zeros_like(mask)
+    crease[:-2] |= (nrm[:-2] * nrm[2:]).sum(-1) < cos_t
+    crease[:, :-2] |= (nrm[:, :-2] * nrm[:, 2:]).sum(-1) < cos_t
+    edge |= crease
+    lo, hi = config.interior_colour_canny
+    for ch in range(3):
+        edge |= cv2.Canny(np.ascontiguousarray(rgb[..., ch]), lo, hi) > 0
+    edge &= inner
+    ys, xs = np.nonzero(edge)
+    if len(xs) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    # local line direction: second moments of the edge pixels in a 7x7 window
+    e = edge.astype(np.float32)
+    yy, xx = np.mgrid[0 : e.shape[0], 0 : e.shape[1]].astype(np.float32)
+    box = lambda a: cv2.boxFilter(a, -1, (7, 7), normalize=False)  # noqa: E731
+    m0, mx, my = box(e), box(e * xx), box(e * yy)
+    mxx, mxy, myy = box(e * xx * xx), box(e * xx * yy), box(e * yy * yy)
+    c0 = np.maximum(m0[ys, xs], 1.0)
+    ux, uy = mx[ys, xs] / c0, my[ys, xs] / c0
+    cxx, cxy, cyy = mxx[ys, xs] / c0 - ux * ux, mxy[ys, xs] / c0 - ux * uy, myy[ys, xs] / c0 - uy * uy
+    tr, det = cxx + cyy, cxx * cyy - cxy * cxy
+    l1 = tr / 2 + np.sqrt(np.maximum(tr * tr / 4 - det, 0))
+    l2 = tr - l1
+    straight = (m0[ys, xs] >= 4) & (l2 < 0.15 * np.maximum(l1, 1e-9))
+    # the minor eigenvector (across the line) of [[cxx, cxy], [cxy, cyy]]
+    nx, ny = cxy, l2 - cxx
+    bad = np.hypot(nx, ny) < 1e-9
+    nx, ny = np.where(bad, l2 - cyy, nx), np.where(bad, cxy, ny)
+    nn = np.maximum(np.hypot(nx, ny), 1e-9)
+    keep = np.flatnonzero(straight & (np.hypot(nx, ny) > 1e-9))
+    if len(keep) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    pick = keep if len(keep) <= n else rng.choice(keep, n, replace=False)
+    pix = np.stack([xs[pick], ys[pick]], axis=1).astype(np.float64)
+    return pix, np.stack([nx[pick] / nn[pick], ny[pick] / nn[pick]], axis=1)
 
 
 def model_digest(model, config: ViewpointConfig) -> str:
@@ -212,7 +309,12 @@ def model_digest(model, config: ViewpointConfig) -> str:
     h = hashlib.sha1()
     h.update(np.ascontiguousarray(model.vertices, np.float32).tobytes())
     h.update(np.ascontiguousarray(model.faces, np.int32).tobytes())
-    h.update(repr(sorted(asdict(config).items())).encode())
+    cfg = asdict(config)
+    if config.n_interior == 0:  # the interior edge settings are not part of a model without interior edges
+        for fd in fields(config):
+            if fd.name.startswith("interior_") or fd.name == "n_interior":
+                cfg.pop(fd.name)
+    h.update(repr(sorted(cfg.items())).encode())
     h.update(str(FORMAT_VERSION).encode())
     return h.hexdigest()[:16]
 
