@@ -5,6 +5,8 @@ precision (returned poses within MSSD 0.3 d) and recall at the default threshold
 
     OMP_NUM_THREADS=1 PARTPOSE_CACHE=/tmp/ppcache .venv/bin/python benchmarks/bench_refine_pipeline.py \\
         --presets rgb-dense,rgb-dense+refine --out out/bench_refine
+
+A preset may carry keyword arguments of its factory after '@', e.g. ``rgb-keypoint-zoom@boxes=keypoint-net``.
 """
 
 from __future__ import annotations
@@ -76,7 +78,9 @@ def main(argv=None) -> int:
     images = sorted({(t.scene_id, t.im_id) for t in ds.targets()})[: a.images]
     report = {}
     for name in a.presets.split(","):
-        pipe = make_pipeline(name, cat)
+        preset, _, args = name.partition("@")
+        kwargs = dict(kv.split("=", 1) for kv in args.split(";") if kv)
+        pipe = make_pipeline(preset, cat, **kwargs)
         # warm-up: network weights and viewpoint models load outside the timings
         sid, im = images[0]
         d0 = None if a.rgb_only or not ds.has_depth(sid, im) else ds.depth(sid, im)
