@@ -217,8 +217,68 @@ def case_rgb_keypoint_zoom() -> Case:
                 bare=ZoomKeypointEstimator(net, {OBJ: kp}, detector))
 
 
+class GivenBoxes:
+    """A detector that returns fixed boxes (``base.Detector``); it needs an RGB image like any RGB detector."""
+
+    def __init__(self, detections):
+        self.detections = list(detections)
+
+    def detect(self, observation, catalog=None):
+        observation.require_rgb("the box detector")
+        return list(self.detections)
+
+
+def case_rgb_template() -> Case:
+    """The L part rendered (real OpenGL renderer) at GT on a noise background; its rendered visible box as the
+    detection; the template search on a 300-view viewpoint model (the refiner and verifier use the same); the
+    pick must be within 0.1 d (9 mm; measured 4.8 mm: the true rotation is the 4th of the 10 hypotheses)."""
+    from partpose.estimators.base import Detection2D
+    from partpose.estimators.template_search import TemplateSearch, TemplateSearchConfig
+    from partpose.render import Renderer
+    from partpose.render.viewpoints import ViewpointConfig
+
+    cat = DictCatalogRgb()
+    r = Renderer(640, 480)
+    r.add_model(cat[OBJ])
+    bg = np.clip(np.random.default_rng(3).normal(110, 25, (480, 640, 3)), 0, 255).astype(np.uint8)
+    out = r.render([(OBJ, GT)], CAMERA, background=bg)
+    r.release()
+    ys, xs = np.nonzero(out.inst == 0)
+    det = Detection2D.from_xyxy(OBJ, (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1))
+    cfg = TemplateSearchConfig(viewpoints=ViewpointConfig(n_views=300))
+    obs = Observation(out.rgb, CAMERA)
+    from partpose.estimators.refine import RefineConfig, RegionRefiner
+    from partpose.estimators.verify import PoseVerifier, VerifyConfig
+
+    stage = TemplateSearch(cfg)
+    chain = (RegionRefiner(RefineConfig(viewpoints=cfg.viewpoints), views=stage.views),
+             PoseVerifier(VerifyConfig(viewpoints=cfg.viewpoints), views=stage.views))
+    return Case({"detector": GivenBoxes([det]), "search": cfg}, obs, cat, OBJ, GT, 9.0,
+                bare=_WithBoxes(stage, [det], chain))
+
+
+def DictCatalogRgb():  # noqa: N802
+    from reg_helpers import DictCatalog, l_part
+
+    return DictCatalog({OBJ: l_part(OBJ, rgb=(200, 60, 40))})
+
+
+class _WithBoxes:
+    """A coarse stage given its boxes (the bare-estimator check calls ``estimate(obs, catalog)`` without any), its
+    hypotheses refined and verified by the bare ``RegionRefiner`` and ``PoseVerifier`` (``chain``): the search's
+    answer is its top-k group, not its best template."""
+
+    def __init__(self, stage, detections, chain):
+        self.stage, self.detections, (self.refiner, self.verifier) = stage, detections, chain
+
+    def estimate(self, observation, catalog=None, detections=None):
+        est = self.stage.estimate(observation, catalog, detections or self.detections)
+        return self.verifier.verify(observation, catalog, self.refiner.refine(observation, catalog, est))
+
+
 CASES = {"rgb-keypoint": case_rgb_keypoint, "rgb-dense": case_rgb_dense, "rgbd-registration": case_rgbd_registration,
-         "yolo-keypoints": case_yolo_keypoints, "rgb-keypoint-zoom": case_rgb_keypoint_zoom}
+         "yolo-keypoints": case_yolo_keypoints, "rgb-keypoint-zoom": case_rgb_keypoint_zoom,
+         "rgb-template": case_rgb_template}
 
 
 def write_depth_dataset(root, n_images: int = 2, seed: int = 11):

@@ -156,7 +156,8 @@ class Preset:
 
 
 #: Modules imported (once) by the registry functions; each registers its presets at import.
-PRESET_MODULES: list[str] = ["partpose.estimators.presets", "partpose.estimators.zoom_presets"]
+PRESET_MODULES: list[str] = ["partpose.estimators.presets", "partpose.estimators.zoom_presets",
+                              "partpose.estimators.template_presets"]
 _PRESETS: dict[str, Preset] = {}
 _loaded: set[str] = set()
 
