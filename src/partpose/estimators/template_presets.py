@@ -1,10 +1,11 @@
 """Presets of the training-free template search (``estimators/template_search.py``, docs/template.md):
 
-``rgb-template+refine``: boxes -> the ``top_k`` distinct template poses per box as one hypothesis group ->
+``rgb-template+refine``: keypoint-network boxes -> the ``top_k`` distinct template poses per box as one hypothesis group ->
 region refinement of each -> the verifier keeps the best of each group. (No unrefined preset: a contour alone
 cannot tell a pose from its mirror-like twin seen from the other side -- on a clean render of the L part the best
 template is 178 deg off while the GT's scores 0.996 vs 0.992 -- so the single best template is no answer; the
-refiner and the verifier must choose among several.)
+refiner and the verifier must choose among several.) ``rgb-template-detector+refine``: the same on the part
+detector's boxes.
 
 Boxes: the shipped keypoint network's class-map blobs (``boxes="keypoint-net"``, as ``rgb-dense``), the part
 detector (``boxes="detector"``) or any ``base.Detector`` (``detector=``). The search, the refiner and the verifier
@@ -63,6 +64,16 @@ def rgb_template_refined(catalog, weights=None, detector_weights=None, detector=
                     verifier=PoseVerifier(verify, log=_log, views=same(verify.viewpoints)), name="rgb-template+refine")
 
 
+def rgb_template_detector_refined(catalog, weights=None, boxes: str = "detector", **overrides) -> Pipeline:
+    """``rgb-template+refine`` on the part detector's boxes (``estimators/detector.py``)."""
+    pipe = rgb_template_refined(catalog, weights=weights, boxes=boxes, **overrides)
+    pipe.name = "rgb-template-detector+refine"
+    return pipe
+
+
 register_preset("rgb-template+refine", rgb_template_refined, "RGB: keypoint-network boxes -> template search, "
                 "top-k distinct rotations per box -> region refinement -> the verifier picks",
+                known_answer="rgb-template")
+register_preset("rgb-template-detector+refine", rgb_template_detector_refined, "RGB: part-detector boxes -> template "
+                "search, top-k distinct rotations per box -> region refinement -> the verifier picks",
                 known_answer="rgb-template")
