@@ -132,3 +132,17 @@ def test_detections_are_required_and_weights_refused(case):
     assert len(stage.estimate(case.observation, case.catalog, [other])) == 0  # not in the catalog
     with pytest.raises(InputError, match="no network of its own"):
         make_pipeline("rgb-template+refine", case.catalog, weights="x.pt")
+
+
+def test_union_detector_keeps_each_object_box_once_and_bad_boxes_are_refused(case):
+    from partpose.estimators.template_presets import UnionDetector, box_iou
+
+    a = Detection2D(OBJ, (100, 100, 50, 40))
+    near = Detection2D(OBJ, (102, 101, 50, 40))  # IoU 0.88 with a
+    far = Detection2D(OBJ, (300, 200, 50, 40))
+    other = Detection2D(OBJ + 1, (101, 100, 50, 40))
+    assert box_iou(a.box_xywh, near.box_xywh) == pytest.approx(48 * 39 / (2 * 2000 - 48 * 39))
+    u = UnionDetector([GivenBoxes([a, other]), GivenBoxes([near, far])])
+    assert u.detect(case.observation) == [a, other, far]
+    with pytest.raises(InputError, match="boxes must be"):
+        make_pipeline("rgb-template+refine", case.catalog, boxes="gt")
