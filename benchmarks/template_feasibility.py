@@ -39,6 +39,7 @@ def main(argv=None) -> int:
     ap.add_argument("--min-visib", type=float, default=0.5)
     ap.add_argument("--max-instances", type=int, default=20)
     ap.add_argument("--config", default="{}", help="TemplateSearchConfig overrides as JSON")
+    ap.add_argument("--refine-config", default="{}", help="RefineConfig overrides as JSON (e.g. {\"edge_weight\": 1})")
     ap.add_argument("--refine-k", type=int, default=10, help="hypotheses per instance refined (0: no refinement)")
     ap.add_argument("--dump-hyps", action="store_true", help="keep every refined hypothesis's terms in the json")
     ap.add_argument("--out", type=Path, default=None)
@@ -49,10 +50,12 @@ def main(argv=None) -> int:
     from partpose.data.bop import BopDataset
     from partpose.data.catalog import Catalog
     from partpose.estimators.base import Observation, PoseEstimates
+    from partpose.estimators.edges import projected_interior
     from partpose.estimators.refine import RegionRefiner
     from partpose.estimators.template_search import (
         TemplateSearch,
         TemplateSearchConfig,
+        _bins,
         candidate_pose,
         coarse_pass,
         distinct,
@@ -62,6 +65,16 @@ def main(argv=None) -> int:
     )
     from partpose.estimators.verify import PoseVerifier
     from partpose.geometry.symmetry import symmetry_transforms
+    from partpose.render.viewpoints import ViewpointCache, ViewpointConfig
+
+    inner_views = ViewpointCache(ViewpointConfig(n_views=500, n_interior=200))  # the refiner's interior model
+
+    def interior_score(pm, vmi, pose, K, n_bins) -> float:
+        """Fine-map agreement of the CAD model's interior edges at ``pose`` (0 when the view has none)."""
+        X, uv, dn = projected_interior(vmi, pose, K)
+        if len(uv) == 0 or np.any(X[:, 2] <= 0):
+            return 0.0
+        return float(pm.score(uv[:, 0], uv[:, 1], _bins(np.arctan2(dn[:, 1], dn[:, 0]).astype(np.float32), n_bins)))
 
     over = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.config).items()}
     cfg = replace(TemplateSearchConfig(), **over)
@@ -70,7 +83,10 @@ def main(argv=None) -> int:
     ecat = Catalog.from_dir(ds.models_eval_dir) if ds.models_eval_dir.is_dir() else cat
     images = sorted({(t.scene_id, t.im_id) for t in ds.targets()})[a.first: a.first + a.images]
     ts = TemplateSearch(cfg)
-    refiner = RegionRefiner(views=ts.views)
+    from partpose.estimators.refine import RefineConfig
+
+    rover = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.refine_config).items()}
+    refiner = RegionRefiner(replace(RefineConfig(), **rover), views=ts.views)
     verifier = PoseVerifier(views=ts.views)
     rows = []
     for sid, im in images:
@@ -123,10 +139,16 @@ def main(argv=None) -> int:
                     allv = PoseVerifier(replace(verifier.config, keep_best_per_group=False), views=ts.views)
                     va = allv.verify(obs, cat, ref)
                     vm = ts.views.get(cat[g.obj_id])
+                    vmi = inner_views.get(cat[g.obj_id])
+                    c_gt = g.cam_from_obj.apply(md["centre"][None])[0]
                     row["hyps"] = [{"add": float(pose_metrics(p, g.cam_from_obj, md, cam.K)[0]), "conf": float(sc),
+                                    "rot_deg": float(rot_err_deg(p.R[None], g.cam_from_obj.R, syms)[0]),
+                                    "along": float(np.linalg.norm(p.apply(md["centre"][None])[0]) / np.linalg.norm(c_gt)
+                                                   - 1),
                                     "terms": ex.get("verify"), "rank": ex.get("rank"), "hyp": ex.get("hypothesis"),
                                     "tscore": float(ex.get("coarse_score", 0)),
-                                    "fine": pose_score(maps[1], vm, p, cam.K, cfg.fine_orientations)}
+                                    "fine": pose_score(maps[1], vm, p, cam.K, cfg.fine_orientations),
+                                    "interior": interior_score(maps[1], vmi, p, cam.K, cfg.fine_orientations)}
                                    for _, p, sc, ex in va]
                 adds = [float(pose_metrics(p, g.cam_from_obj, md, cam.K)[0]) for p in ref.poses]
                 if len(ver):
