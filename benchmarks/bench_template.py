@@ -26,6 +26,7 @@ def main(argv=None) -> int:
     ap.add_argument("--images", type=int, default=40)
     ap.add_argument("--first", type=int, default=0)
     ap.add_argument("--every", type=int, default=5)
+    ap.add_argument("--search", default="", help="TemplateSearchConfig overrides as JSON (default: the preset's)")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
 
@@ -45,7 +46,15 @@ def main(argv=None) -> int:
         targets.setdefault((t.scene_id, t.im_id), set()).add(t.obj_id)
     report = {}
     for name in a.presets.split(","):
-        pipe = make_pipeline(name, cat)
+        over = {}
+        if a.search:
+            from dataclasses import replace
+
+            from partpose.estimators.template_search import TemplateSearchConfig
+
+            kw = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.search).items()}
+            over["search"] = replace(TemplateSearchConfig(), **kw)
+        pipe = make_pipeline(name, cat, **over)
         sid, im = images[0]  # warm-up: weights and viewpoint models load outside the timings
         pipe.estimate(Observation(ds.rgb(sid, im), ds.camera(sid, im)), cat.subset(sorted(targets[(sid, im)])))
         rows, wall = [], 0.0

@@ -111,7 +111,7 @@ def main(argv=None) -> int:
             t_search = time.perf_counter() - t1
             err_top = rot_err_deg(np.stack([poses[i].R for i in keep]), g.cam_from_obj.R, syms)
             # rank of the coarse candidate nearest the GT rotation (rotations on the box centre's ray)
-            theta, s, cx, cy, score = coarse_pass(maps[0], tpl, box, cfg)
+            theta, s, cx, cy, score, _ = coarse_pass(maps[0], tpl, box, cfg)
             bx, by = box[0] + box[2] / 2, box[1] + box[3] / 2
             Rr = ray_rotation(np.linalg.solve(cam.K, [bx, by, 1.0]))
             Rz = np.zeros((len(theta), 3, 3))

@@ -119,7 +119,8 @@ def test_distinct_keeps_rotations_apart():
 
 @pytest.mark.parametrize("bad", [{"inplane_step_deg": 0}, {"n_points": 3}, {"orientations": 1},
                                  {"spread_px": -1}, {"top_k": 0}, {"scales": (0.9, -1.0)}, {"shifts_frac": ()},
-                                 {"blur_px": -0.5}, {"distinct_deg": -1}])
+                                 {"blur_px": -0.5}, {"distinct_deg": -1}, {"aspect_sigma": -0.1},
+                                 {"fine_orientations": 40}])
 def test_bad_config_values_are_input_errors(bad):
     with pytest.raises(InputError, match="template search"):
         replace(TemplateSearchConfig(), **bad)

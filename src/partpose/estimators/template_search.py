@@ -49,6 +49,8 @@ class TemplateSearchConfig:
     # 15 deg 0.56 with 1 px, 0.67 with 0 px)
     blur_px: float = 0.0  # Gaussian sigma of the image before the coarse maps' gradients
     fine_blur_px: float = 0.0  # ... before the fine maps' gradients
+    aspect_sigma: float = 0.0  # > 0: scores x exp(-log(template aspect / box aspect)^2 / (2 sigma^2)), the box's
+    # second number (its shape) as evidence beside its area; 0: off
     scales: tuple[float, ...] = (0.93, 1.0, 1.07)
     shifts_frac: tuple[float, ...] = (-0.06, 0.0, 0.06)
     fine_angles_deg: tuple[float, ...] = (-4.0, 0.0, 4.0)
@@ -76,6 +78,8 @@ class TemplateSearchConfig:
             raise InputError(f"template search: scales must be positive, got {self.scales}")
         if not self.shifts_frac or not self.fine_angles_deg:
             raise InputError("template search: shifts_frac and fine_angles_deg need at least one value (0 for none)")
+        if self.aspect_sigma < 0:
+            raise InputError(f"template search: aspect_sigma must be >= 0, got {self.aspect_sigma}")
         if self.distinct_deg < 0:
             raise InputError(f"template search: distinct_deg must be >= 0, got {self.distinct_deg}")
 
@@ -190,7 +194,7 @@ class Candidates:
 def coarse_pass(maps: PaddedMaps, tpl: Templates, box_xywh, config: TemplateSearchConfig):
     """Every view x in-plane angle fitted to ``box_xywh`` (px: scale from the box area, the template's extent
     centred in the box) and scored with the coarse points. -> ``theta`` (A,) rad, and (A, V) arrays: px per mm,
-    centre pixel x, y, score."""
+    centre pixel x, y, score, and the aspect prior (1 with ``aspect_sigma`` 0) the score includes."""
     c = config
     x0, y0, bw, bh = (float(x) for x in box_xywh)
     bw, bh = max(bw, 2.0), max(bh, 2.0)
@@ -210,8 +214,12 @@ def coarse_pass(maps: PaddedMaps, tpl: Templates, box_xywh, config: TemplateSear
     qx += cx[..., None]
     qy *= s[..., None]
     qy += cy[..., None]
-    score = maps.score(qx, qy, b)
-    return theta, s, cx, cy, score
+    prior = np.ones_like(s, dtype=np.float32)
+    if c.aspect_sigma > 0:
+        la = np.log(np.maximum(xmax - xmin, 1e-6) / np.maximum(ymax - ymin, 1e-6) / (bw / bh))
+        prior = np.exp(-la * la / (2 * c.aspect_sigma**2)).astype(np.float32)
+    score = maps.score(qx, qy, b) * prior
+    return theta, s, cx, cy, score, prior
 
 
 def search_box(maps: PaddedMaps, fine_maps: PaddedMaps, tpl: Templates, box_xywh,
@@ -223,7 +231,7 @@ def search_box(maps: PaddedMaps, fine_maps: PaddedMaps, tpl: Templates, box_xywh
     x0, y0, bw, bh = (float(x) for x in box_xywh)
     bw, bh = max(bw, 2.0), max(bh, 2.0)
     bx, by = x0 + bw / 2, y0 + bh / 2
-    theta, s, cx, cy, score = coarse_pass(maps, tpl, box_xywh, config)
+    theta, s, cx, cy, score, prior = coarse_pass(maps, tpl, box_xywh, config)
     order = np.argsort(-score, axis=None)[: c.fine_keep]
     ai, vi = np.unravel_index(order, score.shape)
     # fine pass: all points, variants of scale, shift and angle around each kept candidate
@@ -240,6 +248,7 @@ def search_box(maps: PaddedMaps, fine_maps: PaddedMaps, tpl: Templates, box_xywh
     ccy = by + (cy[ai, vi] - by)[:, None] * var[None, :, 0] + var[None, :, 2] * bh
     fb = _bins(tpl.normal_rad[vi][:, None, :] + th[..., None], c.fine_orientations)
     fs = fine_maps.score(ccx[..., None] + s0[..., None] * fx, ccy[..., None] + s0[..., None] * fy, fb)  # (M, K)
+    fs *= prior[ai, vi][:, None]
     k = np.argmax(fs, axis=1)
     m = np.arange(len(k))
     best = np.argsort(-fs[m, k], kind="stable")
