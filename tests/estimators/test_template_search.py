@@ -131,6 +131,8 @@ def test_detections_are_required_and_weights_refused(case):
     assert len(stage.estimate(case.observation, case.catalog, [])) == 0
     other = Detection2D(OBJ + 1, (10, 10, 20, 20))
     assert len(stage.estimate(case.observation, case.catalog, [other])) == 0  # not in the catalog
+    with pytest.raises(InputError, match="needs a catalog"):
+        stage.estimate(case.observation, None, [other])
     with pytest.raises(InputError, match="no network of its own"):
         make_pipeline("rgb-template+refine", case.catalog, weights="x.pt")
 

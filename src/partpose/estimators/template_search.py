@@ -346,8 +346,10 @@ class TemplateSearch:
     def estimate(self, observation: Observation, catalog, detections: list[Detection2D] | None = None) -> PoseEstimates:
         t0 = time.perf_counter()
         image = observation.require_rgb("the template search")
+        if catalog is None:
+            raise InputError("the template search needs a catalog: its templates come from the parts' CAD models")
         out = PoseEstimates()
-        dets = [d for d in (detections or []) if catalog is None or d.obj_id in catalog]
+        dets = [d for d in (detections or []) if d.obj_id in catalog]
         if not dets:
             out.timings["search"] = time.perf_counter() - t0
             return out
