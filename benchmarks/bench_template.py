@@ -57,12 +57,13 @@ def main(argv=None) -> int:
         pipe = make_pipeline(name, cat, **over)
         sid, im = images[0]  # warm-up: weights and viewpoint models load outside the timings
         pipe.estimate(Observation(ds.rgb(sid, im), ds.camera(sid, im)), cat.subset(sorted(targets[(sid, im)])))
-        rows, wall = [], 0.0
+        rows, wall, timings = [], 0.0, []
         for i, (sid, im) in enumerate(images):
             t0 = time.perf_counter()
             est = pipe.estimate(Observation(ds.rgb(sid, im), ds.camera(sid, im)), cat.subset(sorted(targets[(sid, im)])))
             wall += time.perf_counter() - t0
             rows += est.to_results(sid, im, est.timings.get("total", -1.0))
+            timings.append(est.timings)
             if (i + 1) % a.every == 0 or i + 1 == len(images):
                 m = metrics(evaluate_rows(ds, cat, ecat, rows, images[: i + 1]))
                 print(f"{name} {i + 1} images: ADD(-S)0.1d {m['add_s_0.1d']:.3f} AR_MSSD {m['ar_mssd']:.3f} AR_MSPD "
@@ -70,6 +71,8 @@ def main(argv=None) -> int:
         ev = evaluate_rows(ds, cat, ecat, rows, images)
         m = metrics(ev)
         m["s_per_image"] = wall / len(images)
+        m["stage_s"] = {k: float(np.mean([t.get(k, 0.0) for t in timings])) for k in ("detect", "coarse", "refine",
+                                                                                      "verify")}
         thr = pipe.min_score
         sc, mssd = np.array([x[2] for x in ev]), np.array([x[4] for x in ev])
         acc = sc >= thr
