@@ -227,3 +227,43 @@ def test_tilted_starts_are_out_of_plane_turns_about_the_centre():
         assert abs(ang - (10.0 if i < 4 else 20.0)) < 1e-6
         axis = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
         assert abs(axis @ ray) < 1e-6 * np.linalg.norm(axis)  # about an axis across the viewing ray
+
+
+def test_pose_distance_is_the_symmetry_aware_max_surface_distance():
+    from partpose.estimators.verify import pose_distance_mm
+
+    cat = Catalog.from_dir(MODELS)
+    pts = cat[OBJ].sample_surface(200, seed=0)[0].astype(np.float64)
+    shifted = Pose(GT.R, GT.t + np.array([3.0, 4.0, 0.0]))
+    assert pose_distance_mm(shifted, GT, pts, [Pose.identity()]) == pytest.approx(5.0)  # a shift: 5 mm everywhere
+    egg = cat[10]  # the egg box: a 180-degree symmetry
+    assert len(egg.symmetries) > 1
+    ept = egg.sample_surface(200, seed=0)[0].astype(np.float64)
+    twin = GT @ egg.symmetries[1]  # the same surface, the model turned by its symmetry
+    assert pose_distance_mm(twin, GT, ept, egg.symmetries) == pytest.approx(0.0, abs=1e-6)
+    assert pose_distance_mm(twin, GT, ept, [Pose.identity()]) > 0.3 * egg.diameter
+
+
+def test_a_group_best_with_a_distinct_rival_loses_confidence(scene):
+    """conf x (1 - rival): the 45-degree pose (> 0.3 d from the GT) is a rival, the 2-degree one is not."""
+    cat, rgb, depth = scene
+    obs = Observation(rgb, CAM, depth)
+    ver = PoseVerifier(VerifyConfig(viewpoints=VIEWS))
+    far, near = perturbed(45, 0), perturbed(2, 0)
+    alone = {n: ver.verify(obs, cat, one(p)).scores[0] for n, p in (("gt", GT), ("far", far), ("near", near))}
+    assert alone["far"] > 0.001  # it must score for the rule to matter
+    est = PoseEstimates()
+    for p in (GT, far, near):
+        est.append(OBJ, p, 0.5, {"group": 3})
+    out = ver.verify(obs, cat, est)
+    assert len(out) == 1 and out.poses[0] is GT
+    ex = out.extras[0]
+    assert ex["rival_confidence"] == pytest.approx(alone["far"])
+    assert ex["unrivalled_confidence"] == pytest.approx(alone["gt"])
+    assert out.scores[0] == pytest.approx(alone["gt"] * (1 - alone["far"]))
+    est2 = PoseEstimates()
+    for p in (GT, near):
+        est2.append(OBJ, p, 0.5, {"group": 3})
+    assert ver.verify(obs, cat, est2).scores[0] == pytest.approx(alone["gt"])  # a near twin is no rival
+    off = PoseVerifier(VerifyConfig(viewpoints=VIEWS, rival_frac_d=None))
+    assert off.verify(obs, cat, est).scores[0] == pytest.approx(alone["gt"])

@@ -24,7 +24,8 @@ writes ``assets/verifier.json``); ``threshold`` is the default below which nothi
 or too near/far from the camera (``min_depth_mm`` .. ``max_depth_mm``), or whose contour misses the image, are
 dropped (``PoseEstimates.dropped``, ``extras['reason']``), and so are poses, with depth, whose visible points
 mostly disagree with the measured depth (``min_depth_fit``). Hypotheses of one ``extras['group']`` (the refiner's
-multi-hypothesis) are reduced to the best one.
+multi-hypothesis) are reduced to the best one, whose confidence is then multiplied by (1 - the confidence of the
+group's best *distinct* hypothesis, ``rival_frac_d``): a pose with an equally plausible rival is not confident.
 """
 
 from __future__ import annotations
@@ -67,6 +68,11 @@ class VerifyConfig:
     calibration: Path | None = None  # None: the shipped assets/verifier.json
     threshold: float | None = None  # None: the calibration's threshold
     keep_best_per_group: bool = True
+    # a group's best pose is only as confident as it is unrivalled: conf x (1 - conf of the best hypothesis of the
+    # group that is a different pose, symmetry-aware max surface distance > rival_frac_d x the diameter). Two
+    # distinct poses that both look right (contour-alike twins: the part seen from the other side) cannot both be
+    # right; None switches it off
+    rival_frac_d: float | None = 0.3
     viewpoints: ViewpointConfig = field(default_factory=ViewpointConfig)
 
 
@@ -110,6 +116,17 @@ def edge_agreement(gray_grad: tuple[np.ndarray, np.ndarray], uv: np.ndarray, n2:
     return float(best.mean()) if len(best) else 0.0
 
 
+def pose_distance_mm(a, b, pts: np.ndarray, syms) -> float:
+    """Symmetry-aware maximum surface distance between two poses of one part (BOP's MSSD with ``b`` as the
+    reference), mm. ``pts`` (N, 3) mm object points, ``syms``: symmetry transforms (``ObjectModel.symmetries``)."""
+    pa = pts @ a.R.T + a.t
+    best = np.inf
+    for S in syms:
+        pb = pts @ (b.R @ S.R).T + (b.R @ S.t + b.t)
+        best = min(best, float(np.sqrt(((pa - pb) ** 2).sum(1)).max()))
+    return best
+
+
 class PoseVerifier:
     """The verify stage (``Verifier`` protocol)."""
 
@@ -124,6 +141,7 @@ class PoseVerifier:
         self.threshold = float(config.threshold if config.threshold is not None else self.calibration["threshold"])
         self.views = views if views is not None else ViewpointCache(config.viewpoints, log=log)
         self._colours: dict = {}
+        self._rival_pts: dict = {}
 
     def surface_colours(self, model, vm) -> np.ndarray | None:
         """Model colours (V, M, 3) 0..255 of the viewpoint model's surface points (nearest vertex), None without
@@ -229,6 +247,18 @@ class PoseVerifier:
             p = min(p, self._mapped(self._probability(terms, rgb), "rgb_in_rgbd"))
         return p
 
+    def _rivalled(self, model, pose, conf: float, extras: dict, group: list) -> tuple[float, dict]:
+        """``conf`` x (1 - the best confidence among the group's poses farther than ``rival_frac_d`` x d)."""
+        pts = self._rival_points(model)
+        tol = self.config.rival_frac_d * model.diameter
+        rival = max((c for p, c in group if pose_distance_mm(p, pose, pts, model.symmetries) > tol), default=0.0)
+        return conf * (1.0 - rival), {**extras, "unrivalled_confidence": conf, "rival_confidence": rival}
+
+    def _rival_points(self, model) -> np.ndarray:
+        if model.obj_id not in self._rival_pts:  # 200 surface points are plenty for a max distance at 0.3 d
+            self._rival_pts[model.obj_id] = model.sample_surface(200, seed=0)[0].astype(np.float64)
+        return self._rival_pts[model.obj_id]
+
     def verify(self, observation: Observation, catalog, estimates: PoseEstimates) -> PoseEstimates:
         import cv2
 
@@ -239,6 +269,7 @@ class PoseVerifier:
             grad = (cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3) / 8.0)
         out = PoseEstimates(timings=dict(estimates.timings), dropped=list(estimates.dropped))
         best: dict = {}
+        scored: dict = {}  # group key -> [(pose, conf)] of every scored hypothesis (the rival rule)
         for i, (oid, pose, score, ex) in enumerate(estimates):
             if oid not in catalog:
                 out.dropped.append(PoseHypothesis(oid, pose, score, self.name, {**ex, "reason": "not in the catalog"}))
@@ -251,6 +282,7 @@ class PoseVerifier:
             conf = self.confidence(terms)
             extras = {**ex, "verify": terms, "prior_score": float(score)}
             key = ("g", ex["group"]) if (self.config.keep_best_per_group and "group" in ex) else ("i", i)
+            scored.setdefault(key, []).append((pose, conf))
             if key not in best or conf > best[key][2]:
                 if key in best:
                     o, p, s, e = best[key]
@@ -258,7 +290,9 @@ class PoseVerifier:
                 best[key] = (oid, pose, conf, extras)
             else:
                 out.dropped.append(PoseHypothesis(oid, pose, conf, self.name, {**extras, "reason": "a better hypothesis"}))
-        for oid, pose, conf, extras in best.values():
+        for key, (oid, pose, conf, extras) in best.items():
+            if self.config.rival_frac_d is not None and len(scored[key]) > 1:
+                conf, extras = self._rivalled(catalog[oid], pose, conf, extras, scored[key])
             out.append(oid, pose, conf, {**extras, "confident": bool(conf >= self.threshold)})
         out.timings["verify"] = out.timings.get("verify", 0.0) + time.perf_counter() - t0
         return out
