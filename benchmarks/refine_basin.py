@@ -118,7 +118,7 @@ def main(argv=None) -> int:
         if isinstance(over.get(key), dict):
             from partpose.estimators.edges import EdgeConfig
 
-            over[key] = EdgeConfig(**over[key])
+            over[key] = EdgeConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in over[key].items()})
     if isinstance(over.get("interior_views"), dict):
         from partpose.render.viewpoints import ViewpointConfig
 

@@ -185,3 +185,19 @@ def test_edge_weight_zero_is_the_region_refiner(flat_scene):
     on = RegionRefiner(RefineConfig(viewpoints=VIEWS, edge_weight=1.0))
     p2, info2 = on.refine_pose(obs, vm, start)
     assert info2["edges"] > 0 and np.abs(p2.t - p0.t).max() > 1e-3
+
+
+def test_the_edge_option_refines_a_render(flat_scene):
+    """``EDGE_OPTION`` (edges at every scale beside the region term) on the flat-lit render, RGB, from 10 deg /
+    10 mm: closer than the region term alone (measured 5.1 vs 7.1 mm ADD, both mostly the distance: the model's
+    contour lies ~0.3 px inside the silhouette, ``contour_outset_px`` is off)."""
+    from partpose.estimators.refine import EDGE_OPTION
+
+    cat, _, rgb = flat_scene
+    obs, start = Observation(rgb, CAM), perturbed(10, 10)
+    ref = RegionRefiner(RefineConfig(viewpoints=VIEWS, **EDGE_OPTION))
+    vm = ref.viewpoint_model(cat, OBJ)
+    p, info = ref.refine_pose(obs, vm, start)
+    p_region, _ = RegionRefiner(RefineConfig(viewpoints=VIEWS)).refine_pose(obs, vm, start)
+    assert info["edges"] > 100
+    assert add_mm(cat, p) < 6.0 and add_mm(cat, p) < add_mm(cat, p_region) - 1.0

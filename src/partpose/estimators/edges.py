@@ -34,7 +34,7 @@ class EdgeConfig:
     min_cos: float = 0.8
     blur_frac: float = 0.5
     sigma_px: float = 0.7
-    tukey_px: float = 4.0
+    tukey_px: float | tuple[float, ...] = 4.0  # a tuple: one value per scale (the last for later scales)
     colour: bool = False  # per pixel the gradient of the colour channel with the largest one (edges between
     # colours of equal brightness); False: the grey image's
     anchor: str = "contour"  # where the search is centred: "contour" (the projected one) or "region" (the region

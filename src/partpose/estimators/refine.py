@@ -76,7 +76,8 @@ class RefineConfig:
     # renders (0.5: to the silhouette's edge from the centres of its boundary pixels)
     region_weight: float = 1.0  # the region term's weight (0: off, e.g. the edge term alone)
     edge_weight: float | tuple[float, ...] = 0.0  # the edge term's weight (per scale as a tuple) relative to the
-    # region term; 0: off (the refiner as before the edge term, bit for bit)
+    # region term; 0: off (the refiner as before the edge term, bit for bit). ``EDGE_OPTION`` below: measured
+    # settings, a trade (LM-O: better from 10-20 deg, worse at 5 deg and from the GT)
     edges: EdgeConfig = field(default_factory=EdgeConfig)
     interior_weight: float | tuple[float, ...] = 0.0  # the interior model edges' term (creases, inner occluding
     # contours, vertex-colour edges of the CAD model matched to image gradients like the silhouette's); 0: off
@@ -85,6 +86,15 @@ class RefineConfig:
     # a second, coarser viewpoint model holds the interior edges (their 3D points, except inner occluding
     # contours, do not depend on the view: 500 views suffice, and the 2000-view model stays as it is)
     viewpoints: ViewpointConfig = field(default_factory=ViewpointConfig)
+
+
+#: The edge term as an option (``RefineConfig(**EDGE_OPTION)``; ``make_pipeline(..., refine=RefineConfig(
+#: **EDGE_OPTION))``): edges at every scale, candidates with the part's colours inside and the background's
+#: outside, Tukey 4 px x the scale at 8 and 4 px and 2 px x at 2 and 1 px. LM-O, 40 dev images, ADD(-S) 0.1 d at
+#: 5 / 10 / 15 / 20 deg: 0.628 / 0.546 / 0.420 / 0.157 (defaults 0.645 / 0.505 / 0.392 / 0.082), from the GT
+#: (20 images) 0.629 (0.675); verifier precision at 0.5: 0.96 (0.87). Not the default: it loses at 5 deg and
+#: from the GT (docs/refine.md, "Edge term (session 6)").
+EDGE_OPTION = {"edge_weight": 1.0, "edges": EdgeConfig(min_contrast=0.4, colour=True, tukey_px=(4.0, 4.0, 2.0, 2.0))}
 
 
 def per_scale(value, k: int) -> float:
@@ -199,7 +209,7 @@ class RegionRefiner:
                             b += br
                         we = per_scale(c.edge_weight, k)
                         if we > 0:
-                            He, be, n_edges = self._edge_block(gradients, scale, X[inimg], uv[inimg], n2[inimg],
+                            He, be, n_edges = self._edge_block(gradients, k, scale, X[inimg], uv[inimg], n2[inimg],
                                                                fg_len[inimg], bg_len[inimg], meas, centre_c, K, we)
                             H += He
                             b += be
@@ -210,7 +220,8 @@ class RegionRefiner:
                         em = measure_edges(gradients.at(scale), uvi[ini], n2i[ini], scale, c.lines.half_steps,
                                            c.interior)
                         Hi, bi, n_int = edge_system(Xi[ini], n2i[ini], em, centre_c, K[0, 0], K[1, 1],
-                                                    tukey_px=c.interior.tukey_px * max(1.0, scale), weight=wi)
+                                                    tukey_px=per_scale(c.interior.tukey_px, k) * max(1.0, scale),
+                                                    weight=wi)
                         H += Hi
                         b += bi
                         n_edges += n_int
@@ -255,7 +266,7 @@ class RegionRefiner:
                     trace.append((scale, pose))
         return pose, info
 
-    def _edge_block(self, gradients, scale, X, uv, n2, fg_len, bg_len, meas, centre_c, K, weight):
+    def _edge_block(self, gradients, k, scale, X, uv, n2, fg_len, bg_len, meas, centre_c, K, weight):
         """The edge term's Gauss-Newton blocks on the lines in the image (``meas``: the region term's
         measurements of the same lines, the search's centre with ``edges.anchor="region"``)."""
         ec = self.config.edges
@@ -265,8 +276,8 @@ class RegionRefiner:
         em = measure_edges(gradients.at(scale), uv, n2, scale, self.config.lines.half_steps, ec, fg_len_px=fg_len,
                            bg_len_px=bg_len, anchor_px=anchor, region_pf=None if meas is None else meas.pf,
                            region_step_px=scale)
-        return edge_system(X, n2, em, centre_c, K[0, 0], K[1, 1], tukey_px=ec.tukey_px * max(1.0, scale),
-                           weight=weight)
+        return edge_system(X, n2, em, centre_c, K[0, 0], K[1, 1],
+                           tukey_px=per_scale(ec.tukey_px, k) * max(1.0, scale), weight=weight)
 
     # ---- the stage ----------------------------------------------------------------------------------------
     def refine(self, observation: Observation, catalog, estimates: PoseEstimates) -> PoseEstimates:
