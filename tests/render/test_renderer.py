@@ -204,3 +204,26 @@ def test_lmo_round_trip(renderer, lmo_root, lmo_catalog):
         surf = np.concatenate([model.sample_points(200_000, seed=0), model.vertices])
         dist, _ = cKDTree(surf).query(pts_obj)
         assert np.median(dist) < 0.5 and np.percentile(dist, 99) < 1.0, (np.median(dist), dist.max())
+
+
+@pytest.mark.xfail(strict=True, reason="known bug: Renderer._context() does not make its context current again "
+                   "after another Renderer drew; re-entering it (ctx.__enter__()) fixes this case but broke "
+                   "test_lmo_round_trip's amodal counts when run after the other tests -- open, see docs/ARCHITECTURE.md")
+def test_two_renderers_interleaved_render_what_each_is_asked(renderer):
+    """EGL keeps one current context per thread: a second Renderer drawing (a viewpoint-model build, say) must not
+    redirect the first one's later draws (mask coverage went 0.016 -> 0.40 before the fix)."""
+    from partpose.render import Renderer
+
+    pose = Pose(axis_angle_to_rotmat([0.2, -0.3, 0.1]), np.array([5.0, -3.0, 900.0]))
+    before = renderer.render([("quad", pose)], CAM)
+    other = Renderer(128, 96)
+    other.add_model(quad_model(60.0, 3, (30, 30, 200)), key="other")
+    small_cam = Camera(np.array([[150.0, 0, 63.5], [0, 150.0, 47.5], [0, 0, 1]]), 128, 96)
+    o = other.render([("other", Pose(np.eye(3), np.array([0.0, 0.0, 300.0])))], small_cam)
+    assert (o.inst >= 0).mean() > 0.2  # the other renderer drew something large
+    after = renderer.render([("quad", pose)], CAM)
+    assert 0.05 < (before.inst >= 0).mean() < 0.9
+    np.testing.assert_array_equal(after.inst, before.inst)
+    np.testing.assert_allclose(after.depth, before.depth)
+    other.release()
+    np.testing.assert_array_equal(renderer.render([("quad", pose)], CAM).inst, before.inst)  # and after its release
