@@ -139,3 +139,22 @@ def test_register_preset_extends_the_registry():
         from partpose.estimators import pipeline
 
         pipeline._PRESETS.pop("test-dense-copy")
+
+
+def test_rgb_presets_refine_with_the_edge_term_and_rgbd_without():
+    """The RGB-only refined presets use ``refine.EDGE_OPTION`` (measured better from far starts, docs/refine.md);
+    the RGB-D preset keeps the region + depth defaults that its real-frame results were measured with."""
+    from pathlib import Path
+
+    from partpose.data.catalog import Catalog
+    from partpose.estimators.refine import EDGE_OPTION, RefineConfig, RegionRefiner
+
+    cat = Catalog.from_dir(Path(__file__).resolve().parents[2] / "examples" / "lmo_mini" / "models")
+    for name, weight in (("rgb-dense+refine", 1.0), ("rgb-keypoint+refine", 1.0), ("rgbd-registration+refine", 0.0)):
+        refiners = [r for r in make_pipeline(name, cat).refiners if isinstance(r, RegionRefiner)]
+        assert len(refiners) == 1, name
+        assert refiners[0].config.edge_weight == weight, name
+    assert RefineConfig(**EDGE_OPTION).edges.min_contrast == 0.4
+    custom = RefineConfig(iterations=(1, 1, 1, 1))  # an explicit refine config wins over the preset's default
+    r = [r for r in make_pipeline("rgb-dense+refine", cat, refine=custom).refiners if isinstance(r, RegionRefiner)]
+    assert r[0].config is custom

@@ -198,18 +198,22 @@ register_preset("rgbd-registration", rgbd_registration, "RGB-D: CAD-model regist
 
 
 # ------------------------------------------------------------------------------------------- refined presets
-def refined(base: Callable[..., Pipeline]) -> Callable[..., Pipeline]:
+def refined(base: Callable[..., Pipeline], edges: bool = False) -> Callable[..., Pipeline]:
     """``base``'s pipeline followed by the region/depth refiner and the verifier. Extra overrides: ``refine``
-    (RefineConfig), ``verify`` (VerifyConfig); the rest go to ``base``."""
+    (RefineConfig), ``verify`` (VerifyConfig); the rest go to ``base``. ``edges``: the default refiner adds the
+    edge term (``refine.EDGE_OPTION``) -- for the RGB-only presets, whose network poses start far off: on the LM-O
+    basin it converges from farther (ADD(-S) 0.1 d at 20 deg 0.082 -> 0.157) and the verifier's confident poses
+    are right more often (precision 0.87 -> 0.96), at a small loss near the GT (docs/refine.md)."""
 
     def factory(catalog, weights=None, refine=None, verify=None, **overrides) -> Pipeline:
         import sys
 
-        from partpose.estimators.refine import RefineConfig, RegionRefiner
+        from partpose.estimators.refine import EDGE_OPTION, RefineConfig, RegionRefiner
         from partpose.estimators.verify import PoseVerifier, VerifyConfig
         from partpose.render.viewpoints import ViewpointCache
 
-        refine, verify = refine or RefineConfig(), verify or VerifyConfig()
+        refine = refine or (RefineConfig(**EDGE_OPTION) if edges else RefineConfig())
+        verify = verify or VerifyConfig()
 
         def log(msg: str) -> None:  # a first use builds a part's viewpoint model (seconds): say so
             print(f"[partpose] {msg} (cached; `partpose info MODELS --views` builds them ahead)", file=sys.stderr)
@@ -224,11 +228,11 @@ def refined(base: Callable[..., Pipeline]) -> Callable[..., Pipeline]:
     return factory
 
 
-register_preset("rgb-keypoint+refine", refined(rgb_keypoint), "rgb-keypoint, then region refinement and "
+register_preset("rgb-keypoint+refine", refined(rgb_keypoint, edges=True), "rgb-keypoint, then region refinement and "
                 "verification", known_answer="rgb-keypoint")
-register_preset("yolo-keypoints+refine", refined(yolo_keypoints), "yolo-keypoints, then region refinement and "
+register_preset("yolo-keypoints+refine", refined(yolo_keypoints, edges=True), "yolo-keypoints, then region refinement and "
                 "verification", known_answer="yolo-keypoints")
-register_preset("rgb-dense+refine", refined(rgb_dense), "rgb-dense, then region refinement and verification",
+register_preset("rgb-dense+refine", refined(rgb_dense, edges=True), "rgb-dense, then region refinement and verification",
                 known_answer="rgb-dense")
 register_preset("rgbd-registration+refine", refined(rgbd_registration), "rgbd-registration, then region + depth "
                 "refinement and verification", needs_depth=True, needs_rgb=False, known_answer="rgbd-registration")

@@ -91,5 +91,5 @@ def rgb_keypoint_zoom(catalog, weights=None, detector_weights=None, network=None
 
 register_preset("rgb-keypoint-zoom", rgb_keypoint_zoom, "RGB: part-detector boxes -> full-resolution zoom-in crops "
                 "-> keypoint voting + PnP (no shipped weights yet: --weights)")
-register_preset("rgb-keypoint-zoom+refine", refined(rgb_keypoint_zoom), "rgb-keypoint-zoom, then region refinement "
+register_preset("rgb-keypoint-zoom+refine", refined(rgb_keypoint_zoom, edges=True), "rgb-keypoint-zoom, then region refinement "
                 "and verification", known_answer="rgb-keypoint-zoom")
