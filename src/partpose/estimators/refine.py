@@ -92,8 +92,8 @@ class RefineConfig:
 #: **EDGE_OPTION))``): edges at every scale, candidates with the part's colours inside and the background's
 #: outside, Tukey 4 px x the scale at 8 and 4 px and 2 px x at 2 and 1 px. LM-O, 40 dev images, ADD(-S) 0.1 d at
 #: 5 / 10 / 15 / 20 deg: 0.628 / 0.546 / 0.420 / 0.157 (defaults 0.645 / 0.505 / 0.392 / 0.082), from the GT
-#: 0.642 (0.696); verifier precision at 0.5: 0.96 (0.87). Not the default: it loses at 5 deg and
-#: from the GT (docs/refine.md, "Edge term (session 6)").
+#: 0.642 (0.696); verifier precision at 0.5: 0.96 (0.87). Not RefineConfig's default: it loses at 5 deg and
+#: from the GT (docs/refine.md, "Edge term (session 6)"); the RGB-only refined presets use it (``presets.refined``).
 EDGE_OPTION = {"edge_weight": 1.0, "edges": EdgeConfig(min_contrast=0.4, colour=True, tukey_px=(4.0, 4.0, 2.0, 2.0))}
 #: The edge term at the 2 and 1 px scales only (Tukey 2 px x the scale): keeps near poses better, converges no
 #: further. LM-O 40 images: 0.666 / 0.546 / 0.369 / 0.082; from the GT 0.693 (defaults 0.696).
