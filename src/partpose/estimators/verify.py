@@ -255,9 +255,10 @@ class PoseVerifier:
         return conf * (1.0 - rival), {**extras, "unrivalled_confidence": conf, "rival_confidence": rival}
 
     def _rival_points(self, model) -> np.ndarray:
-        if model.obj_id not in self._rival_pts:  # 200 surface points are plenty for a max distance at 0.3 d
-            self._rival_pts[model.obj_id] = model.sample_surface(200, seed=0)[0].astype(np.float64)
-        return self._rival_pts[model.obj_id]
+        key = (model.obj_id, len(model.vertices), model.diameter)  # one verifier may see several catalogs
+        if key not in self._rival_pts:  # 200 surface points are plenty for a max distance at 0.3 d
+            self._rival_pts[key] = model.sample_surface(200, seed=0)[0].astype(np.float64)
+        return self._rival_pts[key]
 
     def verify(self, observation: Observation, catalog, estimates: PoseEstimates) -> PoseEstimates:
         import cv2
