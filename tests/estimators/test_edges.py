@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_refine_verify import CAM, GT, OBJ, K, add_mm, perturbed  # the refiner tests' part, camera and pose
 
 from partpose.data.catalog import Catalog
 from partpose.estimators.base import Observation
@@ -15,14 +16,9 @@ from partpose.estimators.edges import EdgeConfig, edge_system, image_gradients, 
 from partpose.estimators.refine import RefineConfig, RegionRefiner
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
-from partpose.geometry.rotations import axis_angle_to_rotmat
 from partpose.render.viewpoints import ViewpointConfig
 
 MODELS = Path(__file__).resolve().parents[2] / "examples" / "lmo_mini" / "models"
-K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]])
-CAM = Camera(K, 640, 480)
-OBJ = 6
-GT = Pose(axis_angle_to_rotmat([1.9, 0.4, -0.3]), np.array([20.0, -10.0, 700.0]))
 VIEWS = ViewpointConfig(n_views=300)
 SHIFT_PX = np.array([0.6, -0.35])  # image-plane shift of the second render
 
@@ -145,17 +141,6 @@ def test_a_rendered_edge_shifted_by_a_known_sub_pixel_amount_is_found(flat_scene
     assert np.quantile(np.abs(moved - expect[both]), 0.8) < 0.3
     err = m1.offset_px[m1.valid] - expect[m1.valid]  # absolute: edge to the model's (outset) contour, 0.18 px
     assert np.median(np.abs(err)) < 0.3
-
-
-def perturbed(deg: float, mm: float) -> Pose:
-    axis = np.array([0.3, -0.8, 0.5])
-    dR = axis_angle_to_rotmat(axis / np.linalg.norm(axis) * np.radians(deg))
-    return Pose(dR @ GT.R, GT.t + np.array([mm, -mm, 0.5 * mm]) / np.sqrt(2.25))
-
-
-def add_mm(cat, p: Pose) -> float:
-    pts = cat[OBJ].sample_points(500, seed=1)
-    return float(np.linalg.norm(p.apply(pts) - GT.apply(pts), axis=1).mean())
 
 
 def test_the_edge_term_alone_recovers_a_pose_on_a_render(flat_scene):

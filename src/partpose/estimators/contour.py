@@ -173,6 +173,19 @@ def measure_lines(image: np.ndarray, centres: np.ndarray, normals: np.ndarray, s
     return LineMeasurements(mean * step_px, np.maximum(var, 0.0) * step_px**2, valid, sep, pf)
 
 
+def line_rows(X_c: np.ndarray, n_c2: np.ndarray, centre_c: np.ndarray, fx: float, fy: float) -> np.ndarray:
+    """Jacobian rows (N, 6) of the signed distances along the lines' image normals ``n_c2`` (N, 2) of the
+    camera-frame points ``X_c`` (N, 3) with respect to the pose update ``(omega, v)`` about ``centre_c``."""
+    Jp = projection_jacobian(X_c, fx, fy) @ point_jacobian(X_c, centre_c)  # (N, 2, 6)
+    return np.einsum("ni,nij->nj", n_c2, Jp)
+
+
+def normal_equations(J: np.ndarray, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted Gauss-Newton blocks ``H = J^T W J`` (6, 6), ``b = -J^T W r`` (6,)."""
+    Jw = J * w[:, None]
+    return Jw.T @ J, Jw.T @ (-r)
+
+
 def region_system(X_c: np.ndarray, n_c2: np.ndarray, meas: LineMeasurements, centre_c: np.ndarray, fx: float,
                   fy: float, step_px: float, min_var_px2: float = 1.0, huber_px: float | None = None):
     """Gauss-Newton blocks ``(H (6, 6), b (6,), n_used)`` (``H delta = b``) of the region term: residual per line
@@ -180,17 +193,14 @@ def region_system(X_c: np.ndarray, n_c2: np.ndarray, meas: LineMeasurements, cen
     ok = meas.valid & np.isfinite(meas.var_px2)
     if not ok.any():
         return np.zeros((6, 6)), np.zeros(6), 0
-    X, n2 = X_c[ok], n_c2[ok]
-    Jp = projection_jacobian(X, fx, fy) @ point_jacobian(X, centre_c)  # (N, 2, 6)
-    J = np.einsum("ni,nij->nj", n2, Jp)  # (N, 6)
+    J = line_rows(X_c[ok], n_c2[ok], centre_c, fx, fy)
     r = -meas.mean_px[ok]
     var = np.maximum(meas.var_px2[ok], min_var_px2 * step_px**2 / 4.0)
     w = 1.0 / var
     if huber_px is not None:  # robust to lines whose contour is an occluder's
         a = np.abs(r)
         w = w * np.where(a > huber_px, huber_px / np.maximum(a, 1e-9), 1.0)
-    H = (J * w[:, None]).T @ J
-    b = (J * w[:, None]).T @ (-r)
+    H, b = normal_equations(J, r, w)
     return H, b, int(ok.sum())
 
 

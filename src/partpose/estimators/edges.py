@@ -6,7 +6,7 @@ visual tracking of complex structures", Drummond & Cipolla, TPAMI 2002: search a
 point for the image edge) and the least-squares edge refinement of shape-based matching ("Recognition and pose
 estimation of 3D objects", Ulrich, Wiedemann & Steger; the HALCON method, whose similarity measure is the
 oriented-gradient agreement ``|n . g| / |g|`` the verifier also uses). The residual ``n . (u(delta) - u_edge)``
-shares the region term's Jacobian (``contour.projection_jacobian`` x ``contour.point_jacobian``); the polarity of
+shares the region term's Jacobian rows (``contour.line_rows``); the polarity of
 the edge is not used (a part may be darker or brighter than what is behind it).
 """
 
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from partpose.estimators.contour import point_jacobian, projection_jacobian
+from partpose.estimators.contour import line_rows, normal_equations
 
 
 @dataclass(frozen=True)
@@ -185,9 +185,7 @@ def edge_system(X_c: np.ndarray, n_c2: np.ndarray, meas: EdgeMeasurements, centr
     ok = meas.valid & np.isfinite(meas.var_px2)
     if not ok.any():
         return np.zeros((6, 6)), np.zeros(6), 0
-    X, n2 = X_c[ok], n_c2[ok]
-    Jp = projection_jacobian(X, fx, fy) @ point_jacobian(X, centre_c)  # (N, 2, 6)
-    J = np.einsum("ni,nij->nj", n2, Jp)  # (N, 6)
+    J = line_rows(X_c[ok], n_c2[ok], centre_c, fx, fy)
     r = -meas.offset_px[ok]
     wt = weight / meas.var_px2[ok]
     if tukey_px is not None:
@@ -196,8 +194,7 @@ def edge_system(X_c: np.ndarray, n_c2: np.ndarray, meas: EdgeMeasurements, centr
     keep = wt > 0
     if not keep.any():
         return np.zeros((6, 6)), np.zeros(6), 0
-    H = (J * wt[:, None]).T @ J
-    b = (J * wt[:, None]).T @ (-r)
+    H, b = normal_equations(J, r, wt)
     return H, b, int(keep.sum())
 
 
