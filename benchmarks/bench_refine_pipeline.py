@@ -6,7 +6,9 @@ precision (returned poses within MSSD 0.3 d) and recall at the default threshold
     OMP_NUM_THREADS=1 PARTPOSE_CACHE=/tmp/ppcache .venv/bin/python benchmarks/bench_refine_pipeline.py \\
         --presets rgb-dense,rgb-dense+refine --out out/bench_refine
 
-A preset may carry keyword arguments of its factory after '@', e.g. ``rgb-keypoint-zoom@boxes=keypoint-net``.
+A preset may carry keyword arguments of its factory after '@', e.g. ``rgb-keypoint-zoom@boxes=keypoint-net``;
+``verify.<field>=<json>`` / ``search.<field>=<json>`` set one field of the preset's VerifyConfig /
+TemplateSearchConfig (from the defaults), e.g. ``rgb-template+refine@verify.pick_shading_weight=0``.
 """
 
 from __future__ import annotations
@@ -49,6 +51,24 @@ def evaluate_rows(ds, cat, ecat, rows, images, min_visib=0.1):
     return out
 
 
+def config_kwargs(kwargs: dict) -> dict:
+    """``{"verify.x": "0.1", "boxes": "detector"}`` -> ``{"verify": VerifyConfig(x=0.1), "boxes": "detector"}``."""
+    from dataclasses import replace
+
+    from partpose.estimators.template_search import TemplateSearchConfig
+    from partpose.estimators.verify import VerifyConfig
+
+    classes = {"verify": VerifyConfig, "search": TemplateSearchConfig}
+    out = {k: v for k, v in kwargs.items() if "." not in k}
+    for k, v in kwargs.items():
+        if "." in k:
+            group, field = k.split(".", 1)
+            if group not in classes:
+                raise SystemExit(f"{k}: only {sorted(classes)} configs can be set field by field")
+            out[group] = replace(out.get(group, classes[group]()), **{field: json.loads(v)})
+    return out
+
+
 def metrics(ev):
     from partpose.eval.bop19 import MSPD_THS, MSSD_THS
 
@@ -79,7 +99,7 @@ def main(argv=None) -> int:
     report = {}
     for name in a.presets.split(","):
         preset, _, args = name.partition("@")
-        kwargs = dict(kv.split("=", 1) for kv in args.split(";") if kv)
+        kwargs = config_kwargs(dict(kv.split("=", 1) for kv in args.split(";") if kv))
         pipe = make_pipeline(preset, cat, **kwargs)
         # warm-up: network weights and viewpoint models load outside the timings
         sid, im = images[0]

@@ -73,6 +73,7 @@ def main(argv=None) -> int:
     from partpose.data.io import write_json_atomic
     from partpose.estimators.base import Observation, PoseEstimates
     from partpose.estimators.refine import RefineConfig, RegionRefiner
+    from partpose.estimators.shading import blurred_grey
     from partpose.estimators.verify import PoseVerifier, VerifyConfig, observation_kind, term_names
     from partpose.geometry.pose import Pose
 
@@ -99,6 +100,7 @@ def main(argv=None) -> int:
         depth = ds.depth(sid, im) if ds.has_depth(sid, im) else None
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
         grad = (cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3) / 8.0)
+        grey = blurred_grey(rgb, VerifyConfig().shading_blur_px)
         obs_rgb = Observation(rgb, cam)
         obs_more = [Observation(rgb, cam, depth), Observation(None, cam, depth)] if depth is not None else []
         gts = ds.gt(sid, im)
@@ -129,7 +131,7 @@ def main(argv=None) -> int:
                     add = pose_metrics(p, g.cam_from_obj, mds[g.obj_id], cam.K)[0]
                     if 0.1 <= add <= 0.3:  # between right and wrong: no label
                         continue
-                    terms, reason = ver.terms(obs, vm, p, grad, cols)
+                    terms, reason = ver.terms(obs, vm, p, grad, cols, grey if obs.has_rgb else None)
                     if reason is None:
                         rows.append((terms, int(add < 0.1), g.info.get("visib_fract", 1.0)))
         print(f"\r{n_im + 1}/{len(ims)} images, {len(rows)} samples, {time.perf_counter() - t0:.0f} s", end="",

@@ -15,6 +15,10 @@ Terms (``extras['verify']``), all from the pose's projected contour (a sparse vi
 - ``colour`` (models with vertex colours): fraction of the visible model points whose image chromaticity is within
   ``colour_tol`` (L1 of r, g) of the model's own colour there -- the one term that tells this part from another
   part or the background that the contour happens to fit;
+- ``shading``: R^2 of a Lambertian fit of the image intensities at the visible points under one unknown light
+  (``estimators/shading.py``; "Lambertian reflectance and linear subspaces", Basri & Jacobs): the one term that
+  tells a part from its contour-alike twin seen from the other side; used by the confidence where the calibration
+  has it (an older calibration without it: the terms without it, as before);
 - ``depth_fit``, ``depth_close``, ``depth_violation`` (with depth): visible model points whose observed depth
   agrees within ``depth_tau_frac_d`` / ``depth_close_frac_d`` x the diameter, and those with the observed surface
   behind the model (free space).
@@ -24,7 +28,8 @@ writes ``assets/verifier.json``); ``threshold`` is the default below which nothi
 or too near/far from the camera (``min_depth_mm`` .. ``max_depth_mm``), or whose contour misses the image, are
 dropped (``PoseEstimates.dropped``, ``extras['reason']``), and so are poses, with depth, whose visible points
 mostly disagree with the measured depth (``min_depth_fit``). Hypotheses of one ``extras['group']`` (the refiner's
-multi-hypothesis) are reduced to the best one, whose confidence is then multiplied by (1 - the confidence of the
+multi-hypothesis) are reduced to the best one (by confidence + ``pick_shading_weight`` x the ``shading`` term),
+whose confidence is then multiplied by (1 - the confidence of the
 group's best *distinct* hypothesis, ``rival_frac_d``): a pose with an equally plausible rival is not confident.
 """
 
@@ -39,6 +44,7 @@ import numpy as np
 
 from partpose.estimators.base import Observation, PoseEstimates, PoseHypothesis
 from partpose.estimators.contour import LineConfig, measure_lines, pixels_of, projected_contour
+from partpose.estimators.shading import blurred_grey, shading_fit
 from partpose.render.viewpoints import ViewpointCache, ViewpointConfig
 
 #: The shipped calibration (fitted on renders of the LM-O CAD models; see the file's "command").
@@ -46,7 +52,8 @@ DEFAULT_CALIBRATION = Path(__file__).resolve().parents[1] / "assets" / "verifier
 RGB_TERMS = ("contour", "separation", "edge")
 COLOUR_TERMS = ("colour",)
 DEPTH_TERMS = ("depth_fit", "depth_close", "depth_violation")
-TERM_ORDER = RGB_TERMS + COLOUR_TERMS + DEPTH_TERMS
+SHADING_TERMS = ("shading",)
+TERM_ORDER = RGB_TERMS + SHADING_TERMS + COLOUR_TERMS + DEPTH_TERMS
 
 
 @dataclass(frozen=True)
@@ -73,6 +80,12 @@ class VerifyConfig:
     # distinct poses that both look right (contour-alike twins: the part seen from the other side) cannot both be
     # right; None switches it off
     rival_frac_d: float | None = 0.3
+    # within a group the pose kept is the one with the highest conf + pick_shading_weight x shading R^2
+    # (``estimators/shading.py``): contour terms cannot tell a part from its contour-alike twin, its shading can
+    # (LM-O dev, GT boxes, template hypotheses: picked within 0.1 d 0.18 -> 0.26, docs/refine.md); 0 switches it off.
+    # The confidence reported stays the calibrated one
+    pick_shading_weight: float = 0.25
+    shading_blur_px: float = 1.0
     viewpoints: ViewpointConfig = field(default_factory=ViewpointConfig)
 
 
@@ -160,9 +173,10 @@ class PoseVerifier:
                 self._colours[key] = col.reshape(vm.surface_pts.shape).astype(np.float32)
         return self._colours[key]
 
-    def terms(self, observation: Observation, vm, pose, grad=None, colours=None) -> tuple[dict, str | None]:
+    def terms(self, observation: Observation, vm, pose, grad=None, colours=None, grey=None) -> tuple[dict, str | None]:
         """The verification terms of one pose, or a reason why it cannot be right. ``colours``: the model's
-        ``surface_colours`` (for the colour term)."""
+        ``surface_colours`` (the colour term, the shading's albedo); ``grey``: ``shading.blurred_grey`` of the
+        image (the shading term; None: no shading term)."""
         c = self.config
         cam = observation.camera
         centre_c = pose.apply(vm.centre[None].astype(np.float64))[0]
@@ -184,6 +198,8 @@ class PoseVerifier:
             t["contour"] = float(good.sum() / len(uv))
             t["separation"] = float(meas.sep)
             t["edge"] = edge_agreement(grad, uv[inimg], n2[inimg], c.edge_min_grad, c.edge_search_px) * in_image
+            if grey is not None:
+                t["shading"] = shading_fit(grey, cam.K, vm, pose, colours)
         Xs = pose.apply(vm.surface_pts[v].astype(np.float64))
         z = Xs[:, 2]
         u, w_, ok = pixels_of(Xs, cam.K, (cam.height, cam.width))
@@ -264,8 +280,10 @@ class PoseVerifier:
         import cv2
 
         t0 = time.perf_counter()
-        grad = None
+        grad = grey = None
+        pick_w = self.config.pick_shading_weight
         if observation.has_rgb:
+            grey = blurred_grey(observation.image, self.config.shading_blur_px)
             gray = cv2.cvtColor(observation.image, cv2.COLOR_RGB2GRAY).astype(np.float32)
             grad = (cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3) / 8.0)
         out = PoseEstimates(timings=dict(estimates.timings), dropped=list(estimates.dropped))
@@ -276,22 +294,23 @@ class PoseVerifier:
                 out.dropped.append(PoseHypothesis(oid, pose, score, self.name, {**ex, "reason": "not in the catalog"}))
                 continue
             vm = self.views.get(catalog[oid])
-            terms, reason = self.terms(observation, vm, pose, grad, self.surface_colours(catalog[oid], vm))
+            terms, reason = self.terms(observation, vm, pose, grad, self.surface_colours(catalog[oid], vm), grey)
             if reason is not None:
                 out.dropped.append(PoseHypothesis(oid, pose, 0.0, self.name, {**ex, "reason": reason}))
                 continue
             conf = self.confidence(terms)
             extras = {**ex, "verify": terms, "prior_score": float(score)}
             key = ("g", ex["group"]) if (self.config.keep_best_per_group and "group" in ex) else ("i", i)
+            rank = conf + pick_w * max(terms.get("shading", 0.0), 0.0)
             scored.setdefault(key, []).append((pose, conf))
-            if key not in best or conf > best[key][2]:
+            if key not in best or rank > best[key][4]:
                 if key in best:
-                    o, p, s, e = best[key]
+                    o, p, s, e, _ = best[key]
                     out.dropped.append(PoseHypothesis(o, p, s, self.name, {**e, "reason": "a better hypothesis"}))
-                best[key] = (oid, pose, conf, extras)
+                best[key] = (oid, pose, conf, extras, rank)
             else:
                 out.dropped.append(PoseHypothesis(oid, pose, conf, self.name, {**extras, "reason": "a better hypothesis"}))
-        for key, (oid, pose, conf, extras) in best.items():
+        for key, (oid, pose, conf, extras, _) in best.items():
             if self.config.rival_frac_d is not None and len(scored[key]) > 1:
                 conf, extras = self._rivalled(catalog[oid], pose, conf, extras, scored[key])
             out.append(oid, pose, conf, {**extras, "confident": bool(conf >= self.threshold)})
