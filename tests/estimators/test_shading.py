@@ -4,6 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from test_refine_verify import CAM, GT, OBJ, VIEWS, K, scene  # noqa: F401  (the refiner tests' part, camera, pose, render)
 
 from partpose.estimators.base import Observation, PoseEstimates
 from partpose.estimators.shading import blurred_grey, shading_fit
@@ -11,8 +12,6 @@ from partpose.estimators.verify import PoseVerifier, VerifyConfig
 from partpose.geometry.pose import Pose
 from partpose.geometry.rotations import axis_angle_to_rotmat
 from partpose.render.viewpoints import ViewpointCache
-
-from test_refine_verify import CAM, GT, OBJ, VIEWS, K, scene  # noqa: F401  (the refiner tests' part, camera, pose, render)
 
 
 @pytest.fixture(scope="module")
