@@ -63,6 +63,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--degrade", action=argparse.BooleanOptionalAction, default=True,
                     help="blur, noise, colour balance and JPEG on the renders (a real camera's images are not clean)")
+    ap.add_argument("--drop-terms", default="", help="comma-separated terms left out of every model (ablation), "
+                    "e.g. shading")
+    ap.add_argument("--rows-cache", type=Path, default=None,
+                    help="JSON of the labelled samples: read if it exists (no rendering, no refinement), else written")
     ap.add_argument("--out", type=Path, default=REPO / "src" / "partpose" / "assets" / "verifier.json")
     a = ap.parse_args(argv)
 
@@ -91,6 +95,12 @@ def main(argv=None) -> int:
     rows = []
     t0 = time.perf_counter()
     ims = [(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)][: a.images]
+    if a.rows_cache is not None and a.rows_cache.exists():
+        import json
+
+        rows = [tuple(r) for r in json.loads(a.rows_cache.read_text())]
+        ims = []
+        print(f"{len(rows)} samples from {a.rows_cache}", file=sys.stderr)
     mds = {}
     for n_im, (sid, im) in enumerate(ims):
         cam = ds.camera(sid, im)
@@ -137,12 +147,21 @@ def main(argv=None) -> int:
         print(f"\r{n_im + 1}/{len(ims)} images, {len(rows)} samples, {time.perf_counter() - t0:.0f} s", end="",
               file=sys.stderr)
     print(file=sys.stderr)
+    if a.rows_cache is not None and not a.rows_cache.exists():
+        import json
+
+        write_json_atomic(a.rows_cache, [list(r) for r in rows])
+    drop = {t for t in a.drop_terms.split(",") if t}
+    rows = [({k: v for k, v in r[0].items() if k not in drop}, *r[1:]) for r in rows]
     y = np.array([r[1] for r in rows], float)
     models = {}
     keys = sorted({term_names(r[0]) for r in rows})
-    # also each term set without the colour term: CAD models without vertex colours (most industrial parts)
-    for names in sorted(set(keys) | {tuple(k for k in n if k != "colour") for n in keys}, key=len):
-        sel = [i for i, r in enumerate(rows) if set(names) <= set(r[0]) and set(r[0]) - set(names) <= {"colour"}]
+    # also each term set without the colour term (CAD models without vertex colours: most industrial parts) and
+    # without the shading term (callers that score terms without the image's grey)
+    optional = ({"colour"}, {"shading"}, {"colour", "shading"})
+    variants = set(keys) | {tuple(k for k in n if k not in o) for n in keys for o in optional}
+    for names in sorted(variants, key=lambda n: (len(n), n)):
+        sel = [i for i, r in enumerate(rows) if set(names) <= set(r[0]) and set(r[0]) - set(names) <= {"colour", "shading"}]
         if not sel:
             continue
         X = np.array([[rows[i][0][k] for k in names] for i in sel])

@@ -96,6 +96,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-rgb", action="store_true", help="with --depth: refine on depth alone")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--config", type=str, default="{}", help='RefineConfig overrides as JSON, e.g. {"reg_rot": 1e4, "lines": {"alpha": 0.45}}')
+    ap.add_argument("--calibration", type=Path, default=None, help="verifier calibration (default: the shipped one)")
+    ap.add_argument("--pick-shading-weight", type=float, default=0.25, help="VerifyConfig.pick_shading_weight")
     ap.add_argument("--out", type=Path, default=None, help="folder for basin.json + basin.png")
     a = ap.parse_args(argv)
 
@@ -103,7 +105,7 @@ def main(argv=None) -> int:
     from partpose.data.catalog import Catalog
     from partpose.estimators.base import Observation, PoseEstimates
     from partpose.estimators.refine import RefineConfig, RegionRefiner
-    from partpose.estimators.verify import PoseVerifier
+    from partpose.estimators.verify import PoseVerifier, VerifyConfig
 
     levels = LEVELS if not a.levels else tuple(tuple(float(x) for x in lv.split(",")) for lv in a.levels.split(";"))
     ds = BopDataset(a.data)
@@ -124,7 +126,7 @@ def main(argv=None) -> int:
 
         over["interior_views"] = ViewpointConfig(**over["interior_views"])
     refiner = RegionRefiner(RefineConfig(flips=a.flips, **over), log=lambda m: print(m, file=sys.stderr))
-    verifier = PoseVerifier()
+    verifier = PoseVerifier(VerifyConfig(calibration=a.calibration, pick_shading_weight=a.pick_shading_weight))
     conf_err = []  # (confidence, MSSD / d) of the verifier's pick
     mds = {}
     ims = sorted({(t.scene_id, t.im_id) for t in ds.targets()})[: a.images]

@@ -45,6 +45,8 @@ def test_a_lambertian_image_is_explained_exactly_and_noise_is_not(vm_albedo):
     noise = rng.uniform(20, 240, grey.shape).astype(np.float32)
     assert shading_fit(noise, K, vm, GT, alb) < 0.3
     assert shading_fit(np.zeros_like(grey), K, vm, GT, alb) == 0.0  # nothing usable: too dark everywhere
+    flat = np.full_like(grey, 128.0) + rng.normal(0, 0.01, grey.shape).astype(np.float32)
+    assert 0.0 <= shading_fit(flat, K, vm, GT, alb) < 0.3  # a featureless patch: clipped, not -1e3
 
 
 def test_the_true_pose_explains_a_renders_shading_better_than_its_twin(scene, vm_albedo):  # noqa: F811
@@ -91,3 +93,13 @@ def test_the_group_pick_prefers_the_shading_and_reports_the_calibrated_confidenc
     tag, score, extras = pick(10.0)  # by the shading, in effect
     assert tag == "tilt 10" and extras["verify"]["shading"] == pytest.approx(shade["tilt 10"])
     assert score == pytest.approx(conf["tilt 10"])  # the pick rule does not change the reported confidence
+
+
+def test_the_shipped_calibration_uses_the_shading_term():
+    ver = PoseVerifier(VerifyConfig())
+    t = {"contour": 0.8, "separation": 0.6, "edge": 0.5, "colour": 0.6}  # a confidence near the threshold
+    lo, hi = ver.confidence({**t, "shading": 0.0}), ver.confidence({**t, "shading": 1.0})
+    assert hi > lo + 0.01  # a model keyed without the term would score both alike
+    assert ver.confidence(t) != pytest.approx(lo)  # without the term: the older model of the other four
+    depth = {"depth_fit": 0.8, "depth_close": 0.5, "depth_violation": 0.0}
+    assert ver.confidence({**t, **depth, "shading": 1.0}) > ver.confidence({**t, **depth, "shading": 0.0})

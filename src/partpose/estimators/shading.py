@@ -28,7 +28,7 @@ def blurred_grey(image: np.ndarray, sigma_px: float = 1.0) -> np.ndarray:
 
 def shading_fit(grey: np.ndarray, K: np.ndarray, vm, pose, albedo: np.ndarray | None = None, trim: float = 0.8,
                 min_points: int = 30) -> float:
-    """R^2 in (-inf, 1] of ``I ~ albedo (l0 + l . n)`` at the visible surface points of ``vm``'s view closest to
+    """R^2, clipped to [0, 1], of ``I ~ albedo (l0 + l . n)`` at the visible surface points of ``vm``'s view closest to
     ``pose`` (``cam_from_obj``, mm) that face the camera and project inside ``grey`` (H, W; ``blurred_grey``).
     ``albedo`` (V, M) grey or (V, M, 3) RGB 0..255 per surface point (the verifier's ``surface_colours``; None:
     uniform); points darker than 8 or saturated (> 250),
@@ -59,4 +59,6 @@ def shading_fit(grey: np.ndarray, K: np.ndarray, vm, pose, albedo: np.ndarray | 
         if trim < 1:
             keep = r <= np.quantile(r[keep], trim)
     yk = y[keep]
-    return float(1.0 - np.sum(r[keep] ** 2) / max(float(np.sum((yk - yk.mean()) ** 2)), 1e-9))
+    r2 = 1.0 - np.sum(r[keep] ** 2) / max(float(np.sum((yk - yk.mean()) ** 2)), 1e-9)
+    # below 0 the fit explains nothing; unclipped, a nearly uniform patch gives R^2 of -1e3 (seen on renders)
+    return float(np.clip(r2, 0.0, 1.0))

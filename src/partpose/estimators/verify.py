@@ -29,8 +29,8 @@ or too near/far from the camera (``min_depth_mm`` .. ``max_depth_mm``), or whose
 dropped (``PoseEstimates.dropped``, ``extras['reason']``), and so are poses, with depth, whose visible points
 mostly disagree with the measured depth (``min_depth_fit``). Hypotheses of one ``extras['group']`` (the refiner's
 multi-hypothesis) are reduced to the best one (by confidence + ``pick_shading_weight`` x the ``shading`` term),
-whose confidence is then multiplied by (1 - the confidence of the
-group's best *distinct* hypothesis, ``rival_frac_d``): a pose with an equally plausible rival is not confident.
+whose confidence is then multiplied by (1 - the confidence of the group's best *distinct* hypothesis,
+``rival_frac_d``): a pose with an equally plausible rival is not confident.
 """
 
 from __future__ import annotations
@@ -301,7 +301,7 @@ class PoseVerifier:
             conf = self.confidence(terms)
             extras = {**ex, "verify": terms, "prior_score": float(score)}
             key = ("g", ex["group"]) if (self.config.keep_best_per_group and "group" in ex) else ("i", i)
-            rank = conf + pick_w * max(terms.get("shading", 0.0), 0.0)
+            rank = conf + pick_w * terms.get("shading", 0.0)
             scored.setdefault(key, []).append((pose, conf))
             if key not in best or rank > best[key][4]:
                 if key in best:
