@@ -7,8 +7,9 @@ precision (returned poses within MSSD 0.3 d) and recall at the default threshold
         --presets rgb-dense,rgb-dense+refine --out out/bench_refine
 
 A preset may carry keyword arguments of its factory after '@', e.g. ``rgb-keypoint-zoom@boxes=keypoint-net``;
-``verify.<field>=<json>`` / ``search.<field>=<json>`` set one field of the preset's VerifyConfig /
-TemplateSearchConfig (from the defaults), e.g. ``rgb-template+refine@verify.pick_shading_weight=0``.
+``verify.<field>=<json>`` / ``search.<field>=<json>`` / ``refine.<field>=<json>`` set one field of the preset's
+VerifyConfig / TemplateSearchConfig / RefineConfig, starting from the class defaults (not from a preset's own
+config, e.g. the RGB presets' edge-term RefineConfig), e.g. ``rgb-template+refine@verify.pick_shading_weight=0``.
 """
 
 from __future__ import annotations
@@ -55,17 +56,19 @@ def config_kwargs(kwargs: dict) -> dict:
     """``{"verify.x": "0.1", "boxes": "detector"}`` -> ``{"verify": VerifyConfig(x=0.1), "boxes": "detector"}``."""
     from dataclasses import replace
 
+    from partpose.estimators.refine import RefineConfig
     from partpose.estimators.template_search import TemplateSearchConfig
     from partpose.estimators.verify import VerifyConfig
 
-    classes = {"verify": VerifyConfig, "search": TemplateSearchConfig}
+    classes = {"verify": VerifyConfig, "search": TemplateSearchConfig, "refine": RefineConfig}
     out = {k: v for k, v in kwargs.items() if "." not in k}
     for k, v in kwargs.items():
         if "." in k:
             group, field = k.split(".", 1)
             if group not in classes:
                 raise SystemExit(f"{k}: only {sorted(classes)} configs can be set field by field")
-            out[group] = replace(out.get(group, classes[group]()), **{field: json.loads(v)})
+            val = json.loads(v)
+            out[group] = replace(out.get(group, classes[group]()), **{field: tuple(val) if isinstance(val, list) else val})
     return out
 
 
@@ -97,7 +100,9 @@ def main(argv=None) -> int:
     ecat = Catalog.from_dir(ds.models_eval_dir) if ds.models_eval_dir.is_dir() else cat
     images = sorted({(t.scene_id, t.im_id) for t in ds.targets()})[: a.images]
     report = {}
-    for name in a.presets.split(","):
+    import re
+
+    for name in re.split(r",(?![^\[]*\])", a.presets):  # commas inside [...] belong to a JSON value
         preset, _, args = name.partition("@")
         kwargs = config_kwargs(dict(kv.split("=", 1) for kv in args.split(";") if kv))
         pipe = make_pipeline(preset, cat, **kwargs)
