@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -100,8 +101,6 @@ def main(argv=None) -> int:
     ecat = Catalog.from_dir(ds.models_eval_dir) if ds.models_eval_dir.is_dir() else cat
     images = sorted({(t.scene_id, t.im_id) for t in ds.targets()})[: a.images]
     report = {}
-    import re
-
     for name in re.split(r",(?![^\[]*\])", a.presets):  # commas inside [...] belong to a JSON value
         preset, _, args = name.partition("@")
         kwargs = config_kwargs(dict(kv.split("=", 1) for kv in args.split(";") if kv))

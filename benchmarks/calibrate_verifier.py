@@ -13,6 +13,7 @@ P(right | terms) for a pose that is either right (< 0.1 d) or wrong (> 0.3 d), o
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -96,8 +97,6 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     ims = [(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)][: a.images]
     if a.rows_cache is not None and a.rows_cache.exists():
-        import json
-
         rows = [tuple(r) for r in json.loads(a.rows_cache.read_text())]
         ims = []
         print(f"{len(rows)} samples from {a.rows_cache}", file=sys.stderr)
@@ -148,8 +147,6 @@ def main(argv=None) -> int:
               file=sys.stderr)
     print(file=sys.stderr)
     if a.rows_cache is not None and not a.rows_cache.exists():
-        import json
-
         write_json_atomic(a.rows_cache, [list(r) for r in rows])
     drop = {t for t in a.drop_terms.split(",") if t}
     rows = [({k: v for k, v in r[0].items() if k not in drop}, *r[1:]) for r in rows]

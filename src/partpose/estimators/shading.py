@@ -7,7 +7,8 @@ For a pose hypothesis the visible surface points of the sparse viewpoint model (
 ``n(p)`` in the camera frame and, from the CAD model's vertex colours, ``albedo(p)``; the four light coefficients
 are solved by least squares (trimmed: occluders and highlights). The score is the fit's R^2: at the right pose
 the normals explain the shading, at a contour-alike twin (the part seen from the other side, whose silhouette is
-the same) they mostly do not. Used by the verifier to choose within a hypothesis group (docs/refine.md).
+the same) they mostly do not. The verifier uses it as a term of its calibrated confidence and to choose within a
+hypothesis group (docs/refine.md, "Verifier").
 """
 
 from __future__ import annotations
@@ -28,12 +29,12 @@ def blurred_grey(image: np.ndarray, sigma_px: float = 1.0) -> np.ndarray:
 
 def shading_fit(grey: np.ndarray, K: np.ndarray, vm, pose, albedo: np.ndarray | None = None, trim: float = 0.8,
                 min_points: int = 30) -> float:
-    """R^2, clipped to [0, 1], of ``I ~ albedo (l0 + l . n)`` at the visible surface points of ``vm``'s view closest to
-    ``pose`` (``cam_from_obj``, mm) that face the camera and project inside ``grey`` (H, W; ``blurred_grey``).
-    ``albedo`` (V, M) grey or (V, M, 3) RGB 0..255 per surface point (the verifier's ``surface_colours``; None:
-    uniform); points darker than 8 or saturated (> 250),
-    and points of albedo < 10, are left out. Two least-squares passes, each followed by keeping the ``trim``
-    fraction of the kept points with the smallest residuals; R^2 over the points kept last. 0.0 when fewer than ``min_points`` points are usable."""
+    """R^2, clipped to [0, 1], of ``I ~ albedo (l0 + l . n)`` at the visible surface points of ``vm``'s view
+    closest to ``pose`` (``cam_from_obj``, mm) that face the camera and project inside ``grey`` (H, W;
+    ``blurred_grey``). ``albedo``: (V, M) grey or (V, M, 3) RGB 0..255 per surface point (the verifier's
+    ``surface_colours``; None: uniform). Points darker than 8 or saturated (> 250), and points of albedo < 10, are
+    left out. Two least-squares passes, each followed by keeping the ``trim`` fraction of the kept points with the
+    smallest residuals; R^2 over the points kept last. 0.0 when fewer than ``min_points`` points are usable."""
     v = vm.closest_view(pose)
     X = pose.apply(vm.surface_pts[v].astype(np.float64))
     n = vm.surface_normals[v].astype(np.float64) @ pose.R.T
