@@ -70,6 +70,12 @@ class MaskFreeConfig:
     hypotheses_min_ratio: float = 0.5  # runners-up scoring at least this x the best ...
     hypotheses_distinct_frac_d: float = 0.1  # ... and this x d or ``hypotheses_distinct_deg`` from every kept one
     hypotheses_distinct_deg: float = 20.0
+    fast: bool = True  # projective ICP against the organised depth image and a render-free pre-score
+    # (``projective.py``); only the ``rescore`` best refined hypotheses of each search get the rendered score.
+    # False: Open3D ICP with a ray-cast visibility render per round, and every hypothesis rendered and scored
+    rescore: int = 10
+    icp_window_px: int = 12  # projective ICP: correspondence search window cap (px), searched ...
+    icp_window_samples: int = 4  # ... at this many steps either side of the projected point
 
 
 class Scene:
@@ -84,6 +90,9 @@ class Scene:
         self.normal_radius_mm = normal_radius_mm
         self._pcd = None
         self._normals = None
+        self._organised = None
+        self._normals64 = None
+        self._depth64 = None
         self._voxels: dict[float, PointSet] = {}
 
     @property
@@ -91,6 +100,38 @@ class Scene:
         if self._normals is None:
             self._normals = observed_normals(self.observation.depth, self.observation.camera)
         return self._normals
+
+    @property
+    def normals64(self) -> np.ndarray:
+        """``normals`` as float64 (the compiled loops' type), made once."""
+        if self._normals64 is None:
+            self._normals64 = np.ascontiguousarray(self.normals, np.float64)
+        return self._normals64
+
+    @property
+    def depth64(self) -> np.ndarray:
+        """The observed depth (H, W) mm as float64, made once."""
+        if self._depth64 is None:
+            self._depth64 = np.ascontiguousarray(self.observation.depth, np.float64)
+        return self._depth64
+
+    @property
+    def organised(self) -> np.ndarray:
+        """(H, W, 3) float64 mm: the observed points of the search region's pixels (0 elsewhere) -- the targets of
+        the projective ICP."""
+        if self._organised is None:
+            from partpose.estimators.registration.segments import above_table_mask
+
+            obs = self.observation
+            cam, depth = obs.camera, obs.depth
+            keep = above_table_mask(self.points, cam, depth.shape) & (depth > 0)
+            v, u = np.nonzero(keep)
+            z = depth[v, u].astype(np.float64)
+            X = np.zeros((*depth.shape, 3))
+            K = cam.K
+            X[v, u] = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+            self._organised = X
+        return self._organised
 
     def voxelised(self, voxel_mm: float) -> PointSet:
         """The search region at ``voxel_mm`` (rounded to 0.1 mm), with camera-facing normals."""
@@ -215,10 +256,15 @@ class MaskFreePipeline(Pipeline):
         poses = []
         for k, idx in enumerate(candidate_segments(sv.points, lab, labels, explained, m.diameter, sc)):
             rng = np.random.default_rng(obj_id + 7919 * c.seed + 104729 * k)
-            hyps = pm.match(sv.points[idx], sv.normals[idx], sc.max_refs, rng)
-            hyps = [h for h in hyps if h[0].t[2] > self.cloud.min_depth_mm]
+            hyps = self._in_front(pm.match_arrays(sv.points[idx], sv.normals[idx], sc.max_refs, rng))
             poses += [p for p, _ in cluster_poses(hyps, m.diameter, max_clusters=sc.clusters, symmetries=syms)]
         return self.refine_and_score(observation, obj_id, scene, poses, "segment")
+
+    def _in_front(self, hyps):
+        """``match_arrays`` output without the poses nearer than the depth cloud's ``min_depth_mm``."""
+        R, t, v = hyps
+        keep = t[:, 2] > self.cloud.min_depth_mm
+        return R[keep], t[keep], v[keep]
 
     def scene(self, observation: Observation, max_height_mm: float | None = None) -> Scene:
         """The search region: the scene cloud (2 mm voxels) without the dominant plane (the table): points on the
@@ -311,14 +357,15 @@ class MaskFreePipeline(Pipeline):
         pm = self.ppf_model(obj_id)
         scene_v = scene.voxelised(c.ppf.model_voxel_frac_d * m.diameter)
         nrm, plane = scene.normals, scene.plane
-        hyps = pm.match(scene_v.points, scene_v.normals, c.refs, np.random.default_rng(obj_id + 7919 * c.seed))
-        hyps = [h for h in hyps if h[0].t[2] > self.cloud.min_depth_mm]
+        hyps = self._in_front(pm.match_arrays(scene_v.points, scene_v.normals, c.refs,
+                                              np.random.default_rng(obj_id + 7919 * c.seed)))
         syms = m.symmetries[:: max(1, len(m.symmetries) // 36)] if c.symmetric_clusters and m.symmetric else None
         clusters = cluster_poses(hyps, m.diameter, max_clusters=max(c.clusters, c.prescore), symmetries=syms)
         if c.prescore > c.clusters and c.prescore_top > 0:
             # the heaviest by votes plus the best of the next ones by the (pre-ICP) score
             rest = clusters[c.clusters :]
-            pre = [self.score(obj_id, q[0], observation, nrm, plane).score for q in rest]
+            pre = ([self.point_score(scene, obj_id, q[0]) for q in rest] if c.fast else
+                   [self.score(obj_id, q[0], observation, nrm, plane).score for q in rest])
             order = np.argsort(-np.asarray(pre), kind="stable")[: c.prescore_top]
             clusters = clusters[: c.clusters] + [rest[k] for k in order]
         else:
@@ -331,13 +378,83 @@ class MaskFreePipeline(Pipeline):
             cands.append((p, self.score(obj_id, p, observation, scene.normals, scene.plane), "ppf"))
         return cands
 
+    def seen(self, scene: Scene, obj_id: int, pose: Pose, occlusion_tau_mm: float = 0.0) -> np.ndarray:
+        """Indices of the model's ICP points (``point_set``) the camera sees at ``pose`` (``projective.visible``:
+        a z-buffer of the points at the point spacing; the self-occlusion tolerance of ``ModelStore.visible_points``)
+        and, with ``occlusion_tau_mm`` > 0, not hidden behind a nearer observed surface."""
+        from partpose.estimators.registration.projective import visible
+
+        md = self.models.get(obj_id)
+        K = scene.observation.camera.K
+        z = max(float(pose.t[2]), 100.0)
+        cell = max(1.5 * md.voxel_mm * K[0, 0] / z, 1.0)
+        vis = visible(md.point_set.points, md.point_set.normals, pose.R, pose.t, scene.depth64, K[0, 0], K[1, 1],
+                      K[0, 2], K[1, 2], cell, max(2 * md.voxel_mm, 0.02 * md.model.diameter), occlusion_tau_mm)
+        return np.flatnonzero(vis)
+
+    def point_score(self, scene: Scene, obj_id: int, pose: Pose) -> float:
+        """Render-free pre-score of ``pose``: fit^2 x coverage (``DepthScorer``'s, normals included, without
+        rendering) of the model's ICP points seen at it (the view table) against the observed depth, x the table
+        support plausibility."""
+        from partpose.estimators.registration.projective import point_score
+
+        md = self.models.get(obj_id)
+        idx = self.seen(scene, obj_id, pose)
+        if len(idx) == 0:
+            return 0.0
+        K = scene.observation.camera.K
+        c = self.config
+        inl, viol, _ = point_score(md.point_set.points[idx], md.point_set.normals[idx], pose.R, pose.t, scene.depth64,
+                                   scene.normals64, K[0, 0], K[1, 1], K[0, 2], K[1, 2], c.score.tau(md.model.diameter),
+                                   float(np.cos(np.radians(c.score.normal_deg))))
+        s = (inl / max(inl + viol, 1)) ** c.score.fit_power * inl / len(idx)
+        return s * self.support_plausibility(obj_id, pose, scene.plane) if scene.plane is not None else s
+
+    def refine_fast(self, observation: Observation, obj_id: int, scene: Scene, poses) -> list[tuple[Pose, float]]:
+        """Each pose refined by projective ICP (``projective.icp``: ``model.refine_rounds`` rounds of the
+        ``model.icp`` stages, the seen points from the view table at the start of each round) against the search
+        region's observed points within ``icp_radius_frac_d`` x d of its origin; occlusion-aware with
+        ``icp_occlusion``. Returns (pose, ``point_score``) for the poses that kept at least 6 pairs."""
+        from partpose.estimators.registration.projective import icp
+
+        c, mc = self.config, self.models.config
+        md = self.models.get(obj_id)
+        m, vox = md.model, md.voxel_mm
+        P, Nm = md.point_set.points, md.point_set.normals
+        X, Nx = scene.organised, scene.normals64
+        K = observation.camera.K
+        tau = c.score.tau(m.diameter)
+        dists = np.asarray(mc.icp.distances_factor, np.float64) * vox
+        iters = np.asarray(mc.icp.iterations, np.int64)
+        out = []
+        for p in poses:
+            R, t = p.R, p.t
+            win = np.minimum(np.ceil(dists * K[0, 0] / max(p.t[2], 100.0)), c.icp_window_px).astype(np.int64)
+            step = np.maximum(win // max(c.icp_window_samples, 1), 1).astype(np.int64)
+            for _ in range(mc.refine_rounds):
+                idx = self.seen(scene, obj_id, Pose(R, t), tau if c.icp_occlusion else 0.0)
+                if len(idx) < 6:
+                    break
+                R2, t2, n = icp(P[idx], Nm[idx], R, t, X, Nx, K[0, 0], K[1, 1], K[0, 2], K[1, 2], p.t,
+                                c.icp_radius_frac_d * m.diameter, 0.0, dists, iters, mc.icp.tukey_factor, win, step)
+                if n < 6:  # too few pairs: the pose as it was before this round
+                    break
+                R, t = R2, t2
+            q = Pose(R, t).orthonormalized()
+            out.append((q, self.point_score(scene, obj_id, q)))
+        return out
+
     def refine_and_score(self, observation: Observation, obj_id: int, scene: Scene, poses, tag: str
                          ) -> list[tuple[Pose, DepthScore, str]]:
         """Each pose ICP-refined (occlusion-aware with ``icp_occlusion``) against the search-region points within
-        ``icp_radius_frac_d`` x d of it (poses with fewer than 10 such points are skipped), then scored."""
+        ``icp_radius_frac_d`` x d of it (poses with fewer than 10 such points are skipped), then scored. ``fast``:
+        projective ICP (``refine_fast``), and only the ``rescore`` best by the point score are rendered and scored."""
         from scipy.spatial import cKDTree
 
         c = self.config
+        if c.fast:
+            done = sorted(self.refine_fast(observation, obj_id, scene, poses), key=lambda q: -q[1])[: c.rescore]
+            return [(p, self.score(obj_id, p, observation, scene.normals, scene.plane), tag) for p, _ in done]
         md = self.models.get(obj_id)
         m, vox = md.model, md.voxel_mm
         scene_icp = scene.voxelised(vox)

@@ -88,98 +88,96 @@ class PpfModel:
         self.keys = key[order]
         self.ref = i[order].astype(np.int32)
         self.alpha = alpha[order]
+        # dense key -> [start, end) of its pairs: O(1) look-ups in the compiled voting loop
+        n_keys = int(self.keys[-1]) + 1 if len(self.keys) else 1
+        self.table_start = np.searchsorted(self.keys, np.arange(n_keys + 1)).astype(np.int64)
 
     def match(self, scene_pts: np.ndarray, scene_nrm: np.ndarray, max_refs: int | None = None,
               rng: np.random.Generator | None = None) -> list[tuple[Pose, int]]:
         """Vote with every ``ref_step``-th scene point; one (cam_from_obj, votes) per reference, most votes first."""
-        from scipy.spatial import cKDTree
+        R, t, v = self.match_arrays(scene_pts, scene_nrm, max_refs, rng)
+        return [(Pose(R[k], t[k]), int(v[k])) for k in range(len(v))]
+
+    def match_arrays(self, scene_pts: np.ndarray, scene_nrm: np.ndarray, max_refs: int | None = None,
+                     rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``match`` as arrays: cam_from_obj rotations (K, 3, 3), translations (K, 3) mm and votes (K,), most votes
+        first (stable: reference order among equal votes); references with fewer than 3 votes are left out."""
+        from partpose.estimators.registration.ppf_kernels import vote
 
         c = self.config
-        S = np.asarray(scene_pts, np.float64)
-        N = np.asarray(scene_nrm, np.float64)
+        S = np.ascontiguousarray(scene_pts, np.float64)
+        N = np.ascontiguousarray(scene_nrm, np.float64)
+        empty = (np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, np.int64))
         if len(S) < 3:
-            return []
+            return empty
         refs = np.arange(0, len(S), max(1, c.ref_step))
         if max_refs is not None and len(refs) > max_refs:
             rng = rng or np.random.default_rng(0)
             refs = np.sort(rng.choice(refs, max_refs, replace=False))
-        tree = cKDTree(S)
+        radius = c.max_dist_frac_d * self.diameter
+        cell_of, order, cell_start, dims, lo, cell = _grid(S, radius)
         Rs, ts = _align_to_x(S[refs], N[refs])
-        M, A = len(self.points), c.alpha_bins
-        out = []
-        for c0 in range(0, len(refs), c.chunk):
-            rr = refs[c0 : c0 + c.chunk]
-            nb = tree.query_ball_point(S[rr], c.max_dist_frac_d * self.diameter)
-            li = np.concatenate([np.full(len(b), k) for k, b in enumerate(nb)]).astype(np.int64)
-            j = np.concatenate([np.asarray(b, np.int64) for b in nb])
-            s_idx = rr[li]
-            keep = j != s_idx
-            li, j, s_idx = li[keep], j[keep], s_idx[keep]
-            if len(j) == 0:
-                continue
-            key, _ = _features(S[s_idx], N[s_idx], S[j], N[j], self.d_step, c.angle_bins)
-            a_s = _alpha(Rs[c0 + li], ts[c0 + li], S[j])
-            lo = np.searchsorted(self.keys, key, "left")
-            hi = np.searchsorted(self.keys, key, "right")
-            cnt = hi - lo
-            tot = int(cnt.sum())
-            if tot == 0:
-                continue
-            rep = np.repeat(np.arange(len(key)), cnt)
-            idx = np.repeat(lo, cnt) + (np.arange(tot) - np.repeat(np.cumsum(cnt) - cnt, cnt))
-            a = self.alpha[idx] - a_s[rep]
-            ab = (np.mod(a, 2 * np.pi) / (2 * np.pi) * A).astype(np.int64) % A
-            acc = np.bincount((li[rep] * M + self.ref[idx]) * A + ab, minlength=len(rr) * M * A).reshape(len(rr), M * A)
-            best = acc.argmax(axis=1)
-            for k in range(len(rr)):
-                v = int(acc[k, best[k]])
-                if v < 3:
-                    continue
-                mi, abin = divmod(int(best[k]), A)
-                ang = (abin + 0.5) / A * 2 * np.pi
-                Rx = np.array([[1, 0, 0], [0, np.cos(ang), -np.sin(ang)], [0, np.sin(ang), np.cos(ang)]])
-                # cam_from_obj = T_s^-1 Rx T_m
-                Rsk, tsk = Rs[c0 + k], ts[c0 + k]
-                R = Rsk.T @ Rx @ self.R[mi]
-                t = Rsk.T @ (Rx @ self.t[mi] - tsk)
-                out.append((Pose(R, t), v))
-        out.sort(key=lambda q: -q[1])
-        return out
+        m_idx, a_bin, votes = vote(S, N, refs.astype(np.int64), Rs, ts, cell_of, order, cell_start, dims, lo, cell,
+                                   radius, self.d_step, c.angle_bins, self.table_start, self.ref.astype(np.int64),
+                                   self.alpha, len(self.points), c.alpha_bins, min(len(refs), 8))
+        ok = np.flatnonzero(votes >= 3)
+        if len(ok) == 0:
+            return empty
+        ok = ok[np.argsort(-votes[ok], kind="stable")]
+        ang = (a_bin[ok] + 0.5) / c.alpha_bins * 2 * np.pi
+        Rx = np.zeros((len(ok), 3, 3))
+        Rx[:, 0, 0] = 1.0
+        Rx[:, 1, 1], Rx[:, 1, 2] = np.cos(ang), -np.sin(ang)
+        Rx[:, 2, 1], Rx[:, 2, 2] = np.sin(ang), np.cos(ang)
+        # cam_from_obj = T_s^-1 Rx T_m
+        RsT = Rs[ok].transpose(0, 2, 1)
+        Rm, tm = self.R[m_idx[ok]], self.t[m_idx[ok]]
+        R = RsT @ Rx @ Rm
+        t = np.einsum("nij,nj->ni", RsT, np.einsum("nij,nj->ni", Rx, tm) - ts[ok])
+        return R, t, votes[ok]
 
 
-def cluster_poses(hyps: list[tuple[Pose, int]], diameter: float, t_frac_d: float = 0.1, r_deg: float = 20.0,
+def _grid(S: np.ndarray, radius: float, max_cells: int = 4_000_000):
+    """The points (P, 3) mm bucketed in a dense grid of cells at least ``radius`` wide (so a ball of that radius
+    lies in the 27 cells around its centre's): (cell of each point, points sorted by cell, cell starts (C + 1,),
+    dims (3,), lower corner (3,), cell size mm)."""
+    lo = S.min(axis=0) - 1e-6
+    ext = S.max(axis=0) - lo
+    cell = float(radius)
+    while np.prod(np.floor(ext / cell) + 1) > max_cells:
+        cell *= 1.5
+    dims = (np.floor(ext / cell) + 1).astype(np.int64)
+    ijk = np.minimum(((S - lo) / cell).astype(np.int64), dims - 1)
+    cell_of = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    order = np.argsort(cell_of, kind="stable").astype(np.int64)
+    cell_start = np.searchsorted(cell_of[order], np.arange(int(np.prod(dims)) + 1)).astype(np.int64)
+    return cell_of, order, cell_start, dims, lo, cell
+
+
+def cluster_poses(hyps, diameter: float, t_frac_d: float = 0.1, r_deg: float = 20.0,
                   max_clusters: int | None = None, symmetries=None) -> list[tuple[Pose, int]]:
     """Greedy pose clustering (Drost et al., as above): hypotheses (most votes first) join the first cluster whose
     seed is within ``t_frac_d * diameter`` and ``r_deg``; a cluster's weight is its members' summed votes. With
     ``symmetries`` (object-frame Poses ``S``, e.g. ``ObjectModel.symmetries``), a hypothesis also joins when it is
-    that close to ``seed @ S``: the votes of symmetric equivalents add up instead of splitting. Returns
-    (seed pose, weight), heaviest first."""
-    if not hyps:
+    that close to ``seed @ S``: the votes of symmetric equivalents add up instead of splitting. ``hyps``: a list of
+    (Pose, votes) or ``PpfModel.match_arrays``' (R, t, votes). Returns (seed pose, weight), heaviest first."""
+    from partpose.estimators.registration.ppf_kernels import cluster
+
+    if isinstance(hyps, tuple):
+        Rs, ts, v = (np.ascontiguousarray(a, np.float64) for a in hyps)
+    else:
+        if not hyps:
+            return []
+        Rs = np.array([p.R for p, _ in hyps], np.float64)
+        ts = np.array([p.t for p, _ in hyps], np.float64)
+        v = np.array([w for _, w in hyps], np.float64)
+    if len(v) == 0:
         return []
-    ts = np.array([p.t for p, _ in hyps])
-    Rs = np.array([p.R for p, _ in hyps])
-    v = np.array([w for _, w in hyps], np.float64)
-    cos_r = np.cos(np.radians(r_deg))
     syms = [Pose.identity()] if not symmetries else list(symmetries)
-    seeds: list[int] = []
-    weight: list[float] = []
-    assigned = np.full(len(hyps), -1)
-    for i in range(len(hyps)):
-        if assigned[i] >= 0:
-            continue
-        # everything not yet assigned that is close to hypothesis i (or a symmetric equivalent) joins its cluster
-        free = np.flatnonzero(assigned < 0)
-        near = np.zeros(len(free), bool)
-        for S in syms:
-            Ri, ti = Rs[i] @ S.R, ts[i] + Rs[i] @ S.t
-            dt = np.linalg.norm(ts[free] - ti, axis=1)
-            tr = np.einsum("nij,ij->n", Rs[free], Ri)  # trace(R_i^T R_j)
-            near |= (dt < t_frac_d * diameter) & ((tr - 1) / 2 > cos_r)
-        close = free[near]
-        assigned[close] = len(seeds)
-        seeds.append(i)
-        weight.append(float(v[close].sum()))
-    order = np.argsort(-np.asarray(weight), kind="stable")
+    sym_R = np.array([S.R for S in syms], np.float64)
+    sym_t = np.array([S.t for S in syms], np.float64).reshape(-1, 3)
+    seeds, weight = cluster(Rs, ts, v, sym_R, sym_t, float(t_frac_d * diameter), float(np.cos(np.radians(r_deg))))
+    order = np.argsort(-weight, kind="stable")
     if max_clusters is not None:
         order = order[:max_clusters]
-    return [(hyps[seeds[k]][0], int(weight[k])) for k in order]
+    return [(Pose(Rs[seeds[k]], ts[seeds[k]]), int(weight[k])) for k in order]
