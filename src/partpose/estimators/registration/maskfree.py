@@ -35,6 +35,7 @@ from partpose.estimators.registration.segments import (
     point_labels,
     segment_image,
 )
+from partpose.geometry.camera import project
 from partpose.geometry.pose import Pose
 
 
@@ -56,7 +57,8 @@ class MaskFreeConfig:
     support_float_frac_d: float = 0.15  # ... and this x d above the table plane (0: not checked; stacked parts: 0)
     support_floor: float = 0.1  # ... the factor never drops below this (a wrong plane does not zero every score)
     ppf: PpfConfig = PpfConfig(dist_step_frac_d=0.07, model_voxel_frac_d=0.07)  # point-pair-feature voting
-    scene_normal_radius_mm: float = 10.0  # scene normals for PPF from this neighbourhood
+    scene_normal_radius_mm: float = 10.0  # scene normals for PPF from this neighbourhood ...
+    organised_normals: bool = False  # ... or from the depth image's normal map (no 3-D neighbour search)
     refs: int = 1500  # scene reference points (random subset) voted with per object
     seed: int = 0  # seed of that random subset (with the obj_id)
     clusters: int = 16  # heaviest pose clusters refined by ICP and scored ...
@@ -74,6 +76,8 @@ class MaskFreeConfig:
     # (``projective.py``); only the ``rescore`` best refined hypotheses of each search get the rendered score.
     # False: Open3D ICP with a ray-cast visibility render per round, and every hypothesis rendered and scored
     rescore: int = 10
+    polish: int = 3  # ... the best this many of them refined again by Open3D's ICP before the rendered score
+    icp_points: int = 400  # projective ICP: at most this many of the seen model points (evenly thinned)
     icp_window_px: int = 12  # projective ICP: correspondence search window cap (px), searched ...
     icp_window_samples: int = 4  # ... at this many steps either side of the projected point
 
@@ -83,8 +87,10 @@ class Scene:
     ``(n, d)`` (unit normal towards the camera side, ``n . p + d`` = height above it, mm) or None, and lazily the
     scene cloud with normals, its voxel versions and the observed normal map (H, W, 3)."""
 
-    def __init__(self, observation: Observation, points: np.ndarray, plane, normal_radius_mm: float):
+    def __init__(self, observation: Observation, points: np.ndarray, plane, normal_radius_mm: float,
+                 organised_normals: bool = False):
         self.observation = observation
+        self.organised_normals = organised_normals
         self.points = points
         self.plane = plane
         self.normal_radius_mm = normal_radius_mm
@@ -139,9 +145,20 @@ class Scene:
 
         key = round(float(voxel_mm), 1)
         if self._pcd is None:
-            self._pcd = cloud(self.points)
-            self._pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(self.normal_radius_mm, 30))
-            self._pcd.orient_normals_towards_camera_location(np.zeros(3))
+            if self.organised_normals:
+                # the normal map's normal at each point's pixel (box-filtered depth, ~ the same neighbourhood at
+                # 1 m as the 10 mm radius fit, without a 3-D neighbour search); points without one are left out
+                cam = self.observation.camera
+                uv = np.round(project(self.points, cam.K)).astype(np.int64)
+                u = np.clip(uv[:, 0], 0, cam.width - 1)
+                v = np.clip(uv[:, 1], 0, cam.height - 1)
+                nrm = self.normals[v, u].astype(np.float64)
+                ok = np.abs(nrm).sum(axis=1) > 0
+                self._pcd = cloud(self.points[ok], nrm[ok])
+            else:
+                self._pcd = cloud(self.points)
+                self._pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(self.normal_radius_mm, 30))
+                self._pcd.orient_normals_towards_camera_location(np.zeros(3))
         if key not in self._voxels:
             ds = self._pcd.voxel_down_sample(key)
             ds.normalize_normals()
@@ -271,18 +288,16 @@ class MaskFreePipeline(Pipeline):
         camera side of it only and, with ``max_height_mm``, at most that far above it and over the plane's
         footprint (within ``plane_margin_mm`` of a plane point) -- parts rest on the table; walls and clutter
         beyond it are not searched. Without a plane (fewer than ``plane_min_fraction`` inliers): every point."""
-        import open3d as o3d
         from scipy.spatial import cKDTree
 
         c = self.config
         depth = observation.require_depth("mask-free registration")
         pcd = depth_to_cloud(depth, observation.camera, None, self.cloud, normals=False).voxel_down_sample(2.0)
         pts = np.asarray(pcd.points)
-        o3d.utility.random.seed(0)  # deterministic plane
-        plane, inl = pcd.segment_plane(c.plane_distance_mm, 3, 500)
+        plane, inl = _dominant_plane(pts, c.plane_distance_mm)
         found = None
         if len(inl) >= c.plane_min_fraction * len(pts):
-            n, d = np.asarray(plane[:3]), float(plane[3])
+            n, d = plane
             if d < 0:  # signed distance positive on the camera side (camera at origin: n.0 + d = d)
                 n, d = -n, -d
             found = (n, d)
@@ -296,7 +311,7 @@ class MaskFreePipeline(Pipeline):
                 sel = np.flatnonzero(keep)
                 keep[sel[~np.isfinite(near)]] = False
             pts = pts[keep]
-        return Scene(observation, pts, found, c.scene_normal_radius_mm)
+        return Scene(observation, pts, found, c.scene_normal_radius_mm, c.organised_normals)
 
     def ppf_model(self, obj_id: int) -> PpfModel:
         """The PPF table of ``obj_id``: its surface samples at ``ppf.model_voxel_frac_d`` x d."""
@@ -435,6 +450,7 @@ class MaskFreePipeline(Pipeline):
                 idx = self.seen(scene, obj_id, Pose(R, t), tau if c.icp_occlusion else 0.0)
                 if len(idx) < 6:
                     break
+                idx = idx[:: -(-len(idx) // c.icp_points)]  # evenly thinned to at most icp_points
                 R2, t2, n = icp(P[idx], Nm[idx], R, t, X, Nx, K[0, 0], K[1, 1], K[0, 2], K[1, 2], p.t,
                                 c.icp_radius_frac_d * m.diameter, 0.0, dists, iters, mc.icp.tukey_factor, win, step)
                 if n < 6:  # too few pairs: the pose as it was before this round
@@ -448,26 +464,55 @@ class MaskFreePipeline(Pipeline):
                          ) -> list[tuple[Pose, DepthScore, str]]:
         """Each pose ICP-refined (occlusion-aware with ``icp_occlusion``) against the search-region points within
         ``icp_radius_frac_d`` x d of it (poses with fewer than 10 such points are skipped), then scored. ``fast``:
-        projective ICP (``refine_fast``), and only the ``rescore`` best by the point score are rendered and scored."""
+        projective ICP (``refine_fast``); the ``rescore`` best by the point score go on, the ``polish`` best of them
+        refined again by Open3D's ICP (``refine_points``), and only those are rendered and scored."""
+        c = self.config
+        if not c.fast:
+            return [(p, self.score(obj_id, p, observation, scene.normals, scene.plane), tag)
+                    for p in self.refine_points(observation, obj_id, scene, poses)]
+        done = [p for p, _ in sorted(self.refine_fast(observation, obj_id, scene, poses), key=lambda q: -q[1])]
+        done = done[: c.rescore]
+        done = self.refine_points(observation, obj_id, scene, done[: c.polish], keep=True) + done[c.polish :]
+        return [(p, self.score(obj_id, p, observation, scene.normals, scene.plane), tag) for p in done]
+
+    def refine_points(self, observation: Observation, obj_id: int, scene: Scene, poses, keep: bool = False
+                      ) -> list[Pose]:
+        """Each pose refined by ``ModelStore.refine`` (Open3D point-to-plane ICP, a visibility render per round)
+        against the search region's voxelised points within ``icp_radius_frac_d`` x d of it; poses with fewer than
+        10 such points are left out (``keep``: returned as they are)."""
         from scipy.spatial import cKDTree
 
         c = self.config
-        if c.fast:
-            done = sorted(self.refine_fast(observation, obj_id, scene, poses), key=lambda q: -q[1])[: c.rescore]
-            return [(p, self.score(obj_id, p, observation, scene.normals, scene.plane), tag) for p, _ in done]
         md = self.models.get(obj_id)
         m, vox = md.model, md.voxel_mm
         scene_icp = scene.voxelised(vox)
         if not poses or len(scene_icp.points) < 10:
-            return []
+            return list(poses) if keep else []
         tree = cKDTree(scene_icp.points)
         occ = observation.depth if c.icp_occlusion else None
         tau = c.score.tau(m.diameter)
-        cands = []
+        out = []
         for p in poses:
             idx = tree.query_ball_point(p.t, c.icp_radius_frac_d * m.diameter)
             if len(idx) < 10:
+                if keep:
+                    out.append(p)
                 continue
-            p = self.models.refine(obj_id, p, subset(scene_icp, idx), observation.camera, vox, None, occ, tau)
-            cands.append((p, self.score(obj_id, p, observation, scene.normals, scene.plane), tag))
-        return cands
+            out.append(self.models.refine(obj_id, p, subset(scene_icp, idx), observation.camera, vox, None, occ, tau))
+        return out
+
+
+def _dominant_plane(pts: np.ndarray, dist_mm: float) -> tuple[tuple[np.ndarray, float], np.ndarray]:
+    """The dominant plane of ``pts`` (N, 3) mm: Open3D's seeded RANSAC (500 iterations) over every point. Returns
+    ((n, d) with n . p + d = 0, the inlier indices). Kept on the whole cloud although it takes ~1 s: planes from a
+    sample (numpy RANSAC, 0.07-0.7 s) moved the search region by a few mm and lost or mis-posed the LM-O glue (a
+    thin part whose base the 8 mm plane margin cuts), measured over 3 seeds."""
+    import open3d as o3d
+
+    from partpose.estimators.registration.points import cloud
+
+    if len(pts) < 3:
+        return (np.array([0.0, 0.0, 1.0]), 0.0), np.zeros(0, np.int64)
+    o3d.utility.random.seed(0)  # deterministic plane
+    plane, inl = cloud(pts).segment_plane(dist_mm, 3, 500)
+    return (np.asarray(plane[:3], np.float64), float(plane[3])), np.asarray(inl, np.int64)

@@ -94,8 +94,13 @@ def _vote_range(S, N, refs, Rs, ts, order, cell_start, dims, lo, cell_mm, radius
                         u2 = Rs[k, 2, 0] * S[j, 0] + Rs[k, 2, 1] * S[j, 1] + Rs[k, 2, 2] * S[j, 2] + ts[k, 2]
                         a_s = np.arctan2(-u2, u1)
                         for b in range(b0, b1):
-                            a = (m_alpha[b] - a_s) % two_pi
-                            ab = int(a / two_pi * alpha_bins) % alpha_bins
+                            # (m_alpha - a_s) mod 2 pi: both angles lie in [-pi, pi], so one wrap (no fmod)
+                            a = m_alpha[b] - a_s
+                            if a < 0.0:
+                                a += two_pi
+                            ab = int(a / two_pi * alpha_bins)
+                            if ab >= alpha_bins:
+                                ab -= alpha_bins
                             i = m_ref[b] * alpha_bins + ab
                             acc[i] += 1
                             if acc[i] > vmax:
