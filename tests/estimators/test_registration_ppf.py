@@ -162,18 +162,27 @@ def test_maskfree_refines_the_heaviest_clusters_plus_the_best_prescored(part_est
     rng = np.random.default_rng(11)
     sc = make_scene([part], rng, n_objects=1, distance_mm=600, spread_mm=40, noise=NoiseConfig(sigma_mm=1.0))
     frame = Observation(None, sc.camera, sc.depth)
-    for top, expected in ((0, 6), (3, 9)):
-        mf = replace(est.config.maskfree, clusters=6, prescore=20, prescore_top=top)
-        e = RegistrationEstimator(est.catalog, replace(est.config, maskfree=mf))
-        calls: list = []
+    for fast in (False, True):
+        for top, expected in ((0, 6), (3, 9)):
+            mf = replace(est.config.maskfree, clusters=6, prescore=20, prescore_top=top, fast=fast)
+            e = RegistrationEstimator(est.catalog, replace(est.config, maskfree=mf))
+            calls: list = []
+            if fast:  # every hypothesis goes through the projective ICP
+                def counting(obs, oid, scene, poses, _orig=e.maskfree.refine_fast, _calls=calls):
+                    _calls.extend(poses)
+                    return _orig(obs, oid, scene, poses)
 
-        def counting(*a, _orig=e.models.refine, _calls=calls, **k):
-            _calls.append(1)
-            return _orig(*a, **k)
+                monkeypatch.setattr(e.maskfree, "refine_fast", counting)
+            else:
+                def counting(*a, _orig=e.models.refine, _calls=calls, **k):
+                    _calls.append(1)
+                    return _orig(*a, **k)
 
-        monkeypatch.setattr(e.models, "refine", counting)
-        e.maskfree.candidates(frame, 1, e.maskfree.scene(frame, 200.0))
-        assert len(calls) == expected
+                monkeypatch.setattr(e.models, "refine", counting)
+            cands = e.maskfree.candidates(frame, 1, e.maskfree.scene(frame, 200.0))
+            assert len(calls) == expected
+            # fast: only the rescored best (rendered) come back; the Open3D path scores every hypothesis
+            assert len(cands) == (min(expected, mf.rescore) if fast else expected)
 
 
 def test_a_catalog_subset_restricts_the_search_and_keeps_the_caches(part_est):

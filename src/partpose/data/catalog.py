@@ -129,34 +129,80 @@ class ObjectModel:
         """A copy with at most ``target_faces`` triangles (quadric decimation, Open3D), for collision/registration."""
         if len(self.faces) <= target_faces:
             return self
+        import hashlib
+
         import open3d as o3d
 
+        from partpose.data.cache import cache_paths, load_npz, save_npz
+
+        # cached (quadric decimation of an LM-O mesh takes 0.2 s), keyed by the mesh itself and the target
+        h = hashlib.sha1(np.ascontiguousarray(self.vertices, np.float32).tobytes())
+        h.update(np.ascontiguousarray(self.faces, np.int32).tobytes() + f"|{int(target_faces)}".encode())
+        paths = cache_paths(self.path, "meshes", f"obj_{int(self.obj_id):06d}.decimated-{h.hexdigest()[:16]}.npz")
+        z = load_npz(paths, ("vertices", "faces", "normals"))
+        if z is not None:
+            return ObjectModel(self.obj_id, z["vertices"], z["faces"], z["normals"], None, info=dict(self.info),
+                               path=self.path)
         m = o3d.geometry.TriangleMesh(
             o3d.utility.Vector3dVector(self.vertices.astype(np.float64)),
             o3d.utility.Vector3iVector(self.faces.astype(np.int32)),
         )
         m = m.simplify_quadric_decimation(int(target_faces))
         m.compute_vertex_normals()
-        return ObjectModel(
-            self.obj_id,
-            np.asarray(m.vertices, dtype=np.float32),
-            np.asarray(m.triangles, dtype=np.int32),
-            np.asarray(m.vertex_normals, dtype=np.float32),
-            None,
-            info=dict(self.info),
-            path=self.path,
-        )
+        arrays = dict(vertices=np.asarray(m.vertices, dtype=np.float32), faces=np.asarray(m.triangles, dtype=np.int32),
+                      normals=np.asarray(m.vertex_normals, dtype=np.float32))
+        save_npz(paths, **arrays)
+        return ObjectModel(self.obj_id, arrays["vertices"], arrays["faces"], arrays["normals"], None,
+                           info=dict(self.info), path=self.path)
 
 
-def load_mesh(path, obj_id: int = 0, units: str = "mm", info: dict | None = None) -> ObjectModel:
-    """Load a PLY/OBJ/STL mesh with trimesh; convert to mm; keep vertex colours or a texture when present."""
-    import trimesh
+MESH_CACHE_VERSION = 1
+_MESH_KEYS = ("vertices", "faces", "normals", "hull_diameter")
+
+
+def load_mesh(path, obj_id: int = 0, units: str = "mm", info: dict | None = None, cache: bool = True) -> ObjectModel:
+    """Load a PLY/OBJ/STL mesh with trimesh; convert to mm; keep vertex colours or a texture when present.
+
+    ``cache``: the parsed arrays are kept in an .npz keyed by the file's content hash and ``units``
+    (``data/cache.py``: beside the model or in the user cache), so a later load reads arrays instead of parsing
+    the file and computing its hull diameter again (2-3 s for the 8 LM-O meshes); a changed model file has a new
+    key, a damaged cache file is rebuilt."""
+    import hashlib
+
+    from partpose.data.cache import cache_paths, load_npz, save_npz
 
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: model file not found")
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(f"{path}: unsupported mesh format {path.suffix!r} (use one of {', '.join(MESH_SUFFIXES)})")
+    paths = []
+    if cache:
+        key = hashlib.sha1(path.read_bytes() + f"|{units}|{MESH_CACHE_VERSION}".encode()).hexdigest()[:16]
+        paths = cache_paths(path, "meshes", f"{path.stem}.mesh-{key}.npz")
+        z = load_npz(paths, _MESH_KEYS)
+        if z is not None:
+            return _model_from_arrays(z, obj_id, info, path)
+    model, hull_mm = _parse_mesh(path, obj_id, units, info)
+    if cache:
+        arrays = dict(vertices=model.vertices, faces=model.faces, normals=model.normals, hull_diameter=np.float64(hull_mm))
+        arrays.update({k: getattr(model, k) for k in ("colors", "uv", "texture") if getattr(model, k) is not None})
+        save_npz(paths, **arrays)
+    return model
+
+
+def _model_from_arrays(z: dict, obj_id: int, info: dict | None, path: Path) -> ObjectModel:
+    model_info = compute_model_info(z["vertices"], float(z["hull_diameter"]))
+    if info:
+        model_info.update({k: info[k] for k in info if k.startswith("symmetries") or k == "diameter"})
+    return ObjectModel(int(obj_id), z["vertices"], z["faces"], z["normals"], z.get("colors"), z.get("uv"),
+                       z.get("texture"), info=model_info, path=path)
+
+
+def _parse_mesh(path: Path, obj_id: int, units: str, info: dict | None) -> tuple[ObjectModel, float]:
+    """``load_mesh`` without the cache: parse the file with trimesh. Returns the model and its hull diameter (mm)."""
+    import trimesh
+
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -185,6 +231,7 @@ def load_mesh(path, obj_id: int = 0, units: str = "mm", info: dict | None = None
             texture = np.asarray(img.convert("RGB"), dtype=np.uint8)
     normals = np.asarray(trimesh.Trimesh(v, mesh.faces, process=False).vertex_normals, dtype=np.float32)
     model_info = compute_model_info(v, diam * (1000.0 if units == "m" else 1.0))  # the hull diameter once
+    hull_mm = model_info["diameter"]  # before models_info.json's published one replaces it
     if info:
         # keep symmetries (and the published diameter) from models_info.json
         model_info.update({k: info[k] for k in info if k.startswith("symmetries") or k == "diameter"})
@@ -198,7 +245,7 @@ def load_mesh(path, obj_id: int = 0, units: str = "mm", info: dict | None = None
         texture=texture,
         info=model_info,
         path=path,
-    )
+    ), hull_mm
 
 
 _ID_RE = re.compile(r"(\d+)")

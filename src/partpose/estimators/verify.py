@@ -173,6 +173,15 @@ class PoseVerifier:
                 self._colours[key] = col.reshape(vm.surface_pts.shape).astype(np.float32)
         return self._colours[key]
 
+    def view_colours(self, model, vm) -> _ViewColours | None:
+        """``surface_colours`` computed per view on first use (``[v]`` -> (M, 3)): a pose needs one view's 200
+        points, not the 400,000 of all views (2 s per cold start for the 8 LM-O parts). None without vertex
+        colours."""
+        key = ("lazy", int(model.obj_id), id(model))
+        if key not in self._colours:
+            self._colours[key] = None if model.colors is None else _ViewColours(model, vm)
+        return self._colours[key]
+
     def terms(self, observation: Observation, vm, pose, grad=None, colours=None, grey=None) -> tuple[dict, str | None]:
         """The verification terms of one pose, or a reason why it cannot be right. ``colours``: the model's
         ``surface_colours`` (the colour term, the shading's albedo); ``grey``: ``shading.blurred_grey`` of the
@@ -294,7 +303,7 @@ class PoseVerifier:
                 out.dropped.append(PoseHypothesis(oid, pose, score, self.name, {**ex, "reason": "not in the catalog"}))
                 continue
             vm = self.views.get(catalog[oid])
-            terms, reason = self.terms(observation, vm, pose, grad, self.surface_colours(catalog[oid], vm), grey)
+            terms, reason = self.terms(observation, vm, pose, grad, self.view_colours(catalog[oid], vm), grey)
             if reason is not None:
                 out.dropped.append(PoseHypothesis(oid, pose, 0.0, self.name, {**ex, "reason": reason}))
                 continue
@@ -316,3 +325,24 @@ class PoseVerifier:
             out.append(oid, pose, conf, {**extras, "confident": bool(conf >= self.threshold)})
         out.timings["verify"] = out.timings.get("verify", 0.0) + time.perf_counter() - t0
         return out
+
+
+class _ViewColours:
+    """``PoseVerifier.surface_colours`` of one model, view by view: ``[v]`` -> (M, 3) float32 0..255 colours of
+    the nearest CAD vertex of each of view ``v``'s surface points (the same values as the full array)."""
+
+    def __init__(self, model, vm):
+        from scipy.spatial import cKDTree
+
+        self._tree = cKDTree(np.asarray(model.vertices, np.float64))
+        col = np.asarray(model.colors, np.float64)[:, :3]
+        self._col = col * 255.0 if col.max() <= 1.0 else col
+        self._pts = vm.surface_pts
+        self._views: dict[int, np.ndarray] = {}
+
+    def __getitem__(self, v) -> np.ndarray:
+        v = int(v)
+        if v not in self._views:
+            _, idx = self._tree.query(self._pts[v].astype(np.float64))
+            self._views[v] = self._col[idx].astype(np.float32)
+        return self._views[v]

@@ -126,7 +126,7 @@ class MaskedPipeline(Pipeline):
         t0 = time.perf_counter()
         c = self.config
         depth, camera = observation.require_depth("masked registration"), observation.camera
-        md = self.models.get(obj_id)
+        md = self.models.with_features(obj_id)
         m, vox = md.model, md.voxel_mm
         mask = check_mask(mask, depth, name=f"mask of object {obj_id}")
         pcd = depth_to_cloud(depth, camera, mask, replace(self.cloud, normal_radius_mm=2.5 * vox), normals=False)

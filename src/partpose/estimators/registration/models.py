@@ -65,8 +65,22 @@ class ModelStore:
             self.renderer.add_model(m, obj_id)
             vox = self.voxel(m.diameter)
             pts, nrm = m.sample_surface(self.config.surface_points, seed=0)
-            self._data[obj_id] = ModelData(m, vox, make_point_set(pts, nrm, FeatureConfig(vox)), pts, nrm)
+            # FPFH features only when a masked registration asks (``with_features``): the mask-free search never does
+            ps = make_point_set(pts, nrm, FeatureConfig(vox), fpfh=False)
+            self._data[obj_id] = ModelData(m, vox, ps, pts, nrm)
         return self._data[obj_id]
+
+    def with_features(self, obj_id: int) -> ModelData:
+        """``get`` with the point set's FPFH features computed (once)."""
+        import open3d as o3d
+
+        md = self.get(obj_id)
+        if md.point_set.fpfh is None and len(md.point_set):
+            fc = FeatureConfig(md.voxel_mm)
+            md.point_set.fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+                md.point_set.pcd, o3d.geometry.KDTreeSearchParamHybrid(fc.voxel_mm * fc.fpfh_radius_factor,
+                                                                       fc.fpfh_max_nn))
+        return md
 
     def visible_points(self, obj_id: int, pose: Pose, camera: Camera, voxel: float, depth: np.ndarray | None = None,
                        tau_mm: float = 0.0) -> PointSet | None:

@@ -9,8 +9,12 @@ reference, alpha bin) order, as ``argmax`` took it. ``cache=True``: compiled onc
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numba import njit, prange
+
+# OpenMP (libgomp, installed by scripts/setup.sh) before TBB: the TBB on PyPI is too old for numba and warns
+numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
 
 @njit(cache=True, nogil=True)
