@@ -83,7 +83,7 @@ def main() -> int:
         scenes = synthetic_scenes(r)
         what = "synthetic, 8 spheres, 40960 faces"
     r.render_depth(*scenes[0])  # creates the GL context
-    print(f"GL renderer: {r._ctx.info['GL_RENDERER']}; scene: {what}; 640x480; {a.frames} frames each")
+    print(f"GL renderer: {r.gl_info()['GL_RENDERER']}; scene: {what}; 640x480; {a.frames} frames each")
     tests = {
         "rgb+depth+masks (visib+amodal)": lambda i, c: r.render(i, c, rgb=True, depth=True, masks=True),
         "rgb+depth+inst (no amodal)": lambda i, c: r.render(i, c, rgb=True, depth=True, masks=False),

@@ -8,12 +8,14 @@ from partpose.errors import InputError
 from partpose.geometry.camera import Camera, project
 from partpose.geometry.pose import Pose
 from partpose.geometry.rotations import axis_angle_to_rotmat
+from partpose.render.lighting import Lighting
 
 cv2 = pytest.importorskip("cv2")
 pytest.importorskip("moderngl")
 
 W, H = 320, 240
 CAM = Camera(np.array([[300.0, 0, 161.3], [0, 305.0, 118.7], [0, 0, 1]]), W, H)
+SMALL_CAM = Camera(np.array([[150.0, 0, 63.5], [0, 150.0, 47.5], [0, 0, 1]]), 128, 96)
 
 
 def quad_model(half=100.0, obj_id=1, color=None):
@@ -206,20 +208,17 @@ def test_lmo_round_trip(renderer, lmo_root, lmo_catalog):
         assert np.median(dist) < 0.5 and np.percentile(dist, 99) < 1.0, (np.median(dist), dist.max())
 
 
-@pytest.mark.xfail(strict=True, reason="known bug: Renderer._context() does not make its context current again "
-                   "after another Renderer drew; re-entering it (ctx.__enter__()) fixes this case but broke "
-                   "test_lmo_round_trip's amodal counts when run after the other tests -- open, see docs/ARCHITECTURE.md")
 def test_two_renderers_interleaved_render_what_each_is_asked(renderer):
     """EGL keeps one current context per thread: a second Renderer drawing (a viewpoint-model build, say) must not
-    redirect the first one's later draws (mask coverage went 0.016 -> 0.40 before the fix)."""
+    redirect the first one's later draws (mask coverage went 0.016 -> 0.40 before each call made its own context
+    current)."""
     from partpose.render import Renderer
 
     pose = Pose(axis_angle_to_rotmat([0.2, -0.3, 0.1]), np.array([5.0, -3.0, 900.0]))
     before = renderer.render([("quad", pose)], CAM)
     other = Renderer(128, 96)
     other.add_model(quad_model(60.0, 3, (30, 30, 200)), key="other")
-    small_cam = Camera(np.array([[150.0, 0, 63.5], [0, 150.0, 47.5], [0, 0, 1]]), 128, 96)
-    o = other.render([("other", Pose(np.eye(3), np.array([0.0, 0.0, 300.0])))], small_cam)
+    o = other.render([("other", Pose(np.eye(3), np.array([0.0, 0.0, 300.0])))], SMALL_CAM)
     assert (o.inst >= 0).mean() > 0.2  # the other renderer drew something large
     after = renderer.render([("quad", pose)], CAM)
     assert 0.05 < (before.inst >= 0).mean() < 0.9
@@ -227,3 +226,116 @@ def test_two_renderers_interleaved_render_what_each_is_asked(renderer):
     np.testing.assert_allclose(after.depth, before.depth)
     other.release()
     np.testing.assert_array_equal(renderer.render([("quad", pose)], CAM).inst, before.inst)  # and after its release
+
+
+def test_model_added_after_another_renderer_goes_to_its_own_context(renderer):
+    """The cause of the amodal-count change of the first fix (which only re-entered the context in render): a
+    model added to a renderer that already has a context is uploaded at once, and that upload must go to the
+    renderer's own context, not to whichever one another renderer left current (or released while current)."""
+    from partpose.render import Renderer
+
+    pose = Pose(axis_angle_to_rotmat([0.5, 0.2, 0.0]), np.array([10.0, 5.0, 700.0]))
+    renderer.render([("quad", pose)], CAM)  # the fixture has its context
+    other = Renderer(W, H)
+    other.add_model(quad_model(100.0, 4, (30, 30, 200)), key="q4")
+    other.render([("q4", pose)], CAM)
+    other.release()
+    renderer.add_model(quad_model(70.0, 5, (200, 200, 30)), key="late")
+    got = renderer.render([("late", pose), ("quad", Pose(np.eye(3), [0.0, 0.0, 900.0]))], CAM)
+    fresh = Renderer(W, H)
+    fresh.add_model(quad_model(70.0, 5, (200, 200, 30)), key="late")
+    fresh.add_model(quad_model(100.0, 1, (200, 30, 30)), key="quad")
+    ref = fresh.render([("late", pose), ("quad", Pose(np.eye(3), [0.0, 0.0, 900.0]))], CAM)
+    fresh.release()
+    np.testing.assert_array_equal(got.inst, ref.inst)
+    np.testing.assert_array_equal(got.rgb, ref.rgb)
+    np.testing.assert_array_equal(got.depth, ref.depth)
+    for a, b in zip(got.masks_amodal, ref.masks_amodal):
+        np.testing.assert_array_equal(a, b)
+
+
+def _scene(k: int):
+    """Thread ``k``'s scene: its own models, poses and camera (so a draw into the wrong context shows)."""
+    cam = CAM if k == 0 else SMALL_CAM
+    poses = [Pose(axis_angle_to_rotmat([0.15 * (j + 1), -0.2 * k, 0.1 * j]),
+                  np.array([6.0 * j - 9.0, 4.0 * j - 3.0 * k, 600.0 + 120 * j])) for j in range(4)]
+    models = [quad_model(100.0 - 30 * k, 10 + k, (200, 30 + 100 * k, 30)),
+              quad_model(35.0 + 10 * k, 20 + k, (30, 200, 30))]
+    inst = [(j % 2, poses[j]) for j in range(4)]
+    return models, inst, cam
+
+
+def _render_all(r, k: int, n: int, barrier=None):
+    models, inst, cam = _scene(k)
+    for j, m in enumerate(models):
+        r.add_model(m, key=j)
+    outs = []
+    for step in range(n):
+        if barrier is not None:
+            barrier.wait()  # both threads draw in lock-step, so their GL calls interleave
+        lights = Lighting(ambient=0.2 + 0.1 * step, color_jitter=0.2, seed=step)
+        outs.append(r.render([inst[step % 4], inst[(step + 1) % 4]], cam, lights=lights))
+        outs.append(r.render_depth([inst[(step + 2) % 4]], cam))
+    return outs
+
+
+def test_two_threads_one_renderer_each_equal_single_renderer_renders():
+    import threading
+
+    from partpose.render import Renderer
+
+    n = 6
+    refs = []
+    for k in range(2):  # references: one renderer at a time, main thread
+        r = Renderer(W, H)
+        refs.append(_render_all(r, k, n))
+        r.release()
+    results, errors = [None, None], []
+    barrier = threading.Barrier(2, timeout=60)
+
+    def work(k):
+        try:
+            r = Renderer(W, H)
+            results[k] = _render_all(r, k, n, barrier)
+            r.release()
+        except Exception as e:  # noqa: BLE001 - reported below, in the test's thread
+            errors.append(e)
+            barrier.abort()
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors, errors
+    for k in range(2):
+        assert len(results[k]) == len(refs[k]) == 2 * n
+        for got, ref in zip(results[k], refs[k]):
+            if isinstance(ref, np.ndarray):  # render_depth
+                assert (ref > 0).sum() > 100  # something was drawn
+                np.testing.assert_array_equal(got, ref)
+                continue
+            assert (ref.inst >= 0).sum() > 100
+            np.testing.assert_array_equal(got.inst, ref.inst)
+            np.testing.assert_array_equal(got.rgb, ref.rgb)
+            np.testing.assert_array_equal(got.depth, ref.depth)
+            for a, b in zip(got.masks_amodal, ref.masks_amodal):
+                np.testing.assert_array_equal(a, b)
+
+
+def test_renderer_moves_between_threads(renderer):
+    """A renderer leaves no context current between calls, so it may be used by another thread afterwards
+    (one thread at a time), e.g. warmed up in one executor thread and used in another."""
+    import threading
+
+    pose = Pose(axis_angle_to_rotmat([0.1, 0.4, 0.0]), np.array([0.0, 0.0, 650.0]))
+    here = renderer.render([("quad", pose), ("small", Pose(np.eye(3), [0.0, 0.0, 500.0]))], CAM)
+    there = {}
+    t = threading.Thread(target=lambda: there.update(out=renderer.render(
+        [("quad", pose), ("small", Pose(np.eye(3), [0.0, 0.0, 500.0]))], CAM)))
+    t.start()
+    t.join(60)
+    np.testing.assert_array_equal(there["out"].inst, here.inst)
+    np.testing.assert_array_equal(there["out"].rgb, here.rgb)
+    again = renderer.render([("quad", pose), ("small", Pose(np.eye(3), [0.0, 0.0, 500.0]))], CAM)
+    np.testing.assert_array_equal(again.inst, here.inst)

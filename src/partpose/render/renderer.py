@@ -13,8 +13,9 @@ Conventions
 * RGB background is black unless ``background`` (H, W, 3) uint8 is given; it is composited where ``inst == -1``.
   Callers doing their own compositing can use ``inst >= 0`` as a hard alpha mask.
 
-One GL context per ``Renderer`` and per process, created lazily on the first ``render``; models added before
-that are uploaded then (once). A ``Renderer`` pickles without its GL state (meshes are re-uploaded in the
+One GL context per ``Renderer`` and per process, created lazily on the first ``render`` and current only while a
+call of that renderer touches GL (:mod:`partpose.render.context`: two renderers in one thread each draw into
+their own context); models added before that are uploaded then (once). A ``Renderer`` pickles without its GL state (meshes are re-uploaded in the
 receiving process, e.g. ``spawn`` pools), and one that has not rendered yet may be inherited through ``fork``.
 Forking after the parent rendered is refused with an InputError: Mesa EGL hangs in a child forked from a
 process that already holds any EGL context, so with ``fork`` pools create no context in the parent (or use
@@ -23,7 +24,9 @@ process that already holds any EGL context, so with ``fork`` pools create no con
 
 from __future__ import annotations
 
-import os
+import copy
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +34,7 @@ import numpy as np
 from partpose.errors import InputError
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
+from partpose.render.context import GLContext
 from partpose.render.lighting import MAX_LIGHTS, Lighting
 
 _VS_FULL = """
@@ -240,7 +244,8 @@ class Renderer:
     """Offscreen renderer. ``Renderer(width, height)`` creates no GL state until the first ``render``.
 
     The image size follows the camera of each call (framebuffers are re-created when it changes), so
-    ``width``/``height`` are only the initial size. Not thread-safe; use one Renderer per process/thread.
+    ``width``/``height`` are only the initial size. Not thread-safe; use one Renderer per process/thread (any
+    number of Renderers may share a thread).
     """
 
     def __init__(self, width: int = 640, height: int = 480, near: float | None = None, far: float | None = None):
@@ -249,36 +254,40 @@ class Renderer:
         self.width, self.height = int(width), int(height)
         self.near, self.far = near, far
         self._meshes: dict = {}
-        self._ctx = None
-        self._pid = None
+        self._gl = GLContext()
+        self._ctx = None  # the moderngl context once programs are compiled in it (current only inside _current)
 
     # ---- context / resources -------------------------------------------------------------------
     def __getstate__(self):
         d = dict(self.__dict__)
+        d["_gl"] = GLContext()
         d["_ctx"] = None
-        d["_pid"] = None
-        d["_meshes"] = {k: m for k, m in self._meshes.items()}
+        d["_meshes"] = {k: copy.copy(m) for k, m in self._meshes.items()}  # copies: the sender keeps its GL objects
         for m in d["_meshes"].values():
             m.gl = None
         return d
 
-    def _context(self):
-        if self._ctx is not None and self._pid == os.getpid():
-            return self._ctx
-        if self._ctx is not None:
-            # forked after the parent created its context: Mesa's EGL state does not survive fork (a new context
-            # hangs), so refuse instead of freezing the worker.
-            raise InputError(
-                "this Renderer's GL context was created in the parent process before fork; create Renderers "
-                "(or render for the first time) inside each worker, or use the 'spawn' start method"
-            )
-        import moderngl
+    @contextmanager
+    def _current(self) -> Iterator:
+        """``with self._current() as ctx``: this renderer's ``moderngl.Context`` (created and its programs compiled
+        on first use), current in this thread for the block only (see :mod:`partpose.render.context`)."""
+        with self._gl.scope() as ctx:
+            if self._ctx is not ctx:
+                self._init_programs(ctx)
+            yield ctx
 
-        try:
-            ctx = moderngl.create_standalone_context(backend="egl")
-        except Exception as e:  # noqa: BLE001 - report the driver problem in one line
-            raise InputError(f"could not create an EGL OpenGL context ({type(e).__name__}: {e})") from None
-        self._ctx, self._pid = ctx, os.getpid()
+    def _context(self):
+        """Create the context now (raises InputError where EGL is unavailable); returns it, not current."""
+        with self._current() as ctx:
+            return ctx
+
+    def gl_info(self) -> dict:
+        """moderngl's ``Context.info`` (``GL_RENDERER``, ``GL_VERSION``, limits) of this renderer's context."""
+        with self._current() as ctx:
+            return dict(ctx.info)
+
+    def _init_programs(self, ctx) -> None:
+        self._ctx = ctx
         self._prog_full = ctx.program(vertex_shader=_VS_FULL, fragment_shader=_FS_FULL)
         self._prog_geom = ctx.program(vertex_shader=_VS_GEOM, fragment_shader=_FS_GEOM)
         self._prog_mask = ctx.program(vertex_shader=_VS_MASK, fragment_shader=_FS_MASK)
@@ -291,12 +300,10 @@ class Renderer:
             "u_nlights", "u_light_pos", "u_light_col", "u_spec", "u_shin")}
         self._ug = {name: self._prog_geom[name] for name in ("u_mv", "u_proj", "u_id")}
         self._um = self._prog_mask["u_mvp"]
-        return ctx
 
     def release(self) -> None:
         """Free the GL context and all GPU objects (models stay registered and are re-uploaded on next use)."""
-        if self._ctx is not None and self._pid == os.getpid():
-            self._ctx.release()
+        self._gl.release()
         self._ctx = None
         for m in self._meshes.values():
             m.gl = None
@@ -362,18 +369,21 @@ class Renderer:
 
     # ---- models --------------------------------------------------------------------------------
     def add_model(self, model, key=None) -> None:
-        """Register an ``ObjectModel`` (validated now, uploaded once to the GPU at the first render). ``key`` defaults to ``model.obj_id``; re-adding a key
-        replaces its mesh."""
+        """Register an ``ObjectModel`` (validated now; uploaded to the GPU now if this renderer already has a
+        context, else at the first render). ``key`` defaults to ``model.obj_id``; re-adding a key replaces its
+        mesh."""
         key = model.obj_id if key is None else key
         mesh = _Mesh(model, key)
         old = self._meshes.get(key)
-        if old is not None and old.gl is not None and self._ctx is not None and self._pid == os.getpid():
-            for o in old.gl.values():
-                if o is not None:
-                    o.release()
         self._meshes[key] = mesh
-        if self._ctx is not None and self._pid == os.getpid():
-            self._upload(mesh)  # otherwise uploaded on first render (keeps fork-before-render workers safe)
+        if not self._gl.created:  # no context yet, or inherited through fork: uploaded at the first render
+            return
+        with self._current():  # the old mesh's GL objects and the new ones live in *this* context
+            if old is not None and old.gl is not None:
+                for o in old.gl.values():
+                    if o is not None:
+                        o.release()
+            self._upload(mesh)
 
     def has_model(self, key) -> bool:
         return key in self._meshes
@@ -441,59 +451,59 @@ class Renderer:
         if rgb:
             lights = Lighting() if lights is None else lights
             lights.validate()
-        ctx = self._context()
-        self._ensure_fbos(w, h)
-        self.width, self.height = w, h
-        near, far = self._near_far(items)
-        proj = projection_from_K(camera.K, w, h, near, far)
-        ctx.enable(ctx.DEPTH_TEST)
-        ctx.disable(ctx.CULL_FACE | ctx.BLEND)
-        if rgb:
-            fbo = self._fbo_full
-            fbo.use()
-            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-            self._draw_full(items, proj, lights)
-        else:
-            fbo = self._fbo_geom
-            fbo.use()
-            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-            self._draw_geom(items, proj)
-        a = 1 if rgb else 0  # attachment index of z in the bound framebuffer
-        inst = np.empty((h, w), dtype=np.int16)
-        fbo.read_into(inst, components=1, attachment=a + 1, alignment=1, dtype="i2")
-        inst -= 1  # ids are stored +1 so that the cleared value 0 means background
-        out_depth = None
-        if depth:
-            out_depth = np.empty((h, w), dtype=np.float32)
-            fbo.read_into(out_depth, components=1, attachment=a, alignment=1, dtype="f4")
-        out_rgb = None
-        if rgb:
-            out_rgb = np.empty((h, w, 3), dtype=np.uint8)
-            fbo.read_into(out_rgb, components=3, attachment=0, alignment=1, dtype="f1")
-            if background is not None:
-                np.copyto(out_rgb, background, where=(inst < 0)[..., None])
-        visib = amodal = None
-        if masks:
-            visib = [inst == i for i in range(len(items))]
-            amodal = self._amodal(items, proj, w, h)
+        with self._current() as ctx:
+            self._ensure_fbos(w, h)
+            self.width, self.height = w, h
+            near, far = self._near_far(items)
+            proj = projection_from_K(camera.K, w, h, near, far)
+            ctx.enable(ctx.DEPTH_TEST)
+            ctx.disable(ctx.CULL_FACE | ctx.BLEND)
+            if rgb:
+                fbo = self._fbo_full
+                fbo.use()
+                fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+                self._draw_full(items, proj, lights)
+            else:
+                fbo = self._fbo_geom
+                fbo.use()
+                fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+                self._draw_geom(items, proj)
+            a = 1 if rgb else 0  # attachment index of z in the bound framebuffer
+            inst = np.empty((h, w), dtype=np.int16)
+            fbo.read_into(inst, components=1, attachment=a + 1, alignment=1, dtype="i2")
+            inst -= 1  # ids are stored +1 so that the cleared value 0 means background
+            out_depth = None
+            if depth:
+                out_depth = np.empty((h, w), dtype=np.float32)
+                fbo.read_into(out_depth, components=1, attachment=a, alignment=1, dtype="f4")
+            out_rgb = None
+            if rgb:
+                out_rgb = np.empty((h, w, 3), dtype=np.uint8)
+                fbo.read_into(out_rgb, components=3, attachment=0, alignment=1, dtype="f1")
+                if background is not None:
+                    np.copyto(out_rgb, background, where=(inst < 0)[..., None])
+            visib = amodal = None
+            if masks:
+                visib = [inst == i for i in range(len(items))]
+                amodal = self._amodal(items, proj, w, h)
         return RenderOutput(out_rgb, out_depth, inst, visib, amodal)
 
     def render_depth(self, instances, camera: Camera) -> np.ndarray:
         """Depth only: (H, W) float32 z in mm, 0 = background."""
         items = self._check(instances, camera)
         w, h = camera.width, camera.height
-        ctx = self._context()
-        self._ensure_fbos(w, h)
-        self.width, self.height = w, h
-        proj = projection_from_K(camera.K, w, h, *self._near_far(items))
-        ctx.enable(ctx.DEPTH_TEST)
-        ctx.disable(ctx.CULL_FACE | ctx.BLEND)
-        fbo = self._fbo_geom
-        fbo.use()
-        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        self._draw_geom(items, proj)
-        out = np.empty((h, w), dtype=np.float32)
-        fbo.read_into(out, components=1, attachment=0, alignment=1, dtype="f4")
+        with self._current() as ctx:
+            self._ensure_fbos(w, h)
+            self.width, self.height = w, h
+            proj = projection_from_K(camera.K, w, h, *self._near_far(items))
+            ctx.enable(ctx.DEPTH_TEST)
+            ctx.disable(ctx.CULL_FACE | ctx.BLEND)
+            fbo = self._fbo_geom
+            fbo.use()
+            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            self._draw_geom(items, proj)
+            out = np.empty((h, w), dtype=np.float32)
+            fbo.read_into(out, components=1, attachment=0, alignment=1, dtype="f4")
         return out
 
     def _draw_geom(self, items, proj) -> None:
