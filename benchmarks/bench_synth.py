@@ -51,7 +51,7 @@ def stage_breakdown(models_dir, settings, prepared, n: int = 10, profile: bool =
         prof.enable()
     for u in range(1, n_units + 1):
         t = time.perf_counter()
-        arr = w._arrangement(u) if settings.scene in ("bin", "table") else None
+        arr = w.scenes.arrangement(u) if settings.scene in ("bin", "table") else None
         times["physics (per arrangement / views)"] += time.perf_counter() - t
         t = time.perf_counter()
         for i in range(u * settings.unit_size(), (u + 1) * settings.unit_size()):
@@ -59,7 +59,7 @@ def stage_breakdown(models_dir, settings, prepared, n: int = 10, profile: bool =
             if settings.scene == "paste":
                 w.paste_image(i, rng)
                 continue
-            parts, others = w._view(rng, *arr) if arr else w._flying(rng)
+            parts, others = w.scenes.view(rng, *arr) if arr else w.scenes.flying(rng)
             w.render_image(i, rng, parts, others)
         times["render + annotate + write"] += time.perf_counter() - t
     if prof is not None:
