@@ -40,8 +40,8 @@ def _gt_of(fx, ds, sid, im, sample):
 
 
 def test_make_task_picks_the_zoom_dataset(fx):
-    from partpose.train.tasks import KeypointTask, make_task
-    from partpose.train.zoom_data import ZoomKeypointTask, ZoomKeypointTrainSet
+    from partpose.train.tasks import KeypointTask, ZoomKeypointTask, make_task
+    from partpose.train.zoom_data import ZoomKeypointTrainSet
 
     root, cat, _ = fx
     task = make_task("lite0_zoom", {"crop_size": (64, 64)}, cat)

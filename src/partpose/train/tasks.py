@@ -143,8 +143,6 @@ def make_task(preset: str, overrides: dict, catalog, **kw):
     from partpose.models.pvnet import PRESETS
 
     if overrides.get("zoom", preset in PRESETS and PRESETS[preset].zoom):  # zoom-in crops (train/zoom_data.py)
-        from partpose.train.zoom_data import ZoomKeypointTask
-
         return ZoomKeypointTask(preset, overrides, catalog)
     return KeypointTask(preset, overrides, catalog)
 
@@ -218,3 +216,39 @@ class DetectTask(KeypointTask):
         return {"score": det["recall"], "det_recall": det["recall"], "ap50": det["ap50"],
                 "kp_sigma_px": det["kp_sigma_px"], "add01_mean": rec["mean"], "add01_per_object": rec["per_object"],
                 "det_per_object": det["per_object"], "proj2d_5px": rec.get("proj2d_5px")}
+
+
+class ZoomKeypointTask(KeypointTask):
+    """The keypoint network on zoom-in crops (``config.zoom``): KeypointTask's network, losses, export and state
+    with the zoom-in data. Dev evaluation: ADD(-S) 0.1 d with the shipped part detector's boxes (``score``) and,
+    to isolate the network, with the GT visible boxes (``add01_oracle_*``)."""
+
+    family = "keypoint_zoom"
+
+    def dataset(self, data, split, augment, seed, items):
+        from partpose.train.zoom_data import ZoomKeypointTrainSet
+
+        return ZoomKeypointTrainSet(data, self.catalog.obj_ids, self.keypoints, self.mcfg, split=split,
+                                    augment=augment, seed=seed, items=items)
+
+    def estimator(self, model):
+        from partpose.estimators.detector import KeypointDetectorStage
+        from partpose.estimators.keypoint_zoom import ZoomKeypointEstimator
+
+        if getattr(self, "_detector", None) is None:
+            self._detector = KeypointDetectorStage()  # the shipped part detector, loaded once
+        return ZoomKeypointEstimator(model, self.keypoints, self._detector)
+
+    def dev_metrics(self, model, dev_data, max_images: int = 0) -> dict:
+        from partpose.train.deveval import add_recall, gt_detections, predict_dataset
+
+        est = self.estimator(model)
+        rows, _ = predict_dataset(est, dev_data)
+        rec = add_recall(rows, dev_data)
+        rows_o, _ = predict_dataset(est, dev_data, detections=gt_detections)
+        orc = add_recall(rows_o, dev_data)
+        return {"score": rec["mean"], "add01_mean": rec["mean"], "add01_per_object": rec["per_object"],
+                "det_per_object": rec["per_object"], "n_targets": rec["n_targets"],
+                **{k: rec[k] for k in ("add_0.3d", "proj2d_5px", "proj2d_20px", "detected") if k in rec},
+                "add01_oracle_mean": orc["mean"], "add01_oracle_per_object": orc["per_object"],
+                "proj2d_5px_oracle": orc.get("proj2d_5px")}

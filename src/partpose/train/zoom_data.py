@@ -1,4 +1,5 @@
-"""Zoom-in training samples for the keypoint network (issue 14; preset ``lite0_zoom``) and their training task.
+"""Zoom-in training samples for the keypoint network (issue 14; preset ``lite0_zoom``); their training task is
+``train.tasks.ZoomKeypointTask``.
 
 Per sample: one GT instance with enough visible pixels; its visible box (what a detector returns) -> the square
 crop inference cuts (``keypoint_zoom.zoom_box``: side = ``zoom_pad_scale`` x the longer side), jittered as a
@@ -19,7 +20,6 @@ import math
 import numpy as np
 
 from partpose.train.data import AugmentConfig, KeypointTrainSet, photometric
-from partpose.train.tasks import KeypointTask
 
 
 def erase_cells(labels: np.ndarray, erased, stride: int) -> None:
@@ -99,37 +99,3 @@ class ZoomKeypointTrainSet(KeypointTrainSet):
         return {"image": np.ascontiguousarray(img.transpose(2, 0, 1)), "labels": labels, "vectors": vectors,
                 "crop_from_full": A, "obj_idx": np.int64(self.obj_ids.index(g.obj_id)),
                 "box": np.asarray(box, np.float64)}
-
-
-class ZoomKeypointTask(KeypointTask):
-    """The keypoint network on zoom-in crops (``config.zoom``): KeypointTask's network, losses, export and state
-    with the zoom-in data. Dev evaluation: ADD(-S) 0.1 d with the shipped part detector's boxes (``score``) and,
-    to isolate the network, with the GT visible boxes (``add01_oracle_*``)."""
-
-    family = "keypoint_zoom"
-
-    def dataset(self, data, split, augment, seed, items):
-        return ZoomKeypointTrainSet(data, self.catalog.obj_ids, self.keypoints, self.mcfg, split=split,
-                                    augment=augment, seed=seed, items=items)
-
-    def estimator(self, model):
-        from partpose.estimators.detector import KeypointDetectorStage
-        from partpose.estimators.keypoint_zoom import ZoomKeypointEstimator
-
-        if getattr(self, "_detector", None) is None:
-            self._detector = KeypointDetectorStage()  # the shipped part detector, loaded once
-        return ZoomKeypointEstimator(model, self.keypoints, self._detector)
-
-    def dev_metrics(self, model, dev_data, max_images: int = 0) -> dict:
-        from partpose.train.deveval import add_recall, gt_detections, predict_dataset
-
-        est = self.estimator(model)
-        rows, _ = predict_dataset(est, dev_data)
-        rec = add_recall(rows, dev_data)
-        rows_o, _ = predict_dataset(est, dev_data, detections=gt_detections)
-        orc = add_recall(rows_o, dev_data)
-        return {"score": rec["mean"], "add01_mean": rec["mean"], "add01_per_object": rec["per_object"],
-                "det_per_object": rec["per_object"], "n_targets": rec["n_targets"],
-                **{k: rec[k] for k in ("add_0.3d", "proj2d_5px", "proj2d_20px", "detected") if k in rec},
-                "add01_oracle_mean": orc["mean"], "add01_oracle_per_object": orc["per_object"],
-                "proj2d_5px_oracle": orc.get("proj2d_5px")}
