@@ -22,7 +22,7 @@ from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
 from partpose.geometry.rotations import look_at_rotmat
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -130,14 +130,165 @@ def _resample_closed(poly: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return pts, tan
 
 
+# Views rendered per batch before the first read-back: llvmpipe rasterises a view on its worker threads while the
+# next one's triangles are set up on the calling thread (one view per read-back leaves them idle in turn).
+_BATCH = 16
+
+_VS_Z = """
+#version 330
+uniform mat4 u_mv;
+uniform mat4 u_proj;
+in vec3 in_pos;
+out float v_z;
+void main() {
+    vec4 p = u_mv * vec4(in_pos, 1.0);
+    v_z = p.z;
+    gl_Position = u_proj * p;
+}
+"""
+
+_FS_Z = """
+#version 330
+in float v_z;
+layout(location = 0) out float f_z;
+void main() {
+    f_z = v_z;
+}
+"""
+
+
+class _DepthBatch:
+    """Camera-z renders of one mesh, ``batch`` views per read-back, each into its own ``px`` x ``px`` framebuffer with
+    the vertex shader and near/far of ``Renderer.render_depth``: the same pixels and z values, bit for bit (tiles of
+    one large framebuffer were not: the viewport offset changes the rasteriser's sub-pixel rounding, a pixel every
+    few hundred views, and the interpolated z by up to 0.01 mm).
+
+    Its own moderngl context (standalone EGL), not a ``Renderer``'s, whose one read-back per view serialises the
+    draw and the rasterisation."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, px: int, batch: int = _BATCH):
+        import moderngl
+
+        from partpose.errors import InputError
+
+        v = np.ascontiguousarray(vertices, np.float32).reshape(-1, 3)
+        f = np.ascontiguousarray(faces, np.uint32).reshape(-1, 3)
+        if len(v) == 0 or len(f) == 0:
+            raise InputError("viewpoint model: the mesh has no vertices or faces")
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        # the Renderer's bounding sphere: its near/far per view, so the same depth-test precision
+        self.center = ((lo + hi) / 2).astype(np.float64)
+        self.radius = float(np.linalg.norm(v - self.center, axis=1).max()) + 1e-3
+        self.px, self.batch = int(px), int(batch)
+        try:
+            self.ctx = moderngl.create_standalone_context(backend="egl")
+        except Exception as e:  # noqa: BLE001 - report the driver problem in one line
+            raise InputError(f"could not create an EGL OpenGL context ({type(e).__name__}: {e})") from None
+        ctx = self.ctx
+        self.prog = ctx.program(vertex_shader=_VS_Z, fragment_shader=_FS_Z)
+        self.vbo = ctx.buffer(v.tobytes())
+        self.ibo = ctx.buffer(f.tobytes())
+        self.vao = ctx.vertex_array(self.prog, [(self.vbo, "3f", "in_pos")], self.ibo, 4)
+        size = (self.px, self.px)
+        self.rbs = [(ctx.renderbuffer(size, components=1, dtype="f4"), ctx.depth_renderbuffer(size))
+                    for _ in range(self.batch)]
+        self.fbos = [ctx.framebuffer([z], d) for z, d in self.rbs]
+
+    def render(self, cam_from_obj: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """``cam_from_obj`` (B, 4, 4) mm, B <= ``batch``; ``K`` (3, 3) of a ``px`` x ``px`` camera -> (B, px, px)
+        float32 camera z in mm, 0 = background, image rows top first (the projection flips v)."""
+        from partpose.render import projection_from_K
+
+        ctx, S = self.ctx, self.px
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.disable(ctx.CULL_FACE | ctx.BLEND)
+        u_mv, u_proj = self.prog["u_mv"], self.prog["u_proj"]
+        for T, fbo in zip(cam_from_obj, self.fbos):
+            zc = float((T[:3, :3] @ self.center + T[:3, 3])[2])
+            far = max((zc + self.radius) * 1.01 + 1.0, 2.0)
+            near = max((zc - self.radius) * 0.99, 1.0)
+            if near >= far:
+                near, far = 1.0, 2.0
+            fbo.use()
+            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            u_proj.write(_gl_mat(projection_from_K(K, S, S, near, far)))
+            u_mv.write(_gl_mat(T))
+            self.vao.render()
+        out = np.empty((len(cam_from_obj), S, S), np.float32)
+        for j in range(len(out)):
+            self.fbos[j].read_into(out[j], components=1, attachment=0, alignment=1, dtype="f4")
+        return out
+
+    def release(self) -> None:
+        for o in (self.vao, self.vbo, self.ibo, self.prog, *self.fbos, *(r for zd in self.rbs for r in zd)):
+            o.release()
+        self.ctx.release()
+
+
+def _gl_mat(m: np.ndarray) -> bytes:
+    return np.ascontiguousarray(np.asarray(m).T, dtype=np.float32).tobytes()  # GL is column-major
+
+
+def view_poses(dirs: np.ndarray, centre: np.ndarray, dist: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cameras of the views: for unit ``dirs`` (V, 3) (object centre -> camera), cameras ``dist`` mm from
+    ``centre`` looking at it (up = +z, or +y near the poles) -> ``obj_from_cam`` rotations (V, 3, 3), camera
+    centres ``eye`` (V, 3) and ``cam_from_obj`` (V, 4, 4), object frame mm."""
+    V = len(dirs)
+    R_oc, eyes, T = np.zeros((V, 3, 3)), np.zeros((V, 3)), np.zeros((V, 4, 4))
+    for i, d in enumerate(dirs):
+        eye = centre + d * dist
+        up = (0.0, 0.0, 1.0) if abs(d[2]) < 0.99 else (0.0, 1.0, 0.0)
+        R_oc[i] = look_at_rotmat(eye, centre, up)
+        eyes[i] = eye
+        T[i] = Pose(R_oc[i], eye).inverse().matrix
+    return R_oc, eyes, T
+
+
+def _march(mask: np.ndarray, pix: np.ndarray, nrm2: np.ndarray, sign: float, want: int) -> np.ndarray:
+    """SRT3D's line lengths in pixels: for each line (its view ``b`` of ``mask`` (B, S, S) uint8, start ``pix``
+    (B, N, 2) px and unit direction ``sign`` x ``nrm2`` (B, N, 2)), the first step k = 1..S-1 whose rounded
+    position ``round(pix + sign k nrm2)`` is in the image and has ``mask == want`` -> (B, N) int, S where there is
+    none.
+
+    The same answers as testing all S - 1 steps of every line, for a few per cent of the look-ups: from a step's
+    pixel q, the chessboard distance D(q) to the nearest pixel with ``mask == want`` (a distance transform) rules
+    out every later step j whose pixel is nearer than that, i.e. j |nrm2|_inf + 1 < D(q) (each rounding moves a
+    pixel by at most 1/2 per coordinate); and a line that left the square image never comes back."""
+    import cv2
+
+    B, S = mask.shape[0], mask.shape[1]
+    N = pix.shape[1]
+    # distance to the nearest wanted pixel; the views are stacked, so near a view's top or bottom edge it may be
+    # to a pixel of the next view: shorter, so still a safe bound
+    src = (mask != want).astype(np.uint8).reshape(B * S, S)
+    dt = cv2.distanceTransform(src, cv2.DIST_C, 3).reshape(-1)
+    p, n = pix.reshape(-1, 2), nrm2.reshape(-1, 2)
+    ninf = np.maximum(np.abs(n).max(axis=1), 1e-12)
+    base = np.repeat(np.arange(B) * S * S, N)
+    first = np.full(B * N, S, np.int64)
+    active = np.arange(B * N)
+    k = np.ones(B * N)
+    while len(active):
+        q = np.round(p[active] + (sign * k[active])[:, None] * n[active]).astype(np.int64)
+        qx, qy = q[:, 0], q[:, 1]
+        inside = (qx >= 0) & (qx < S) & (qy >= 0) & (qy < S)
+        active, qx, qy = active[inside], qx[inside], qy[inside]  # off the image: never (first stays S)
+        D = dt[base[active] + qy * S + qx]
+        hit = D == 0
+        first[active[hit]] = k[active[hit]]
+        active, D = active[~hit], D[~hit]
+        k[active] += np.maximum(1.0, np.ceil((D - 1.0) / ninf[active] - 1e-6))
+        active = active[k[active] < S]
+    return first.reshape(B, N)
+
+
 def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), renderer=None,
                           progress=None) -> SparseViewpointModel:
     """Render ``model`` (``partpose.data.catalog.ObjectModel``) from ``config.n_views`` directions and extract
-    contour and surface points per view. ``progress(done, total)`` is called every 100 views."""
+    contour and surface points per view. ``progress(done, total)`` is called every 100 views. ``renderer`` (a
+    ``partpose.render.Renderer``, optional) draws the flat-lit colours of the interior edges
+    (``config.n_interior`` > 0); the depth images come from a tiled renderer of this module."""
     import cv2
-
-    from partpose.render import Renderer
-    from partpose.render.lighting import Lighting
 
     t0 = time.perf_counter()
     v = np.asarray(model.vertices, np.float64)
@@ -147,99 +298,120 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     dist = config.distance_frac_d * diameter
     f = 0.8 * S * dist / diameter  # the object spans 80 % of the view
     cam = Camera(np.array([[f, 0, S / 2 - 0.5], [0, f, S / 2 - 0.5], [0, 0, 1.0]]), S, S)
-    own = renderer is None
-    r = Renderer(S, S) if own else renderer
-    key = ("viewpoints", model.obj_id)
-    if not r.has_model(key):
-        r.add_model(model, key)
+    K = cam.K
     pts_s, nrm_s = model.sample_surface(config.surface_samples, seed=config.seed)
     rng = np.random.default_rng(config.seed)
     dirs = fibonacci_sphere(config.n_views)
-    V, N, M = len(dirs), config.n_contour, config.n_surface
+    V, N, M, E = len(dirs), config.n_contour, config.n_surface, config.n_interior
+    R_oc_all, eyes, T_all = view_poses(dirs, centre, dist)
     c_pts = np.zeros((V, N, 3), np.float32)
     c_nrm = np.zeros((V, N, 3), np.float32)
     fg_d = np.zeros((V, N), np.float32)
     bg_d = np.zeros((V, N), np.float32)
-    march = np.arange(1, S)[None, :, None]  # px along the normal
     s_pts = np.zeros((V, M, 3), np.float32)
     s_nrm = np.zeros((V, M, 3), np.float32)
-    E = config.n_interior
-    flat = Lighting(ambient=1.0, lights=[])  # the vertex colours as they are
-    rng_e = np.random.default_rng(config.seed + 1)  # its own draws: the contour and surface points stay the same
     i_pts, i_nrm, i_cnt = np.zeros((V, E, 3), np.float32), np.zeros((V, E, 3), np.float32), np.zeros(V, np.int32)
-    K = cam.K
-    for i, d in enumerate(dirs):
-        eye = centre + d * dist
-        up = (0.0, 0.0, 1.0) if abs(d[2]) < 0.99 else (0.0, 1.0, 0.0)
-        obj_from_cam_R = look_at_rotmat(eye, centre, up)
-        cam_from_obj = Pose(obj_from_cam_R, eye).inverse()
-        if E > 0:
-            out = r.render([(key, cam_from_obj)], cam, masks=False, lights=flat)
-            depth = out.depth
-            pix_e, nrm_e = interior_edges(depth, out.rgb, f, diameter, E, config, rng_e)
-            if len(pix_e):
-                pi = np.round(pix_e).astype(int)
-                # the nearer side of an edge (at an inner occluding contour the farther one is hidden)
-                zmin = -cv2.dilate(np.where(depth > 0, -depth, -np.inf).astype(np.float32), np.ones((3, 3), np.uint8))
-                z = zmin[pi[:, 1], pi[:, 0]]
-                xc = np.stack([(pix_e[:, 0] - K[0, 2]) * z / f, (pix_e[:, 1] - K[1, 2]) * z / f, z], axis=1)
-                k = len(pix_e)
-                sel = np.arange(E) % k
-                i_pts[i] = (xc @ obj_from_cam_R.T + eye)[sel].astype(np.float32)
-                i_nrm[i] = (np.concatenate([nrm_e, np.zeros((k, 1))], axis=1) @ obj_from_cam_R.T)[sel].astype(np.float32)
-                i_cnt[i] = k
-        else:
-            depth = r.render_depth([(key, cam_from_obj)], cam)
-        mask = (depth > 0).astype(np.uint8)
-        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        if contours:
-            poly = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
-            pix, tan = _resample_closed(poly, N)
-            nrm2 = np.stack([tan[:, 1], -tan[:, 0]], axis=1)
-            # outward: the pixel 2 px along the normal must be background
-            probe = np.round(pix + 2.0 * nrm2).astype(int)
-            probe = np.clip(probe, 0, S - 1)
-            inside = mask[probe[:, 1], probe[:, 0]] > 0
-            if inside.mean() > 0.5:
-                nrm2 = -nrm2
-            pi = np.clip(np.round(pix).astype(int), 0, S - 1)
-            z = depth[pi[:, 1], pi[:, 0]]
-            # contour pixels of a grazing surface may read 0 after rounding: use the nearest depth inside
-            if np.any(z <= 0):
-                zz = cv2.dilate(np.where(depth > 0, depth, 0).astype(np.float32), np.ones((3, 3), np.uint8))
-                z = np.where(z > 0, z, zz[pi[:, 1], pi[:, 0]])
-            z = np.where(z > 0, z, dist)
-            xc = np.stack([(pix[:, 0] - K[0, 2]) * z / f, (pix[:, 1] - K[1, 2]) * z / f, z], axis=1)
-            R_oc = obj_from_cam_R
-            c_pts[i] = (xc @ R_oc.T + eye).astype(np.float32)
-            n3 = np.concatenate([nrm2, np.zeros((N, 1))], axis=1)
-            c_nrm[i] = (n3 @ R_oc.T).astype(np.float32)
-            # continuous distances: first pixel along -n that leaves the mask, along +n that enters it
-            for sign, dst, want in ((-1.0, fg_d, 0), (1.0, bg_d, 1)):
-                q = np.round(pix[:, None, :] + sign * march * nrm2[:, None, :]).astype(int)
-                off = (q[..., 0] < 0) | (q[..., 0] >= S) | (q[..., 1] < 0) | (q[..., 1] >= S)
-                val = mask[np.clip(q[..., 1], 0, S - 1), np.clip(q[..., 0], 0, S - 1)]
-                hit = (val == want) & ~off
-                first = np.where(hit.any(axis=1), hit.argmax(axis=1) + 1, S)  # S: never (the image edge)
-                dst[i] = first * z / f
-        # visible surface samples: in front of the rendered depth and facing the camera
-        pc = cam_from_obj.apply(pts_s)
-        uv = pc[:, :2] / pc[:, 2:3] * f + K[0, 2]
-        ui = np.round(uv).astype(int)
-        ok = (ui[:, 0] >= 0) & (ui[:, 0] < S) & (ui[:, 1] >= 0) & (ui[:, 1] < S)
-        zr = np.zeros(len(pc))
-        zr[ok] = depth[ui[ok, 1], ui[ok, 0]]
-        facing = (nrm_s @ cam_from_obj.R.T * pc).sum(axis=1) < 0
-        vis = ok & (zr > 0) & (np.abs(pc[:, 2] - zr) < 0.01 * diameter + 0.5) & facing
-        idx = np.flatnonzero(vis)
-        if len(idx):
-            pick = rng.choice(idx, M, replace=len(idx) < M)
-            s_pts[i] = pts_s[pick]
-            s_nrm[i] = nrm_s[pick]
-        if progress is not None and (i + 1) % 100 == 0:
-            progress(i + 1, V)
-    if own:
-        r.release()
+    # facing the camera: n . (p - eye) < 0, the camera-frame test n_c . p_c < 0 of each view written in the object
+    # frame (rotations keep dot products), for all views at once
+    facing_all = (nrm_s @ eyes.T) > (nrm_s * pts_s).sum(axis=1)[:, None]  # (P, V)
+    tol_mm = 0.01 * diameter + 0.5  # a sample is visible within this of the rendered depth
+    gl = _DepthBatch(model.vertices, model.faces, S)
+    r, own = renderer, False
+    if E > 0:
+        from partpose.render import Renderer
+        from partpose.render.lighting import Lighting
+
+        own = r is None
+        r = Renderer(S, S) if own else r
+        key = ("viewpoints", model.obj_id)
+        if not r.has_model(key):
+            r.add_model(model, key)
+        flat = Lighting(ambient=1.0, lights=[])  # the vertex colours as they are
+        rng_e = np.random.default_rng(config.seed + 1)  # its own draws: the contour and surface points stay the same
+    try:
+        for b0 in range(0, V, gl.batch):
+            sl = slice(b0, min(b0 + gl.batch, V))
+            with gl.ctx:  # current for these draws (a Renderer's draws in between make its own context current)
+                depth = gl.render(T_all[sl], K)
+            B = len(depth)
+            R_oc, eye = R_oc_all[sl], eyes[sl]
+            mask = (depth > 0).astype(np.uint8)
+            if E > 0:
+                for j in range(B):
+                    i = b0 + j
+                    rgb = r.render([(key, Pose.from_matrix(T_all[i]))], cam, depth=False, masks=False,
+                                   lights=flat).rgb
+                    pix_e, nrm_e = interior_edges(depth[j], rgb, f, diameter, E, config, rng_e)
+                    if len(pix_e):
+                        pi = np.round(pix_e).astype(int)
+                        # the nearer side of an edge (at an inner occluding contour the farther one is hidden)
+                        zmin = -cv2.dilate(np.where(depth[j] > 0, -depth[j], -np.inf).astype(np.float32),
+                                           np.ones((3, 3), np.uint8))
+                        z = zmin[pi[:, 1], pi[:, 0]]
+                        xc = np.stack([(pix_e[:, 0] - K[0, 2]) * z / f, (pix_e[:, 1] - K[1, 2]) * z / f, z], axis=1)
+                        k = len(pix_e)
+                        sel = np.arange(E) % k
+                        i_pts[i] = (xc @ R_oc[j].T + eye[j])[sel].astype(np.float32)
+                        i_nrm[i] = (np.concatenate([nrm_e, np.zeros((k, 1))], axis=1) @ R_oc[j].T)[sel].astype(
+                            np.float32)
+                        i_cnt[i] = k
+            # silhouettes: the outer contour of each view resampled to N points
+            pix = np.zeros((B, N, 2))
+            nrm2 = np.zeros((B, N, 2))
+            has = np.zeros(B, bool)
+            for j in range(B):
+                contours, _ = cv2.findContours(mask[j], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+                if contours:
+                    poly = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
+                    pix[j], tan = _resample_closed(poly, N)
+                    nrm2[j] = np.stack([tan[:, 1], -tan[:, 0]], axis=1)
+                    has[j] = True
+            if has.any():
+                h = np.flatnonzero(has)
+                pix, nrm2, mk, dep = pix[h], nrm2[h], mask[h], depth[h]
+                vi = np.arange(len(h))[:, None]
+                # outward: the pixel 2 px along the normal must be background
+                probe = np.clip(np.round(pix + 2.0 * nrm2).astype(int), 0, S - 1)
+                inside = mk[vi, probe[..., 1], probe[..., 0]] > 0
+                nrm2 = np.where((inside.mean(axis=1) > 0.5)[:, None, None], -nrm2, nrm2)
+                pi = np.clip(np.round(pix).astype(int), 0, S - 1)
+                z = dep[vi, pi[..., 1], pi[..., 0]]
+                # contour pixels of a grazing surface may read 0 after rounding: use the nearest depth inside
+                for j in np.flatnonzero((z <= 0).any(axis=1)):
+                    zz = cv2.dilate(np.where(dep[j] > 0, dep[j], 0).astype(np.float32), np.ones((3, 3), np.uint8))
+                    z[j] = np.where(z[j] > 0, z[j], zz[pi[j, :, 1], pi[j, :, 0]])
+                z = np.where(z > 0, z, dist)
+                xc = np.stack([(pix[..., 0] - K[0, 2]) * z / f, (pix[..., 1] - K[1, 2]) * z / f, z], axis=-1)
+                Rt = R_oc[h].transpose(0, 2, 1)
+                c_pts[b0 + h] = (xc @ Rt + eye[h][:, None, :]).astype(np.float32)
+                n3 = np.concatenate([nrm2, np.zeros((len(h), N, 1))], axis=-1)
+                c_nrm[b0 + h] = (n3 @ Rt).astype(np.float32)
+                # continuous distances: first pixel along -n that leaves the mask, along +n that enters it
+                fg_d[b0 + h] = _march(mk, pix, nrm2, -1.0, 0) * z / f
+                bg_d[b0 + h] = _march(mk, pix, nrm2, 1.0, 1) * z / f
+            # visible surface samples: facing the camera and in front of the rendered depth
+            for j in range(B):
+                i = b0 + j
+                cand = np.flatnonzero(facing_all[:, i])
+                Rc = R_oc[j].T  # cam_from_obj
+                pc = pts_s[cand] @ Rc.T + (-Rc @ eye[j])
+                uv = pc[:, :2] / pc[:, 2:3] * f + K[0, 2]
+                ui = np.round(uv).astype(int)
+                ok = (ui[:, 0] >= 0) & (ui[:, 0] < S) & (ui[:, 1] >= 0) & (ui[:, 1] < S)
+                zr = np.zeros(len(pc))
+                zr[ok] = depth[j, ui[ok, 1], ui[ok, 0]]
+                idx = cand[ok & (zr > 0) & (np.abs(pc[:, 2] - zr) < tol_mm)]
+                if len(idx):
+                    pick = rng.choice(idx, M, replace=len(idx) < M)
+                    s_pts[i] = pts_s[pick]
+                    s_nrm[i] = nrm_s[pick]
+            if progress is not None:
+                for done in range((b0 // 100 + 1) * 100, b0 + B + 1, 100):
+                    progress(done, V)
+    finally:
+        gl.release()
+        if own:
+            r.release()
     inner = (i_pts, i_nrm, i_cnt) if E > 0 else (None, None, None)
     return SparseViewpointModel(int(model.obj_id), diameter, centre, dirs.astype(np.float32), c_pts, c_nrm,
                                 fg_d, bg_d, s_pts, s_nrm, time.perf_counter() - t0, *inner)
