@@ -44,6 +44,8 @@ class ViewpointConfig:
     interior_colour_canny: tuple[int, int] = (40, 90)  # Canny thresholds on the flat-lit vertex colours
     interior_depth_frac_d: float = 0.04  # a depth step between neighbouring pixels above this x d: an inner
     # occluding contour
+    render_faces: int = 0  # > 0: the views are rendered from a quadric-decimated copy of the mesh with at most this
+    # many triangles when it has more (software GL's cost is per triangle); 0: the mesh as it is
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:
@@ -229,6 +231,25 @@ def _gl_mat(m: np.ndarray) -> bytes:
     return np.ascontiguousarray(np.asarray(m).T, dtype=np.float32).tobytes()  # GL is column-major
 
 
+def render_mesh(model, max_faces: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The triangles the views are rendered from: ``model``'s mesh, quadric-decimated (``ObjectModel.decimated``) to
+    at most ``max_faces`` triangles when it has more (0: never) -> vertices (n, 3) float32 mm, faces (m, 3) int64,
+    in the Morton order of the faces' centres. The order changes no pixel (the depth test keeps the nearest surface;
+    only exactly coincident triangles could trade places); it lets llvmpipe reuse shaded vertices (measured: a
+    quarter less draw time than the order of the LM-O PLY files)."""
+    m = model.decimated(int(max_faces)) if 0 < max_faces < len(model.faces) else model
+    v = np.asarray(m.vertices, np.float32).reshape(-1, 3)
+    f = np.asarray(m.faces, np.int64).reshape(-1, 3)
+    c = v[f].mean(axis=1)
+    lo, span = c.min(axis=0), max(float(np.ptp(c, axis=0).max()), 1e-9)
+    q = ((c - lo) / span * 1023).astype(np.int64)  # 10 bits per axis
+    code = np.zeros(len(f), np.int64)
+    for b in range(10):
+        for a in range(3):
+            code |= ((q[:, a] >> b) & 1) << (3 * b + a)
+    return v, f[np.argsort(code, kind="stable")]
+
+
 def view_poses(dirs: np.ndarray, centre: np.ndarray, dist: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The cameras of the views: for unit ``dirs`` (V, 3) (object centre -> camera), cameras ``dist`` mm from
     ``centre`` looking at it (up = +z, or +y near the poles) -> ``obj_from_cam`` rotations (V, 3, 3), camera
@@ -250,36 +271,105 @@ def _march(mask: np.ndarray, pix: np.ndarray, nrm2: np.ndarray, sign: float, wan
     position ``round(pix + sign k nrm2)`` is in the image and has ``mask == want`` -> (B, N) int, S where there is
     none.
 
-    The same answers as testing all S - 1 steps of every line, for a few per cent of the look-ups: from a step's
-    pixel q, the chessboard distance D(q) to the nearest pixel with ``mask == want`` (a distance transform) rules
-    out every later step j whose pixel is nearer than that, i.e. j |nrm2|_inf + 1 < D(q) (each rounding moves a
-    pixel by at most 1/2 per coordinate); and a line that left the square image never comes back."""
+    The same answers as testing all S - 1 steps of every line, for a few per cent of the look-ups. The first steps
+    are tested together; from then on a step's pixel q rules out every later step j whose pixel is nearer than
+    the chessboard distance D(q) to the nearest wanted pixel (a distance transform), i.e. j |nrm2|_inf + 1 < D(q)
+    (a rounding moves a pixel by at most 1/2 per coordinate); lines still open after a few such jumps (along an
+    edge) test all their remaining steps. Everything happens inside the box around the batch's silhouettes grown
+    by one pixel: a line that leaves it has left its silhouette's box (for want = 1 it can never come back) or
+    stepped on its ring of background (for want = 0 a hit on the way), or left the image."""
     import cv2
 
     B, S = mask.shape[0], mask.shape[1]
     N = pix.shape[1]
-    # distance to the nearest wanted pixel; the views are stacked, so near a view's top or bottom edge it may be
-    # to a pixel of the next view: shorter, so still a safe bound
-    src = (mask != want).astype(np.uint8).reshape(B * S, S)
-    dt = cv2.distanceTransform(src, cv2.DIST_C, 3).reshape(-1)
-    p, n = pix.reshape(-1, 2), nrm2.reshape(-1, 2)
-    ninf = np.maximum(np.abs(n).max(axis=1), 1e-12)
-    base = np.repeat(np.arange(B) * S * S, N)
+    ys, xs = np.nonzero(mask.any(axis=0))
+    if len(ys) == 0:
+        return np.full((B, N), S, np.int64)
+    y0, y1, x0, x1 = max(ys.min() - 1, 0), min(ys.max() + 2, S), max(xs.min() - 1, 0), min(xs.max() + 2, S)
+    h, w = y1 - y0, x1 - x0
+    box = np.ascontiguousarray(mask[:, y0:y1, x0:x1])
+    # distance to the nearest wanted pixel of the same view (views stacked: near a view's top or bottom it may be
+    # one of the next view, shorter, so still a safe bound; outside the box counts as far, which it is for
+    # want = 1 and behind the ring of background for want = 0)
+    dt = cv2.distanceTransform((box != want).astype(np.uint8).reshape(B * h, w), cv2.DIST_C, 3).reshape(-1)
+    flat = box.reshape(-1)
+    p, n = pix.reshape(-1, 2) - (x0, y0), nrm2.reshape(-1, 2)
+    base = np.repeat(np.arange(B) * h * w, N)
     first = np.full(B * N, S, np.int64)
-    active = np.arange(B * N)
-    k = np.ones(B * N)
-    while len(active):
-        q = np.round(p[active] + (sign * k[active])[:, None] * n[active]).astype(np.int64)
-        qx, qy = q[:, 0], q[:, 1]
-        inside = (qx >= 0) & (qx < S) & (qy >= 0) & (qy < S)
-        active, qx, qy = active[inside], qx[inside], qy[inside]  # off the image: never (first stays S)
-        D = dt[base[active] + qy * S + qx]
-        hit = D == 0
-        first[active[hit]] = k[active[hit]]
-        active, D = active[~hit], D[~hit]
-        k[active] += np.maximum(1.0, np.ceil((D - 1.0) / ninf[active] - 1e-6))
-        active = active[k[active] < S]
+
+    def look(lines, k):  # (L,), (L, J) steps -> in the box (L, J), flat index (L, J)
+        q = np.round(p[lines, None, :] + (sign * k)[..., None] * n[lines, None, :]).astype(np.int64)
+        qx, qy = q[..., 0], q[..., 1]
+        inb = (qx >= 0) & (qx < w) & (qy >= 0) & (qy < h)
+        return inb, base[lines, None] + np.clip(qy, 0, h - 1) * w + np.clip(qx, 0, w - 1)
+
+    def brute(lines, k0):  # every remaining step of these lines, from step k0 (L,)
+        J = int(S - k0.min())
+        for c0 in range(0, J, 64):
+            if not len(lines):
+                break
+            k = k0[:, None] + np.arange(c0, min(c0 + 64, J))[None, :]
+            inb, at = look(lines, k)
+            hit = (flat[at] == want) & inb & (k < S)
+            got = hit.any(axis=1)
+            first[lines[got]] = k[got, hit[got].argmax(axis=1)]
+            keep = ~got & inb.all(axis=1) & (k[:, -1] < S - 1)
+            lines, k0 = lines[keep], k0[keep]
+
+    ninf = np.maximum(np.abs(n).max(axis=1), 1e-12)
+    lines = np.arange(B * N)
+    k = np.full(B * N, 1.0)
+    for it in range(14):
+        if it == 0:  # the first 6 steps of every line at once (next to the silhouette D(q) is 1 or 2 anyway)
+            ks = np.arange(1.0, 7.0)[None, :].repeat(len(lines), 0)
+            inb, at = look(lines, ks)
+            hit = (flat[at] == want) & inb
+            got = hit.any(axis=1)
+            first[lines[got]] = ks[got, hit[got].argmax(axis=1)]
+            keep = ~got & inb.all(axis=1)
+            lines, k = lines[keep], np.full(int(keep.sum()), 6.0)
+            D = dt[at[keep, -1]]
+        else:
+            inb, at = look(lines, k[:, None])
+            inb, at = inb[:, 0], at[:, 0]
+            lines, k, at = lines[inb], k[inb], at[inb]
+            D = dt[at]
+            hit = D == 0
+            first[lines[hit]] = k[hit]
+            lines, k, D = lines[~hit], k[~hit], D[~hit]
+        k = k + np.maximum(1.0, np.ceil((D - 1.0) / ninf[lines] - 1e-6))
+        lines, k = lines[k < S], k[k < S]
+        if not len(lines):
+            break
+    if len(lines):
+        brute(lines, k.astype(np.int64))
     return first.reshape(B, N)
+
+
+def _visible_in_order(order: np.ndarray, m: int, pts: np.ndarray, nrm: np.ndarray, n_dot_p: np.ndarray,
+                      obj_from_cam_R: np.ndarray, eye: np.ndarray, depth: np.ndarray, f: float, c: float,
+                      tol_mm: float) -> np.ndarray:
+    """The first ``m`` samples in ``order`` (or all, when fewer) that one view sees: facing its camera (outward
+    normal ``nrm`` towards the camera centre ``eye``; ``n_dot_p`` = n . p per sample) and within ``tol_mm`` of its
+    rendered ``depth`` (S, S) at their rounded pixel (focal ``f``, principal point ``c`` on both axes). Samples
+    (P, 3) object frame mm -> indices into them, tested in chunks that grow until ``m`` are found."""
+    S = depth.shape[0]
+    dflat = depth.reshape(-1)
+    Rc = obj_from_cam_R.T  # cam_from_obj
+    tc = -Rc @ eye
+    out, n_found, start, chunk = [], 0, 0, 4 * m
+    while start < len(order) and n_found < m:
+        sel = order[start : start + chunk]
+        start, chunk = start + len(sel), 2 * chunk
+        sel = sel[nrm[sel] @ eye > n_dot_p[sel]]  # n . (p - eye) < 0
+        pc = pts[sel] @ Rc.T + tc
+        ui = np.round(pc[:, :2] / pc[:, 2:3] * f + c).astype(np.int64)
+        ok = (ui[:, 0] >= 0) & (ui[:, 0] < S) & (ui[:, 1] >= 0) & (ui[:, 1] < S)
+        zr = np.where(ok, dflat[np.where(ok, ui[:, 1] * S + ui[:, 0], 0)], 0.0)
+        hit = sel[ok & (zr > 0) & (np.abs(pc[:, 2] - zr) < tol_mm)]
+        out.append(hit)
+        n_found += len(hit)
+    return np.concatenate(out) if out else np.zeros(0, np.int64)
 
 
 def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), renderer=None,
@@ -311,11 +401,10 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     s_pts = np.zeros((V, M, 3), np.float32)
     s_nrm = np.zeros((V, M, 3), np.float32)
     i_pts, i_nrm, i_cnt = np.zeros((V, E, 3), np.float32), np.zeros((V, E, 3), np.float32), np.zeros(V, np.int32)
-    # facing the camera: n . (p - eye) < 0, the camera-frame test n_c . p_c < 0 of each view written in the object
-    # frame (rotations keep dot products), for all views at once
-    facing_all = (nrm_s @ eyes.T) > (nrm_s * pts_s).sum(axis=1)[:, None]  # (P, V)
+    P, n_dot_p = len(pts_s), (nrm_s * pts_s).sum(axis=1)
+    order = rng.permutation(P)
     tol_mm = 0.01 * diameter + 0.5  # a sample is visible within this of the rendered depth
-    gl = _DepthBatch(model.vertices, model.faces, S)
+    gl = _DepthBatch(*render_mesh(model, config.render_faces), S)
     r, own = renderer, False
     if E > 0:
         from partpose.render import Renderer
@@ -389,20 +478,15 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
                 # continuous distances: first pixel along -n that leaves the mask, along +n that enters it
                 fg_d[b0 + h] = _march(mk, pix, nrm2, -1.0, 0) * z / f
                 bg_d[b0 + h] = _march(mk, pix, nrm2, 1.0, 1) * z / f
-            # visible surface samples: facing the camera and in front of the rendered depth
+            # visible surface samples: a uniform draw of M of the samples facing the camera and in front of the
+            # rendered depth, found by testing the samples in a random order (a fixed permutation from a random
+            # start per view) until M are visible: ~M / (visible share) tests instead of all of them
             for j in range(B):
                 i = b0 + j
-                cand = np.flatnonzero(facing_all[:, i])
-                Rc = R_oc[j].T  # cam_from_obj
-                pc = pts_s[cand] @ Rc.T + (-Rc @ eye[j])
-                uv = pc[:, :2] / pc[:, 2:3] * f + K[0, 2]
-                ui = np.round(uv).astype(int)
-                ok = (ui[:, 0] >= 0) & (ui[:, 0] < S) & (ui[:, 1] >= 0) & (ui[:, 1] < S)
-                zr = np.zeros(len(pc))
-                zr[ok] = depth[j, ui[ok, 1], ui[ok, 0]]
-                idx = cand[ok & (zr > 0) & (np.abs(pc[:, 2] - zr) < tol_mm)]
+                idx = _visible_in_order(np.roll(order, -int(rng.integers(P))), M, pts_s, nrm_s, n_dot_p, R_oc[j],
+                                        eye[j], depth[j], f, K[0, 2], tol_mm)
                 if len(idx):
-                    pick = rng.choice(idx, M, replace=len(idx) < M)
+                    pick = idx[:M] if len(idx) >= M else rng.choice(idx, M, replace=True)
                     s_pts[i] = pts_s[pick]
                     s_nrm[i] = nrm_s[pick]
             if progress is not None:
@@ -513,15 +597,40 @@ def viewpoint_model_path(model, config: ViewpointConfig) -> list[Path]:
     return out
 
 
+def check_model(vm: SparseViewpointModel, model, config: ViewpointConfig) -> None:
+    """Raise ValueError unless ``vm`` has the shapes ``config`` gives, ``model``'s id and only finite numbers: a cache
+    file that passes the format check can still be cut short or damaged inside its arrays."""
+    V, N, M, E = config.n_views, config.n_contour, config.n_surface, config.n_interior
+    want = {"view_dirs": (V, 3), "contour_pts": (V, N, 3), "contour_normals": (V, N, 3), "fg_dist_mm": (V, N),
+            "bg_dist_mm": (V, N), "surface_pts": (V, M, 3), "surface_normals": (V, M, 3), "centre": (3,)}
+    if E > 0:
+        want.update({"interior_pts": (V, E, 3), "interior_normals": (V, E, 3), "interior_count": (V,)})
+    for name, shape in want.items():
+        a = getattr(vm, name)
+        if a is None or np.shape(a) != shape:
+            raise ValueError(f"viewpoint model of obj {model.obj_id}: {name} has shape "
+                             f"{None if a is None else np.shape(a)}, expected {shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"viewpoint model of obj {model.obj_id}: {name} has NaN or inf")
+    if vm.obj_id != int(model.obj_id) or not np.isfinite(vm.diameter_mm) or vm.diameter_mm <= 0:
+        raise ValueError(f"viewpoint model: obj {vm.obj_id}, diameter {vm.diameter_mm}; expected obj {model.obj_id}")
+
+
 def load_or_build(model, config: ViewpointConfig = ViewpointConfig(), renderer=None, log=None) -> SparseViewpointModel:
-    """The cached viewpoint model of ``model``, built (and cached) on first use; ``log(msg)`` reports a build."""
+    """The cached viewpoint model of ``model``, built (and cached) on first use; ``log(msg)`` reports a build. A
+    cache file that cannot be read or fails ``check_model`` is rebuilt (and replaced), never used."""
+    import zipfile
+
     cands = viewpoint_model_path(model, config)
+    why = ""
     for p in cands:
         if p.exists():
             try:
-                return SparseViewpointModel.load(p)
-            except (OSError, ValueError, KeyError):
-                pass  # a stale or damaged cache file: rebuild it
+                vm = SparseViewpointModel.load(p)
+                check_model(vm, model, config)
+                return vm
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+                why = f" (the cache file {p} was unusable: {type(e).__name__}: {e})"  # stale or damaged: rebuild
     vm = build_viewpoint_model(model, config, renderer)
     for p in cands:
         try:
@@ -530,7 +639,7 @@ def load_or_build(model, config: ViewpointConfig = ViewpointConfig(), renderer=N
         except OSError:
             continue
     if log is not None:
-        log(f"built the viewpoint model of obj {model.obj_id} ({config.n_views} views) in {vm.build_s:.1f} s")
+        log(f"built the viewpoint model of obj {model.obj_id} ({config.n_views} views) in {vm.build_s:.1f} s{why}")
     return vm
 
 
