@@ -21,7 +21,8 @@ N_VIEWS = 24
 @pytest.fixture(scope="module")
 def models():
     cat = Catalog.from_dir(MODELS)
-    plain = build_viewpoint_model(cat[OBJ], ViewpointConfig(n_views=N_VIEWS))
+    # the full mesh, as the interior model renders it (render_faces is not used with interior edges)
+    plain = build_viewpoint_model(cat[OBJ], ViewpointConfig(n_views=N_VIEWS, render_faces=0))
     inner = build_viewpoint_model(cat[OBJ], ViewpointConfig(n_views=N_VIEWS, n_interior=100))
     return cat, plain, inner
 

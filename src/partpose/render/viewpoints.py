@@ -44,8 +44,11 @@ class ViewpointConfig:
     interior_colour_canny: tuple[int, int] = (40, 90)  # Canny thresholds on the flat-lit vertex colours
     interior_depth_frac_d: float = 0.04  # a depth step between neighbouring pixels above this x d: an inner
     # occluding contour
-    render_faces: int = 0  # > 0: the views are rendered from a quadric-decimated copy of the mesh with at most this
-    # many triangles when it has more (software GL's cost is per triangle); 0: the mesh as it is
+    render_faces: int = 8000  # the views are rendered from a quadric-decimated copy of the mesh with at most this
+    # many triangles when it has more (software GL's cost is per triangle: LM-O's 12k-46k-face scans draw 2-4x
+    # faster); 0: the mesh as it is. LM-O, 8000 against the full mesh: contour points median 0.02 px, p99 0.7 px
+    # of the renders apart (a boundary pixel flips at ~1 % of the points), surface geometry within 0.3 px. Not with
+    # interior edges (n_interior > 0), whose creases need the full mesh
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:
@@ -404,7 +407,8 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     P, n_dot_p = len(pts_s), (nrm_s * pts_s).sum(axis=1)
     order = rng.permutation(P)
     tol_mm = 0.01 * diameter + 0.5  # a sample is visible within this of the rendered depth
-    gl = _DepthBatch(*render_mesh(model, config.render_faces), S)
+    # interior edges (creases, inner contours) come from the depth image's fine geometry: the mesh as it is
+    gl = _DepthBatch(*render_mesh(model, config.render_faces if E == 0 else 0), S)
     r, own = renderer, False
     if E > 0:
         from partpose.render import Renderer
