@@ -163,3 +163,22 @@ def test_a_cache_file_of_another_format_version_is_rebuilt(tmp_path, monkeypatch
     msgs = []
     load_or_build(m, CFG, log=msgs.append)
     assert len(msgs) == 1 and "format" in msgs[0]
+
+
+def test_a_renderer_that_drew_before_a_build_draws_the_same_after_it():
+    """A build makes its own GL context current; the caller's is made current again afterwards (before, a
+    ``Renderer`` used across a first-use build, e.g. in the service, drew into a released context)."""
+    from partpose.geometry.camera import Camera
+    from partpose.geometry.pose import Pose
+    from partpose.render import Renderer
+
+    m = sphere()
+    cam = Camera(np.array([[500.0, 0, 159.5], [0, 500.0, 119.5], [0, 0, 1]]), 320, 240)
+    pose = Pose(np.eye(3), np.array([10.0, -5.0, 600.0]))
+    r = Renderer(320, 240)
+    r.add_model(m)
+    before = r.render_depth([(m.obj_id, pose)], cam)
+    build_viewpoint_model(m, ViewpointConfig(n_views=16))
+    after = r.render_depth([(m.obj_id, pose)], cam)
+    r.release()
+    assert (before > 0).sum() > 1000 and np.array_equal(before, after)

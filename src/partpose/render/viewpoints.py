@@ -230,6 +230,39 @@ class _DepthBatch:
         self.ctx.release()
 
 
+def _egl_current():
+    """The calling thread's current EGL context (display, draw and read surfaces, context) with the library, or
+    None (none current, no libEGL): a build makes its own context current and releases it, which would leave a
+    ``Renderer`` that drew before it drawing into no context (docs/ARCHITECTURE.md, "Two Renderers in one
+    thread"); ``_egl_restore`` makes the caller's current again."""
+    import ctypes
+
+    try:
+        egl = ctypes.CDLL("libEGL.so.1")
+    except OSError:
+        return None
+    for fn in (egl.eglGetCurrentDisplay, egl.eglGetCurrentContext, egl.eglGetCurrentSurface):
+        fn.restype = ctypes.c_void_p
+    egl.eglGetCurrentSurface.argtypes = [ctypes.c_int]
+    ctx = egl.eglGetCurrentContext()
+    if not ctx:
+        return None
+    EGL_DRAW, EGL_READ = 0x3059, 0x305A
+    return (egl, egl.eglGetCurrentDisplay(), egl.eglGetCurrentSurface(EGL_DRAW), egl.eglGetCurrentSurface(EGL_READ),
+            ctx)
+
+
+def _egl_restore(saved) -> None:
+    import ctypes
+
+    if saved is None:
+        return
+    egl, *args = saved
+    egl.eglMakeCurrent.argtypes = [ctypes.c_void_p] * 4
+    egl.eglMakeCurrent.restype = ctypes.c_uint
+    egl.eglMakeCurrent(*args)
+
+
 def _gl_mat(m: np.ndarray) -> bytes:
     return np.ascontiguousarray(np.asarray(m).T, dtype=np.float32).tobytes()  # GL is column-major
 
@@ -407,8 +440,14 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     P, n_dot_p = len(pts_s), (nrm_s * pts_s).sum(axis=1)
     order = rng.permutation(P)
     tol_mm = 0.01 * diameter + 0.5  # a sample is visible within this of the rendered depth
-    # interior edges (creases, inner contours) come from the depth image's fine geometry: the mesh as it is
-    gl = _DepthBatch(*render_mesh(model, config.render_faces if E == 0 else 0), S)
+    caller_gl = _egl_current()
+    try:
+        # with interior edges, each view's depth and flat-lit colours come from one Renderer draw of the mesh as it
+        # is (creases need its fine geometry; one GL context, as before): the same depth as the batches' below
+        gl = None if E > 0 else _DepthBatch(*render_mesh(model, config.render_faces), S)
+    except Exception:
+        _egl_restore(caller_gl)
+        raise
     r, own = renderer, False
     if E > 0:
         from partpose.render import Renderer
@@ -422,19 +461,20 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
         flat = Lighting(ambient=1.0, lights=[])  # the vertex colours as they are
         rng_e = np.random.default_rng(config.seed + 1)  # its own draws: the contour and surface points stay the same
     try:
-        for b0 in range(0, V, gl.batch):
-            sl = slice(b0, min(b0 + gl.batch, V))
-            with gl.ctx:  # current for these draws (a Renderer's draws in between make its own context current)
+        for b0 in range(0, V, _BATCH):
+            sl = slice(b0, min(b0 + _BATCH, V))
+            if gl is not None:
                 depth = gl.render(T_all[sl], K)
+            else:
+                outs = [r.render([(key, Pose.from_matrix(T))], cam, masks=False, lights=flat) for T in T_all[sl]]
+                depth = np.stack([o.depth for o in outs])
             B = len(depth)
             R_oc, eye = R_oc_all[sl], eyes[sl]
             mask = (depth > 0).astype(np.uint8)
             if E > 0:
                 for j in range(B):
                     i = b0 + j
-                    rgb = r.render([(key, Pose.from_matrix(T_all[i]))], cam, depth=False, masks=False,
-                                   lights=flat).rgb
-                    pix_e, nrm_e = interior_edges(depth[j], rgb, f, diameter, E, config, rng_e)
+                    pix_e, nrm_e = interior_edges(depth[j], outs[j].rgb, f, diameter, E, config, rng_e)
                     if len(pix_e):
                         pi = np.round(pix_e).astype(int)
                         # the nearer side of an edge (at an inner occluding contour the farther one is hidden)
@@ -497,9 +537,11 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
                 for done in range((b0 // 100 + 1) * 100, b0 + B + 1, 100):
                     progress(done, V)
     finally:
-        gl.release()
+        if gl is not None:
+            gl.release()
         if own:
             r.release()
+        _egl_restore(caller_gl)
     inner = (i_pts, i_nrm, i_cnt) if E > 0 else (None, None, None)
     return SparseViewpointModel(int(model.obj_id), diameter, centre, dirs.astype(np.float32), c_pts, c_nrm,
                                 fg_d, bg_d, s_pts, s_nrm, time.perf_counter() - t0, *inner)
