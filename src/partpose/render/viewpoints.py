@@ -382,20 +382,21 @@ def _march(mask: np.ndarray, pix: np.ndarray, nrm2: np.ndarray, sign: float, wan
     return first.reshape(B, N)
 
 
-def _visible_in_order(order: np.ndarray, m: int, pts: np.ndarray, nrm: np.ndarray, n_dot_p: np.ndarray,
+def _visible_in_order(order: np.ndarray, offset: int, m: int, pts: np.ndarray, nrm: np.ndarray, n_dot_p: np.ndarray,
                       obj_from_cam_R: np.ndarray, eye: np.ndarray, depth: np.ndarray, f: float, c: float,
                       tol_mm: float) -> np.ndarray:
-    """The first ``m`` samples in ``order`` (or all, when fewer) that one view sees: facing its camera (outward
-    normal ``nrm`` towards the camera centre ``eye``; ``n_dot_p`` = n . p per sample) and within ``tol_mm`` of its
-    rendered ``depth`` (S, S) at their rounded pixel (focal ``f``, principal point ``c`` on both axes). Samples
-    (P, 3) object frame mm -> indices into them, tested in chunks that grow until ``m`` are found."""
+    """The first ``m`` samples in ``order`` from ``offset`` on (cyclically; all, when fewer) that one view sees:
+    facing its camera (outward normal ``nrm`` towards the camera centre ``eye``; ``n_dot_p`` = n . p per sample)
+    and within ``tol_mm`` of its rendered ``depth`` (S, S) at their rounded pixel (focal ``f``, principal point
+    ``c`` on both axes). Samples (P, 3) object frame mm -> indices into them, tested in chunks that grow until
+    ``m`` are found."""
     S = depth.shape[0]
     dflat = depth.reshape(-1)
     Rc = obj_from_cam_R.T  # cam_from_obj
     tc = -Rc @ eye
     out, n_found, start, chunk = [], 0, 0, 4 * m
     while start < len(order) and n_found < m:
-        sel = order[start : start + chunk]
+        sel = order[(offset + np.arange(start, min(start + chunk, len(order)))) % len(order)]
         start, chunk = start + len(sel), 2 * chunk
         sel = sel[nrm[sel] @ eye > n_dot_p[sel]]  # n . (p - eye) < 0
         pc = pts[sel] @ Rc.T + tc
@@ -527,8 +528,8 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
             # start per view) until M are visible: ~M / (visible share) tests instead of all of them
             for j in range(B):
                 i = b0 + j
-                idx = _visible_in_order(np.roll(order, -int(rng.integers(P))), M, pts_s, nrm_s, n_dot_p, R_oc[j],
-                                        eye[j], depth[j], f, K[0, 2], tol_mm)
+                idx = _visible_in_order(order, int(rng.integers(P)), M, pts_s, nrm_s, n_dot_p, R_oc[j], eye[j],
+                                        depth[j], f, K[0, 2], tol_mm)
                 if len(idx):
                     pick = idx[:M] if len(idx) >= M else rng.choice(idx, M, replace=True)
                     s_pts[i] = pts_s[pick]
