@@ -171,7 +171,8 @@ class _DepthBatch:
     Its own moderngl context (standalone EGL), not a ``Renderer``'s, whose one read-back per view serialises the
     draw and the rasterisation."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, px: int, batch: int = _BATCH):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, px: int, batch: int = _BATCH,
+                 front: str | None = None):
         import moderngl
 
         from partpose.errors import InputError
@@ -184,7 +185,7 @@ class _DepthBatch:
         # the Renderer's bounding sphere: its near/far per view, so the same depth-test precision
         self.center = ((lo + hi) / 2).astype(np.float64)
         self.radius = float(np.linalg.norm(v - self.center, axis=1).max()) + 1e-3
-        self.px, self.batch = int(px), int(batch)
+        self.px, self.batch, self.front = int(px), int(batch), front  # front: cull the other side (front_winding)
         try:
             self.ctx = moderngl.create_standalone_context(backend="egl")
         except Exception as e:  # noqa: BLE001 - report the driver problem in one line
@@ -206,7 +207,12 @@ class _DepthBatch:
 
         ctx, S = self.ctx, self.px
         ctx.enable(ctx.DEPTH_TEST)
-        ctx.disable(ctx.CULL_FACE | ctx.BLEND)
+        ctx.disable(ctx.BLEND)
+        if self.front is None:
+            ctx.disable(ctx.CULL_FACE)
+        else:  # a closed mesh: the triangles facing away are never the nearest (llvmpipe sets up ~half as many)
+            ctx.enable(ctx.CULL_FACE)
+            ctx.front_face, ctx.cull_face = self.front, "back"
         u_mv, u_proj = self.prog["u_mv"], self.prog["u_proj"]
         for T, fbo in zip(cam_from_obj, self.fbos):
             zc = float((T[:3, :3] @ self.center + T[:3, 3])[2])
@@ -284,6 +290,20 @@ def render_mesh(model, max_faces: int = 0) -> tuple[np.ndarray, np.ndarray]:
         for a in range(3):
             code |= ((q[:, a] >> b) & 1) << (3 * b + a)
     return v, f[np.argsort(code, kind="stable")]
+
+
+def front_winding(vertices: np.ndarray, faces: np.ndarray) -> str | None:
+    """The window-space winding ('cw' / 'ccw') of the triangles that face the camera in this module's renders, when
+    the mesh is closed and consistently wound (then the nearest surface along every ray from outside is one of
+    them, so drawing only those changes no pixel); None otherwise (draw both sides). The projection flips image
+    rows (``projection_from_K``), so outward-wound triangles (positive volume) appear clockwise."""
+    import trimesh
+
+    t = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
+    if not (t.is_watertight and t.is_winding_consistent):
+        return None
+    vol = float(t.volume)
+    return None if abs(vol) < 1e-9 else ("cw" if vol > 0 else "ccw")
 
 
 def view_poses(dirs: np.ndarray, centre: np.ndarray, dist: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -445,7 +465,9 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     try:
         # with interior edges, each view's depth and flat-lit colours come from one Renderer draw of the mesh as it
         # is (creases need its fine geometry; one GL context, as before): the same depth as the batches' below
-        gl = None if E > 0 else _DepthBatch(*render_mesh(model, config.render_faces), S)
+        if E == 0:
+            rv, rf = render_mesh(model, config.render_faces)
+        gl = None if E > 0 else _DepthBatch(rv, rf, S, front=front_winding(rv, rf))
     except Exception:
         _egl_restore(caller_gl)
         raise
