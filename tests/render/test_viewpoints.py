@@ -182,3 +182,26 @@ def test_a_renderer_that_drew_before_a_build_draws_the_same_after_it():
     after = r.render_depth([(m.obj_id, pose)], cam)
     r.release()
     assert (before > 0).sum() > 1000 and np.array_equal(before, after)
+
+
+def test_culling_the_far_side_of_a_closed_mesh_changes_no_pixel():
+    """``front_winding`` tells which side faces the camera (outward or inward wound); drawing that side alone gives
+    the masks of drawing both; an open mesh is drawn two-sided."""
+    from partpose.render.viewpoints import _DepthBatch, front_winding, view_poses
+
+    m = sphere()
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    assert front_winding(v, f) == "cw" and front_winding(v, f[:, ::-1]) == "ccw"
+    assert front_winding(v, f[:-10]) is None  # a hole
+    S, D = 128, 800.0
+    fl = 0.8 * S * D / m.diameter
+    K = np.array([[fl, 0, S / 2 - 0.5], [0, fl, S / 2 - 0.5], [0, 0, 1.0]])
+    _, _, T = view_poses(np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, -1.0, 0.0]]), np.zeros(3), D)
+    out = []
+    for faces, front in ((f, None), (f, "cw"), (f[:, ::-1], "ccw")):
+        g = _DepthBatch(v, faces, S, batch=4, front=front)
+        out.append(g.render(T, K))
+        g.release()
+    assert (out[0] > 0).sum() > 3 * 0.5 * np.pi * (0.4 * S) ** 2  # three discs of ~0.4 S radius
+    for o in out[1:]:
+        assert np.array_equal(o > 0, out[0] > 0) and np.abs(o - out[0]).max() < 1e-3
