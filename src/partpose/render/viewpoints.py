@@ -402,33 +402,6 @@ def _march(mask: np.ndarray, pix: np.ndarray, nrm2: np.ndarray, sign: float, wan
     return first.reshape(B, N)
 
 
-def _visible_in_order(order: np.ndarray, offset: int, m: int, pts: np.ndarray, nrm: np.ndarray, n_dot_p: np.ndarray,
-                      obj_from_cam_R: np.ndarray, eye: np.ndarray, depth: np.ndarray, f: float, c: float,
-                      tol_mm: float) -> np.ndarray:
-    """The first ``m`` samples in ``order`` from ``offset`` on (cyclically; all, when fewer) that one view sees:
-    facing its camera (outward normal ``nrm`` towards the camera centre ``eye``; ``n_dot_p`` = n . p per sample)
-    and within ``tol_mm`` of its rendered ``depth`` (S, S) at their rounded pixel (focal ``f``, principal point
-    ``c`` on both axes). Samples (P, 3) object frame mm -> indices into them, tested in chunks that grow until
-    ``m`` are found."""
-    S = depth.shape[0]
-    dflat = depth.reshape(-1)
-    Rc = obj_from_cam_R.T  # cam_from_obj
-    tc = -Rc @ eye
-    out, n_found, start, chunk = [], 0, 0, 4 * m
-    while start < len(order) and n_found < m:
-        sel = order[(offset + np.arange(start, min(start + chunk, len(order)))) % len(order)]
-        start, chunk = start + len(sel), 2 * chunk
-        sel = sel[nrm[sel] @ eye > n_dot_p[sel]]  # n . (p - eye) < 0
-        pc = pts[sel] @ Rc.T + tc
-        ui = np.round(pc[:, :2] / pc[:, 2:3] * f + c).astype(np.int64)
-        ok = (ui[:, 0] >= 0) & (ui[:, 0] < S) & (ui[:, 1] >= 0) & (ui[:, 1] < S)
-        zr = np.where(ok, dflat[np.where(ok, ui[:, 1] * S + ui[:, 0], 0)], 0.0)
-        hit = sel[ok & (zr > 0) & (np.abs(pc[:, 2] - zr) < tol_mm)]
-        out.append(hit)
-        n_found += len(hit)
-    return np.concatenate(out) if out else np.zeros(0, np.int64)
-
-
 def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), renderer=None,
                           progress=None) -> SparseViewpointModel:
     """Render ``model`` (``partpose.data.catalog.ObjectModel``) from ``config.n_views`` directions and extract
@@ -458,8 +431,7 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     s_pts = np.zeros((V, M, 3), np.float32)
     s_nrm = np.zeros((V, M, 3), np.float32)
     i_pts, i_nrm, i_cnt = np.zeros((V, E, 3), np.float32), np.zeros((V, E, 3), np.float32), np.zeros(V, np.int32)
-    P, n_dot_p = len(pts_s), (nrm_s * pts_s).sum(axis=1)
-    order = rng.permutation(P)
+    nrm_t, n_dot_p = np.ascontiguousarray(nrm_s.T), (nrm_s * pts_s).sum(axis=1)  # (3, P), (P,)
     tol_mm = 0.01 * diameter + 0.5  # a sample is visible within this of the rendered depth
     caller_gl = _egl_current()
     try:
@@ -545,15 +517,23 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
                 # continuous distances: first pixel along -n that leaves the mask, along +n that enters it
                 fg_d[b0 + h] = _march(mk, pix, nrm2, -1.0, 0) * z / f
                 bg_d[b0 + h] = _march(mk, pix, nrm2, 1.0, 1) * z / f
-            # visible surface samples: a uniform draw of M of the samples facing the camera and in front of the
-            # rendered depth, found by testing the samples in a random order (a fixed permutation from a random
-            # start per view) until M are visible: ~M / (visible share) tests instead of all of them
+            # visible surface samples: facing the camera and in front of the rendered depth, M drawn at random.
+            # Facing: n . (p - eye) < 0, the camera-frame n_c . p_c < 0 written in the object frame (rotations keep
+            # dot products), for the batch at once (element-wise: a BLAS product this thin is slower, threaded, on
+            # a busy machine). The same draw as before from the same visible set.
+            facing = (eye[:, 0:1] * nrm_t[0] + eye[:, 1:2] * nrm_t[1] + eye[:, 2:3] * nrm_t[2]) > n_dot_p  # (B, P)
+            dflat = depth.reshape(B, -1)
             for j in range(B):
                 i = b0 + j
-                idx = _visible_in_order(order, int(rng.integers(P)), M, pts_s, nrm_s, n_dot_p, R_oc[j], eye[j],
-                                        depth[j], f, K[0, 2], tol_mm)
+                cand = np.flatnonzero(facing[j])
+                Rc = R_oc[j].T  # cam_from_obj
+                pc = pts_s[cand] @ Rc.T + (-Rc @ eye[j])
+                ui = np.round(pc[:, :2] / pc[:, 2:3] * f + K[0, 2]).astype(np.int64)
+                ok = (ui[:, 0] >= 0) & (ui[:, 0] < S) & (ui[:, 1] >= 0) & (ui[:, 1] < S)
+                zr = np.where(ok, dflat[j][np.where(ok, ui[:, 1] * S + ui[:, 0], 0)], 0.0)
+                idx = cand[ok & (zr > 0) & (np.abs(pc[:, 2] - zr) < tol_mm)]
                 if len(idx):
-                    pick = idx[:M] if len(idx) >= M else rng.choice(idx, M, replace=True)
+                    pick = rng.choice(idx, M, replace=len(idx) < M)
                     s_pts[i] = pts_s[pick]
                     s_nrm[i] = nrm_s[pick]
             if progress is not None:
