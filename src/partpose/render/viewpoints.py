@@ -206,6 +206,8 @@ class _DepthBatch:
         from partpose.render import projection_from_K
 
         ctx, S = self.ctx, self.px
+        if len(cam_from_obj) > self.batch:
+            raise ValueError(f"{len(cam_from_obj)} views for a batch of {self.batch}")
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.BLEND)
         if self.front is None:
@@ -439,7 +441,7 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
         # is (creases need its fine geometry; one GL context, as before): the same depth as the batches' below
         if E == 0:
             rv, rf = render_mesh(model, config.render_faces)
-        gl = None if E > 0 else _DepthBatch(rv, rf, S, front=front_winding(rv, rf))
+        gl = None if E > 0 else _DepthBatch(rv, rf, S, batch=_BATCH, front=front_winding(rv, rf))
     except Exception:
         _egl_restore(caller_gl)
         raise
