@@ -6,6 +6,11 @@ the region term needs, for the current pose, points on the projected silhouette 
 are taken from the pre-rendered view closest to the current viewing direction instead of rendering every
 iteration. "Iterative Corresponding Geometry" (Stoiber et al., CVPR 2022) adds visible surface points for the
 depth term.
+
+The build (2000 views; issue 24) renders 16 views per read-back in its own GL context, from a copy of the mesh
+decimated to ``ViewpointConfig.render_faces`` triangles (software GL's cost is per triangle), and does the per-view
+work in arrays over the batch; ``benchmarks/bench_viewpoints.py`` times it against the build of FORMAT 2 and
+measures how far the arrays moved.
 """
 
 from __future__ import annotations
@@ -164,9 +169,10 @@ void main() {
 
 class _DepthBatch:
     """Camera-z renders of one mesh, ``batch`` views per read-back, each into its own ``px`` x ``px`` framebuffer with
-    the vertex shader and near/far of ``Renderer.render_depth``: the same pixels and z values, bit for bit (tiles of
-    one large framebuffer were not: the viewport offset changes the rasteriser's sub-pixel rounding, a pixel every
-    few hundred views, and the interpolated z by up to 0.01 mm).
+    the vertex shader and near/far of ``Renderer.render_depth``: for the same mesh the same pixels and z values, bit
+    for bit (tiles of one large framebuffer were not: the viewport offset changes the rasteriser's sub-pixel
+    rounding, a pixel every few hundred views, and the interpolated z by up to 0.01 mm); with ``front`` (the far
+    side culled) the same pixels, z within a few float steps.
 
     Its own moderngl context (standalone EGL), not a ``Renderer``'s, whose one read-back per view serialises the
     draw and the rasterisation."""
