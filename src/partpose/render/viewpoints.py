@@ -6,6 +6,11 @@ the region term needs, for the current pose, points on the projected silhouette 
 are taken from the pre-rendered view closest to the current viewing direction instead of rendering every
 iteration. "Iterative Corresponding Geometry" (Stoiber et al., CVPR 2022) adds visible surface points for the
 depth term.
+
+The build (2000 views; issue 24) renders 16 views per read-back in its own GL context, from a copy of the mesh
+decimated to ``ViewpointConfig.render_faces`` triangles (software GL's cost is per triangle), and does the per-view
+work in arrays over the batch; ``benchmarks/bench_viewpoints.py`` times it against the build of FORMAT 2 and
+measures how far the arrays moved.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
 from partpose.geometry.rotations import look_at_rotmat
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -44,6 +49,11 @@ class ViewpointConfig:
     interior_colour_canny: tuple[int, int] = (40, 90)  # Canny thresholds on the flat-lit vertex colours
     interior_depth_frac_d: float = 0.04  # a depth step between neighbouring pixels above this x d: an inner
     # occluding contour
+    render_faces: int = 8000  # the views are rendered from a quadric-decimated copy of the mesh with at most this
+    # many triangles when it has more (software GL's cost is per triangle: LM-O's 12k-46k-face scans draw 2-4x
+    # faster); 0: the mesh as it is. LM-O, 8000 against the full mesh: contour points median 0.02 px, p99 0.7 px
+    # of the renders apart (a boundary pixel flips at ~1 % of the points), surface geometry within 0.3 px. Not with
+    # interior edges (n_interior > 0), whose creases need the full mesh
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:
@@ -130,14 +140,283 @@ def _resample_closed(poly: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return pts, tan
 
 
+# Views rendered per batch before the first read-back: llvmpipe rasterises a view on its worker threads while the
+# next one's triangles are set up on the calling thread (one view per read-back leaves them idle in turn).
+_BATCH = 16
+
+_VS_Z = """
+#version 330
+uniform mat4 u_mv;
+uniform mat4 u_proj;
+in vec3 in_pos;
+out float v_z;
+void main() {
+    vec4 p = u_mv * vec4(in_pos, 1.0);
+    v_z = p.z;
+    gl_Position = u_proj * p;
+}
+"""
+
+_FS_Z = """
+#version 330
+in float v_z;
+layout(location = 0) out float f_z;
+void main() {
+    f_z = v_z;
+}
+"""
+
+
+class _DepthBatch:
+    """Camera-z renders of one mesh, ``batch`` views per read-back, each into its own ``px`` x ``px`` framebuffer with
+    the vertex shader and near/far of ``Renderer.render_depth``: for the same mesh the same pixels and z values, bit
+    for bit (tiles of one large framebuffer were not: the viewport offset changes the rasteriser's sub-pixel
+    rounding, a pixel every few hundred views, and the interpolated z by up to 0.01 mm); with ``front`` (the far
+    side culled) the same pixels, z within a few float steps.
+
+    Its own moderngl context (standalone EGL), not a ``Renderer``'s, whose one read-back per view serialises the
+    draw and the rasterisation."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, px: int, batch: int = _BATCH,
+                 front: str | None = None):
+        import moderngl
+
+        from partpose.errors import InputError
+
+        v = np.ascontiguousarray(vertices, np.float32).reshape(-1, 3)
+        f = np.ascontiguousarray(faces, np.uint32).reshape(-1, 3)
+        if len(v) == 0 or len(f) == 0:
+            raise InputError("viewpoint model: the mesh has no vertices or faces")
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        # the Renderer's bounding sphere: its near/far per view, so the same depth-test precision
+        self.center = ((lo + hi) / 2).astype(np.float64)
+        self.radius = float(np.linalg.norm(v - self.center, axis=1).max()) + 1e-3
+        self.px, self.batch, self.front = int(px), int(batch), front  # front: cull the other side (front_winding)
+        try:
+            self.ctx = moderngl.create_standalone_context(backend="egl")
+        except Exception as e:  # noqa: BLE001 - report the driver problem in one line
+            raise InputError(f"could not create an EGL OpenGL context ({type(e).__name__}: {e})") from None
+        ctx = self.ctx
+        self.prog = ctx.program(vertex_shader=_VS_Z, fragment_shader=_FS_Z)
+        self.vbo = ctx.buffer(v.tobytes())
+        self.ibo = ctx.buffer(f.tobytes())
+        self.vao = ctx.vertex_array(self.prog, [(self.vbo, "3f", "in_pos")], self.ibo, 4)
+        size = (self.px, self.px)
+        self.rbs = [(ctx.renderbuffer(size, components=1, dtype="f4"), ctx.depth_renderbuffer(size))
+                    for _ in range(self.batch)]
+        self.fbos = [ctx.framebuffer([z], d) for z, d in self.rbs]
+
+    def render(self, cam_from_obj: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """``cam_from_obj`` (B, 4, 4) mm, B <= ``batch``; ``K`` (3, 3) of a ``px`` x ``px`` camera -> (B, px, px)
+        float32 camera z in mm, 0 = background, image rows top first (the projection flips v)."""
+        from partpose.render import projection_from_K
+
+        ctx, S = self.ctx, self.px
+        if len(cam_from_obj) > self.batch:
+            raise ValueError(f"{len(cam_from_obj)} views for a batch of {self.batch}")
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.disable(ctx.BLEND)
+        if self.front is None:
+            ctx.disable(ctx.CULL_FACE)
+        else:  # a closed mesh: the triangles facing away are never the nearest (llvmpipe sets up ~half as many)
+            ctx.enable(ctx.CULL_FACE)
+            ctx.front_face, ctx.cull_face = self.front, "back"
+        u_mv, u_proj = self.prog["u_mv"], self.prog["u_proj"]
+        for T, fbo in zip(cam_from_obj, self.fbos):
+            zc = float((T[:3, :3] @ self.center + T[:3, 3])[2])
+            far = max((zc + self.radius) * 1.01 + 1.0, 2.0)
+            near = max((zc - self.radius) * 0.99, 1.0)
+            if near >= far:
+                near, far = 1.0, 2.0
+            fbo.use()
+            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            u_proj.write(_gl_mat(projection_from_K(K, S, S, near, far)))
+            u_mv.write(_gl_mat(T))
+            self.vao.render()
+        out = np.empty((len(cam_from_obj), S, S), np.float32)
+        for j in range(len(out)):
+            self.fbos[j].read_into(out[j], components=1, attachment=0, alignment=1, dtype="f4")
+        return out
+
+    def release(self) -> None:
+        for o in (self.vao, self.vbo, self.ibo, self.prog, *self.fbos, *(r for zd in self.rbs for r in zd)):
+            o.release()
+        self.ctx.release()
+
+
+def _egl_current():
+    """The calling thread's current EGL context (display, draw and read surfaces, context) with the library, or
+    None (none current, no libEGL): a build makes its own context current and releases it, which would leave a
+    ``Renderer`` that drew before it drawing into no context (docs/ARCHITECTURE.md, "Two Renderers in one
+    thread"); ``_egl_restore`` makes the caller's current again."""
+    import ctypes
+
+    try:
+        egl = ctypes.CDLL("libEGL.so.1")
+    except OSError:
+        return None
+    for fn in (egl.eglGetCurrentDisplay, egl.eglGetCurrentContext, egl.eglGetCurrentSurface):
+        fn.restype = ctypes.c_void_p
+    egl.eglGetCurrentSurface.argtypes = [ctypes.c_int]
+    ctx = egl.eglGetCurrentContext()
+    if not ctx:
+        return None
+    EGL_DRAW, EGL_READ = 0x3059, 0x305A
+    return (egl, egl.eglGetCurrentDisplay(), egl.eglGetCurrentSurface(EGL_DRAW), egl.eglGetCurrentSurface(EGL_READ),
+            ctx)
+
+
+def _egl_restore(saved) -> None:
+    import ctypes
+
+    if saved is None:
+        return
+    egl, *args = saved
+    egl.eglMakeCurrent.argtypes = [ctypes.c_void_p] * 4
+    egl.eglMakeCurrent.restype = ctypes.c_uint
+    egl.eglMakeCurrent(*args)
+
+
+def _gl_mat(m: np.ndarray) -> bytes:
+    return np.ascontiguousarray(np.asarray(m).T, dtype=np.float32).tobytes()  # GL is column-major
+
+
+def render_mesh(model, max_faces: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The triangles the views are rendered from: ``model``'s mesh, quadric-decimated (``ObjectModel.decimated``) to
+    at most ``max_faces`` triangles when it has more (0: never) -> vertices (n, 3) float32 mm, faces (m, 3) int64,
+    in the Morton order of the faces' centres. The order changes no pixel (the depth test keeps the nearest surface;
+    only exactly coincident triangles could trade places); it lets llvmpipe reuse shaded vertices (measured: a
+    quarter less draw time than the order of the LM-O PLY files)."""
+    m = model.decimated(int(max_faces)) if 0 < max_faces < len(model.faces) else model
+    v = np.asarray(m.vertices, np.float32).reshape(-1, 3)
+    f = np.asarray(m.faces, np.int64).reshape(-1, 3)
+    c = v[f].mean(axis=1)
+    lo, span = c.min(axis=0), max(float(np.ptp(c, axis=0).max()), 1e-9)
+    q = ((c - lo) / span * 1023).astype(np.int64)  # 10 bits per axis
+    code = np.zeros(len(f), np.int64)
+    for b in range(10):
+        for a in range(3):
+            code |= ((q[:, a] >> b) & 1) << (3 * b + a)
+    return v, f[np.argsort(code, kind="stable")]
+
+
+def front_winding(vertices: np.ndarray, faces: np.ndarray) -> str | None:
+    """The window-space winding ('cw' / 'ccw') of the triangles that face the camera in this module's renders, when
+    the mesh is closed and consistently wound (then the nearest surface along every ray from outside is one of
+    them, so drawing only those changes no pixel); None otherwise (draw both sides). The projection flips image
+    rows (``projection_from_K``), so outward-wound triangles (positive volume) appear clockwise."""
+    import trimesh
+
+    t = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
+    if not (t.is_watertight and t.is_winding_consistent):
+        return None
+    vol = float(t.volume)
+    return None if abs(vol) < 1e-9 else ("cw" if vol > 0 else "ccw")
+
+
+def view_poses(dirs: np.ndarray, centre: np.ndarray, dist: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cameras of the views: for unit ``dirs`` (V, 3) (object centre -> camera), cameras ``dist`` mm from
+    ``centre`` looking at it (up = +z, or +y near the poles) -> ``obj_from_cam`` rotations (V, 3, 3), camera
+    centres ``eye`` (V, 3) and ``cam_from_obj`` (V, 4, 4), object frame mm."""
+    V = len(dirs)
+    R_oc, eyes, T = np.zeros((V, 3, 3)), np.zeros((V, 3)), np.zeros((V, 4, 4))
+    for i, d in enumerate(dirs):
+        eye = centre + d * dist
+        up = (0.0, 0.0, 1.0) if abs(d[2]) < 0.99 else (0.0, 1.0, 0.0)
+        R_oc[i] = look_at_rotmat(eye, centre, up)
+        eyes[i] = eye
+        T[i] = Pose(R_oc[i], eye).inverse().matrix
+    return R_oc, eyes, T
+
+
+def _march(mask: np.ndarray, pix: np.ndarray, nrm2: np.ndarray, sign: float, want: int) -> np.ndarray:
+    """SRT3D's line lengths in pixels: for each line (its view ``b`` of ``mask`` (B, S, S) uint8, start ``pix``
+    (B, N, 2) px and unit direction ``sign`` x ``nrm2`` (B, N, 2)), the first step k = 1..S-1 whose rounded
+    position ``round(pix + sign k nrm2)`` is in the image and has ``mask == want`` -> (B, N) int, S where there is
+    none.
+
+    The same answers as testing all S - 1 steps of every line, for a few per cent of the look-ups. The first steps
+    are tested together; from then on a step's pixel q rules out every later step j whose pixel is nearer than
+    the chessboard distance D(q) to the nearest wanted pixel (a distance transform), i.e. j |nrm2|_inf + 1 < D(q)
+    (a rounding moves a pixel by at most 1/2 per coordinate); lines still open after a few such jumps (along an
+    edge) test all their remaining steps. Everything happens inside the box around the batch's silhouettes grown
+    by one pixel: a line that leaves it has left its silhouette's box (for want = 1 it can never come back) or
+    stepped on its ring of background (for want = 0 a hit on the way), or left the image."""
+    import cv2
+
+    B, S = mask.shape[0], mask.shape[1]
+    N = pix.shape[1]
+    ys, xs = np.nonzero(mask.any(axis=0))
+    if len(ys) == 0:
+        return np.full((B, N), S, np.int64)
+    y0, y1, x0, x1 = max(ys.min() - 1, 0), min(ys.max() + 2, S), max(xs.min() - 1, 0), min(xs.max() + 2, S)
+    h, w = y1 - y0, x1 - x0
+    box = np.ascontiguousarray(mask[:, y0:y1, x0:x1])
+    # distance to the nearest wanted pixel of the same view (views stacked: near a view's top or bottom it may be
+    # one of the next view, shorter, so still a safe bound; outside the box counts as far, which it is for
+    # want = 1 and behind the ring of background for want = 0)
+    dt = cv2.distanceTransform((box != want).astype(np.uint8).reshape(B * h, w), cv2.DIST_C, 3).reshape(-1)
+    flat = box.reshape(-1)
+    p, n = pix.reshape(-1, 2) - (x0, y0), nrm2.reshape(-1, 2)
+    base = np.repeat(np.arange(B) * h * w, N)
+    first = np.full(B * N, S, np.int64)
+
+    def look(lines, k):  # (L,), (L, J) steps -> in the box (L, J), flat index (L, J)
+        q = np.round(p[lines, None, :] + (sign * k)[..., None] * n[lines, None, :]).astype(np.int64)
+        qx, qy = q[..., 0], q[..., 1]
+        inb = (qx >= 0) & (qx < w) & (qy >= 0) & (qy < h)
+        return inb, base[lines, None] + np.clip(qy, 0, h - 1) * w + np.clip(qx, 0, w - 1)
+
+    def brute(lines, k0):  # every remaining step of these lines, from step k0 (L,)
+        J = int(S - k0.min())
+        for c0 in range(0, J, 64):
+            if not len(lines):
+                break
+            k = k0[:, None] + np.arange(c0, min(c0 + 64, J))[None, :]
+            inb, at = look(lines, k)
+            hit = (flat[at] == want) & inb & (k < S)
+            got = hit.any(axis=1)
+            first[lines[got]] = k[got, hit[got].argmax(axis=1)]
+            keep = ~got & inb.all(axis=1) & (k[:, -1] < S - 1)
+            lines, k0 = lines[keep], k0[keep]
+
+    ninf = np.maximum(np.abs(n).max(axis=1), 1e-12)
+    lines = np.arange(B * N)
+    k = np.full(B * N, 1.0)
+    for it in range(14):
+        if it == 0:  # the first 6 steps of every line at once (next to the silhouette D(q) is 1 or 2 anyway)
+            ks = np.arange(1.0, 7.0)[None, :].repeat(len(lines), 0)
+            inb, at = look(lines, ks)
+            hit = (flat[at] == want) & inb
+            got = hit.any(axis=1)
+            first[lines[got]] = ks[got, hit[got].argmax(axis=1)]
+            keep = ~got & inb.all(axis=1)
+            lines, k = lines[keep], np.full(int(keep.sum()), 6.0)
+            D = dt[at[keep, -1]]
+        else:
+            inb, at = look(lines, k[:, None])
+            inb, at = inb[:, 0], at[:, 0]
+            lines, k, at = lines[inb], k[inb], at[inb]
+            D = dt[at]
+            hit = D == 0
+            first[lines[hit]] = k[hit]
+            lines, k, D = lines[~hit], k[~hit], D[~hit]
+        k = k + np.maximum(1.0, np.ceil((D - 1.0) / ninf[lines] - 1e-6))
+        lines, k = lines[k < S], k[k < S]
+        if not len(lines):
+            break
+    if len(lines):
+        brute(lines, k.astype(np.int64))
+    return first.reshape(B, N)
+
+
 def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), renderer=None,
                           progress=None) -> SparseViewpointModel:
     """Render ``model`` (``partpose.data.catalog.ObjectModel``) from ``config.n_views`` directions and extract
-    contour and surface points per view. ``progress(done, total)`` is called every 100 views."""
+    contour and surface points per view. ``progress(done, total)`` is called every 100 views. ``renderer`` (a
+    ``partpose.render.Renderer``, optional) draws the flat-lit colours of the interior edges
+    (``config.n_interior`` > 0); the depth images come from a tiled renderer of this module."""
     import cv2
-
-    from partpose.render import Renderer
-    from partpose.render.lighting import Lighting
 
     t0 = time.perf_counter()
     v = np.asarray(model.vertices, np.float64)
@@ -147,99 +426,133 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     dist = config.distance_frac_d * diameter
     f = 0.8 * S * dist / diameter  # the object spans 80 % of the view
     cam = Camera(np.array([[f, 0, S / 2 - 0.5], [0, f, S / 2 - 0.5], [0, 0, 1.0]]), S, S)
-    own = renderer is None
-    r = Renderer(S, S) if own else renderer
-    key = ("viewpoints", model.obj_id)
-    if not r.has_model(key):
-        r.add_model(model, key)
+    K = cam.K
     pts_s, nrm_s = model.sample_surface(config.surface_samples, seed=config.seed)
     rng = np.random.default_rng(config.seed)
     dirs = fibonacci_sphere(config.n_views)
-    V, N, M = len(dirs), config.n_contour, config.n_surface
+    V, N, M, E = len(dirs), config.n_contour, config.n_surface, config.n_interior
+    R_oc_all, eyes, T_all = view_poses(dirs, centre, dist)
     c_pts = np.zeros((V, N, 3), np.float32)
     c_nrm = np.zeros((V, N, 3), np.float32)
     fg_d = np.zeros((V, N), np.float32)
     bg_d = np.zeros((V, N), np.float32)
-    march = np.arange(1, S)[None, :, None]  # px along the normal
     s_pts = np.zeros((V, M, 3), np.float32)
     s_nrm = np.zeros((V, M, 3), np.float32)
-    E = config.n_interior
-    flat = Lighting(ambient=1.0, lights=[])  # the vertex colours as they are
-    rng_e = np.random.default_rng(config.seed + 1)  # its own draws: the contour and surface points stay the same
     i_pts, i_nrm, i_cnt = np.zeros((V, E, 3), np.float32), np.zeros((V, E, 3), np.float32), np.zeros(V, np.int32)
-    K = cam.K
-    for i, d in enumerate(dirs):
-        eye = centre + d * dist
-        up = (0.0, 0.0, 1.0) if abs(d[2]) < 0.99 else (0.0, 1.0, 0.0)
-        obj_from_cam_R = look_at_rotmat(eye, centre, up)
-        cam_from_obj = Pose(obj_from_cam_R, eye).inverse()
-        if E > 0:
-            out = r.render([(key, cam_from_obj)], cam, masks=False, lights=flat)
-            depth = out.depth
-            pix_e, nrm_e = interior_edges(depth, out.rgb, f, diameter, E, config, rng_e)
-            if len(pix_e):
-                pi = np.round(pix_e).astype(int)
-                # the nearer side of an edge (at an inner occluding contour the farther one is hidden)
-                zmin = -cv2.dilate(np.where(depth > 0, -depth, -np.inf).astype(np.float32), np.ones((3, 3), np.uint8))
-                z = zmin[pi[:, 1], pi[:, 0]]
-                xc = np.stack([(pix_e[:, 0] - K[0, 2]) * z / f, (pix_e[:, 1] - K[1, 2]) * z / f, z], axis=1)
-                k = len(pix_e)
-                sel = np.arange(E) % k
-                i_pts[i] = (xc @ obj_from_cam_R.T + eye)[sel].astype(np.float32)
-                i_nrm[i] = (np.concatenate([nrm_e, np.zeros((k, 1))], axis=1) @ obj_from_cam_R.T)[sel].astype(np.float32)
-                i_cnt[i] = k
-        else:
-            depth = r.render_depth([(key, cam_from_obj)], cam)
-        mask = (depth > 0).astype(np.uint8)
-        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        if contours:
-            poly = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
-            pix, tan = _resample_closed(poly, N)
-            nrm2 = np.stack([tan[:, 1], -tan[:, 0]], axis=1)
-            # outward: the pixel 2 px along the normal must be background
-            probe = np.round(pix + 2.0 * nrm2).astype(int)
-            probe = np.clip(probe, 0, S - 1)
-            inside = mask[probe[:, 1], probe[:, 0]] > 0
-            if inside.mean() > 0.5:
-                nrm2 = -nrm2
-            pi = np.clip(np.round(pix).astype(int), 0, S - 1)
-            z = depth[pi[:, 1], pi[:, 0]]
-            # contour pixels of a grazing surface may read 0 after rounding: use the nearest depth inside
-            if np.any(z <= 0):
-                zz = cv2.dilate(np.where(depth > 0, depth, 0).astype(np.float32), np.ones((3, 3), np.uint8))
-                z = np.where(z > 0, z, zz[pi[:, 1], pi[:, 0]])
-            z = np.where(z > 0, z, dist)
-            xc = np.stack([(pix[:, 0] - K[0, 2]) * z / f, (pix[:, 1] - K[1, 2]) * z / f, z], axis=1)
-            R_oc = obj_from_cam_R
-            c_pts[i] = (xc @ R_oc.T + eye).astype(np.float32)
-            n3 = np.concatenate([nrm2, np.zeros((N, 1))], axis=1)
-            c_nrm[i] = (n3 @ R_oc.T).astype(np.float32)
-            # continuous distances: first pixel along -n that leaves the mask, along +n that enters it
-            for sign, dst, want in ((-1.0, fg_d, 0), (1.0, bg_d, 1)):
-                q = np.round(pix[:, None, :] + sign * march * nrm2[:, None, :]).astype(int)
-                off = (q[..., 0] < 0) | (q[..., 0] >= S) | (q[..., 1] < 0) | (q[..., 1] >= S)
-                val = mask[np.clip(q[..., 1], 0, S - 1), np.clip(q[..., 0], 0, S - 1)]
-                hit = (val == want) & ~off
-                first = np.where(hit.any(axis=1), hit.argmax(axis=1) + 1, S)  # S: never (the image edge)
-                dst[i] = first * z / f
-        # visible surface samples: in front of the rendered depth and facing the camera
-        pc = cam_from_obj.apply(pts_s)
-        uv = pc[:, :2] / pc[:, 2:3] * f + K[0, 2]
-        ui = np.round(uv).astype(int)
-        ok = (ui[:, 0] >= 0) & (ui[:, 0] < S) & (ui[:, 1] >= 0) & (ui[:, 1] < S)
-        zr = np.zeros(len(pc))
-        zr[ok] = depth[ui[ok, 1], ui[ok, 0]]
-        facing = (nrm_s @ cam_from_obj.R.T * pc).sum(axis=1) < 0
-        vis = ok & (zr > 0) & (np.abs(pc[:, 2] - zr) < 0.01 * diameter + 0.5) & facing
-        idx = np.flatnonzero(vis)
-        if len(idx):
-            pick = rng.choice(idx, M, replace=len(idx) < M)
-            s_pts[i] = pts_s[pick]
-            s_nrm[i] = nrm_s[pick]
-        if progress is not None and (i + 1) % 100 == 0:
-            progress(i + 1, V)
-    if own:
-        r.release()
+    nrm_t, n_dot_p = np.ascontiguousarray(nrm_s.T), (nrm_s * pts_s).sum(axis=1)  # (3, P), (P,)
+    tol_mm = 0.01 * diameter + 0.5  # a sample is visible within this of the rendered depth
+    caller_gl = _egl_current()
+    try:
+        # with interior edges, each view's depth and flat-lit colours come from one Renderer draw of the mesh as it
+        # is (creases need its fine geometry; one GL context, as before): the same depth as the batches' below
+        if E == 0:
+            rv, rf = render_mesh(model, config.render_faces)
+        gl = None if E > 0 else _DepthBatch(rv, rf, S, batch=_BATCH, front=front_winding(rv, rf))
+    except Exception:
+        _egl_restore(caller_gl)
+        raise
+    r, own = renderer, False
+    if E > 0:
+        from partpose.render import Renderer
+        from partpose.render.lighting import Lighting
+
+        own = r is None
+        r = Renderer(S, S) if own else r
+        key = ("viewpoints", model.obj_id)
+        if not r.has_model(key):
+            r.add_model(model, key)
+        flat = Lighting(ambient=1.0, lights=[])  # the vertex colours as they are
+        rng_e = np.random.default_rng(config.seed + 1)  # its own draws: the contour and surface points stay the same
+    try:
+        for b0 in range(0, V, _BATCH):
+            sl = slice(b0, min(b0 + _BATCH, V))
+            if gl is not None:
+                depth = gl.render(T_all[sl], K)
+            else:
+                outs = [r.render([(key, Pose.from_matrix(T))], cam, masks=False, lights=flat) for T in T_all[sl]]
+                depth = np.stack([o.depth for o in outs])
+            B = len(depth)
+            R_oc, eye = R_oc_all[sl], eyes[sl]
+            mask = (depth > 0).astype(np.uint8)
+            if E > 0:
+                for j in range(B):
+                    i = b0 + j
+                    pix_e, nrm_e = interior_edges(depth[j], outs[j].rgb, f, diameter, E, config, rng_e)
+                    if len(pix_e):
+                        pi = np.round(pix_e).astype(int)
+                        # the nearer side of an edge (at an inner occluding contour the farther one is hidden)
+                        zmin = -cv2.dilate(np.where(depth[j] > 0, -depth[j], -np.inf).astype(np.float32),
+                                           np.ones((3, 3), np.uint8))
+                        z = zmin[pi[:, 1], pi[:, 0]]
+                        xc = np.stack([(pix_e[:, 0] - K[0, 2]) * z / f, (pix_e[:, 1] - K[1, 2]) * z / f, z], axis=1)
+                        k = len(pix_e)
+                        sel = np.arange(E) % k
+                        i_pts[i] = (xc @ R_oc[j].T + eye[j])[sel].astype(np.float32)
+                        i_nrm[i] = (np.concatenate([nrm_e, np.zeros((k, 1))], axis=1) @ R_oc[j].T)[sel].astype(
+                            np.float32)
+                        i_cnt[i] = k
+            # silhouettes: the outer contour of each view resampled to N points
+            pix = np.zeros((B, N, 2))
+            nrm2 = np.zeros((B, N, 2))
+            has = np.zeros(B, bool)
+            for j in range(B):
+                contours, _ = cv2.findContours(mask[j], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+                if contours:
+                    poly = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
+                    pix[j], tan = _resample_closed(poly, N)
+                    nrm2[j] = np.stack([tan[:, 1], -tan[:, 0]], axis=1)
+                    has[j] = True
+            if has.any():
+                h = np.flatnonzero(has)
+                pix, nrm2, mk, dep = pix[h], nrm2[h], mask[h], depth[h]
+                vi = np.arange(len(h))[:, None]
+                # outward: the pixel 2 px along the normal must be background
+                probe = np.clip(np.round(pix + 2.0 * nrm2).astype(int), 0, S - 1)
+                inside = mk[vi, probe[..., 1], probe[..., 0]] > 0
+                nrm2 = np.where((inside.mean(axis=1) > 0.5)[:, None, None], -nrm2, nrm2)
+                pi = np.clip(np.round(pix).astype(int), 0, S - 1)
+                z = dep[vi, pi[..., 1], pi[..., 0]]
+                # contour pixels of a grazing surface may read 0 after rounding: use the nearest depth inside
+                for j in np.flatnonzero((z <= 0).any(axis=1)):
+                    zz = cv2.dilate(np.where(dep[j] > 0, dep[j], 0).astype(np.float32), np.ones((3, 3), np.uint8))
+                    z[j] = np.where(z[j] > 0, z[j], zz[pi[j, :, 1], pi[j, :, 0]])
+                z = np.where(z > 0, z, dist)
+                xc = np.stack([(pix[..., 0] - K[0, 2]) * z / f, (pix[..., 1] - K[1, 2]) * z / f, z], axis=-1)
+                Rt = R_oc[h].transpose(0, 2, 1)
+                c_pts[b0 + h] = (xc @ Rt + eye[h][:, None, :]).astype(np.float32)
+                n3 = np.concatenate([nrm2, np.zeros((len(h), N, 1))], axis=-1)
+                c_nrm[b0 + h] = (n3 @ Rt).astype(np.float32)
+                # continuous distances: first pixel along -n that leaves the mask, along +n that enters it
+                fg_d[b0 + h] = _march(mk, pix, nrm2, -1.0, 0) * z / f
+                bg_d[b0 + h] = _march(mk, pix, nrm2, 1.0, 1) * z / f
+            # visible surface samples: facing the camera and in front of the rendered depth, M drawn at random.
+            # Facing: n . (p - eye) < 0, the camera-frame n_c . p_c < 0 written in the object frame (rotations keep
+            # dot products), for the batch at once (element-wise: a BLAS product this thin is slower, threaded, on
+            # a busy machine). The same draw as before from the same visible set.
+            facing = (eye[:, 0:1] * nrm_t[0] + eye[:, 1:2] * nrm_t[1] + eye[:, 2:3] * nrm_t[2]) > n_dot_p  # (B, P)
+            dflat = depth.reshape(B, -1)
+            for j in range(B):
+                i = b0 + j
+                cand = np.flatnonzero(facing[j])
+                Rc = R_oc[j].T  # cam_from_obj
+                pc = pts_s[cand] @ Rc.T + (-Rc @ eye[j])
+                ui = np.round(pc[:, :2] / pc[:, 2:3] * f + K[0, 2]).astype(np.int64)
+                ok = (ui[:, 0] >= 0) & (ui[:, 0] < S) & (ui[:, 1] >= 0) & (ui[:, 1] < S)
+                zr = np.where(ok, dflat[j][np.where(ok, ui[:, 1] * S + ui[:, 0], 0)], 0.0)
+                idx = cand[ok & (zr > 0) & (np.abs(pc[:, 2] - zr) < tol_mm)]
+                if len(idx):
+                    pick = rng.choice(idx, M, replace=len(idx) < M)
+                    s_pts[i] = pts_s[pick]
+                    s_nrm[i] = nrm_s[pick]
+            if progress is not None:
+                for done in range((b0 // 100 + 1) * 100, b0 + B + 1, 100):
+                    progress(done, V)
+    finally:
+        if gl is not None:
+            gl.release()
+        if own:
+            r.release()
+        _egl_restore(caller_gl)
     inner = (i_pts, i_nrm, i_cnt) if E > 0 else (None, None, None)
     return SparseViewpointModel(int(model.obj_id), diameter, centre, dirs.astype(np.float32), c_pts, c_nrm,
                                 fg_d, bg_d, s_pts, s_nrm, time.perf_counter() - t0, *inner)
@@ -341,15 +654,40 @@ def viewpoint_model_path(model, config: ViewpointConfig) -> list[Path]:
     return out
 
 
+def check_model(vm: SparseViewpointModel, model, config: ViewpointConfig) -> None:
+    """Raise ValueError unless ``vm`` has the shapes ``config`` gives, ``model``'s id and only finite numbers: a cache
+    file that passes the format check can still be cut short or damaged inside its arrays."""
+    V, N, M, E = config.n_views, config.n_contour, config.n_surface, config.n_interior
+    want = {"view_dirs": (V, 3), "contour_pts": (V, N, 3), "contour_normals": (V, N, 3), "fg_dist_mm": (V, N),
+            "bg_dist_mm": (V, N), "surface_pts": (V, M, 3), "surface_normals": (V, M, 3), "centre": (3,)}
+    if E > 0:
+        want.update({"interior_pts": (V, E, 3), "interior_normals": (V, E, 3), "interior_count": (V,)})
+    for name, shape in want.items():
+        a = getattr(vm, name)
+        if a is None or np.shape(a) != shape:
+            raise ValueError(f"viewpoint model of obj {model.obj_id}: {name} has shape "
+                             f"{None if a is None else np.shape(a)}, expected {shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"viewpoint model of obj {model.obj_id}: {name} has NaN or inf")
+    if vm.obj_id != int(model.obj_id) or not np.isfinite(vm.diameter_mm) or vm.diameter_mm <= 0:
+        raise ValueError(f"viewpoint model: obj {vm.obj_id}, diameter {vm.diameter_mm}; expected obj {model.obj_id}")
+
+
 def load_or_build(model, config: ViewpointConfig = ViewpointConfig(), renderer=None, log=None) -> SparseViewpointModel:
-    """The cached viewpoint model of ``model``, built (and cached) on first use; ``log(msg)`` reports a build."""
+    """The cached viewpoint model of ``model``, built (and cached) on first use; ``log(msg)`` reports a build. A
+    cache file that cannot be read or fails ``check_model`` is rebuilt (and replaced), never used."""
+    import zipfile
+
     cands = viewpoint_model_path(model, config)
+    why = ""
     for p in cands:
         if p.exists():
             try:
-                return SparseViewpointModel.load(p)
-            except (OSError, ValueError, KeyError):
-                pass  # a stale or damaged cache file: rebuild it
+                vm = SparseViewpointModel.load(p)
+                check_model(vm, model, config)
+                return vm
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+                why = f" (the cache file {p} was unusable: {type(e).__name__}: {e})"  # stale or damaged: rebuild
     vm = build_viewpoint_model(model, config, renderer)
     for p in cands:
         try:
@@ -358,7 +696,7 @@ def load_or_build(model, config: ViewpointConfig = ViewpointConfig(), renderer=N
         except OSError:
             continue
     if log is not None:
-        log(f"built the viewpoint model of obj {model.obj_id} ({config.n_views} views) in {vm.build_s:.1f} s")
+        log(f"built the viewpoint model of obj {model.obj_id} ({config.n_views} views) in {vm.build_s:.1f} s{why}")
     return vm
 
 
