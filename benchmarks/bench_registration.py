@@ -3,6 +3,14 @@
     .venv/bin/python benchmarks/bench_registration.py synth [--scenes 12]   # recall vs visibility, errors, time
     .venv/bin/python benchmarks/bench_registration.py lmo                   # the real LM-O frame with depth
     .venv/bin/python benchmarks/bench_registration.py bin --root /tmp/binreg   # partpose synth --scene bin data
+    .venv/bin/python benchmarks/bench_registration.py compare [--scenes 20 --seeds 3]   # methods side by side
+
+``compare`` (``compare_methods.py``): partpose's mask-free registration and ``rgbd-registration+refine`` vs a
+plain Open3D FPFH+RANSAC+ICP mask-free baseline vs OpenCV contrib's surface_matching PPF (in its own venv,
+``/tmp/cvc``), on the real LM-O frame and synthetic RGB-D table scenes (``rgbd_scenes.py``: LM-O parts + the
+code-made shapes of ``partpose.synth.shapes``, distractors, Kinect-like and RealSense-like depth); time per frame,
+recall, confident-wrong poses, spread over seeds; time against parts searched and scene points (``--plot``).
+Quick: ``compare --scenes 3 --seeds 1 --no-sweeps``.
 
 ``synth``: synthetic RGB-D table scenes (``partpose.synth.depth_scenes.make_scene``: LM-O CAD models, 1 mm @ 1 m
 Gaussian noise growing with z^2, 2 % random + 50 % edge dropouts), visible masks from the instance map (GT-derived,
@@ -16,6 +24,7 @@ derived from the GT poses (no mask folders exist in that dataset); ``--seed`` th
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from dataclasses import replace
@@ -24,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "src"))
+if not os.environ.get("PYTHONPATH"):  # PYTHONPATH=/work/main/src measures another checkout's partpose
+    sys.path.insert(0, str(REPO / "src"))
 
 from partpose.data.catalog import Catalog  # noqa: E402
 from partpose.estimators.base import Detection2D, Observation  # noqa: E402
@@ -303,7 +313,7 @@ def bench_lmo(oracle: bool) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["synth", "lmo", "bin"])
+    ap.add_argument("what", choices=["synth", "lmo", "bin", "compare"])
     ap.add_argument("--root", type=Path, default=Path("/tmp/binreg"), help="bin: dataset made by partpose synth")
     ap.add_argument("--images", type=int, default=10, help="bin: images used at most")
     ap.add_argument("--scenes", type=int, default=12)
@@ -315,6 +325,15 @@ def main() -> int:
     ap.add_argument("--maskfree", action="store_true", help="synth: mask-free mode instead of GT masks")
     ap.add_argument("--json", type=Path, default=None, help="synth/bin: write the per-object rows (JSON) here")
     ap.add_argument("--no-segments", action="store_true", help="mask-free: no per-segment search (segments.py)")
+    ap.add_argument("--seeds", type=int, default=3, help="compare: seeds per method (maskfree.seed / Open3D's)")
+    ap.add_argument("--methods", default="partpose,open3d,opencv", help="compare: comma-separated subset")
+    ap.add_argument("--search", choices=["all", "scene"], default="all",
+                    help="compare: parts searched per synthetic frame (all 12 catalog parts, or the frame's own)")
+    ap.add_argument("--o3d-iterations", type=int, default=20000, help="compare: Open3D RANSAC iterations (cap)")
+    ap.add_argument("--no-real", action="store_true", help="compare: without the real LM-O frame")
+    ap.add_argument("--no-sweeps", action="store_true", help="compare: no time-vs-parts / points sweeps")
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/partpose-bench"), help="compare: scenes go here")
+    ap.add_argument("--plot", type=Path, default=None, help="compare: sweep plot PNG (+ .json beside it)")
     a = ap.parse_args()
     global JSON_OUT, MASKFREE
     JSON_OUT = a.json
@@ -323,7 +342,15 @@ def main() -> int:
     if not (LMO / "models").is_dir():
         print(f"{LMO} not found")
         return 1
-    if a.what == "synth" and a.maskfree:
+    if a.what == "compare":
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from compare_methods import CompareConfig, run_compare
+
+        run_compare(CompareConfig(scenes=a.scenes, seeds=a.seeds, scene_seed=a.seed, real=not a.no_real,
+                                  search=a.search, methods=tuple(a.methods.split(",")), o3d_iterations=a.o3d_iterations,
+                                  sweeps=not a.no_sweeps, cache=a.cache, plot=a.plot,
+                                  out_json=a.json or a.cache / "compare.json"), LMO)
+    elif a.what == "synth" and a.maskfree:
         bench_synth_maskfree(a.scenes, a.per_scene, a.seed)
     elif a.what == "synth":
         bench_synth(a.scenes, a.per_scene, a.seed, 0 if a.no_baseline else a.baseline_every)

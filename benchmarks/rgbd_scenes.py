@@ -67,6 +67,23 @@ class SceneFrame:
     gts: list[tuple[int, Pose, float]]
 
 
+def shapes_module():
+    """``partpose.synth.shapes``, or this checkout's copy of it when the imported partpose (another checkout, via
+    PYTHONPATH) has none."""
+    try:
+        from partpose.synth import shapes
+    except ImportError:
+        import importlib.util
+        import sys
+
+        path = Path(__file__).resolve().parents[1] / "src" / "partpose" / "synth" / "shapes.py"
+        spec = importlib.util.spec_from_file_location("partpose_bench_shapes", path)
+        shapes = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = shapes
+        spec.loader.exec_module(shapes)
+    return shapes
+
+
 def _key(cfg: SceneSetConfig, models_dir: Path) -> str:
     names = sorted(p.name for p in Path(models_dir).glob("obj_*.ply"))
     return hashlib.sha1(json.dumps([asdict(cfg), names]).encode()).hexdigest()[:10]
@@ -74,7 +91,7 @@ def _key(cfg: SceneSetConfig, models_dir: Path) -> str:
 
 def mixed_models(out_dir, lmo_models) -> Path:
     """A BOP models folder: LM-O's meshes (symlinks) + the code-made shapes 101-104 (made once)."""
-    from partpose.synth.shapes import write_models
+    write_models = shapes_module().write_models
 
     out = Path(out_dir)
     if not (out / "models_info.json").exists():

@@ -237,6 +237,13 @@ def housing(obj_id: int = 104, size: HousingSize = HousingSize()) -> ObjectModel
 
 #: The shapes by obj_id (the defaults of each function).
 SHAPES: dict[int, Callable[[], ObjectModel]] = {101: bracket, 102: bottle, 103: hex_nut, 104: housing}
+#: Variants (other sizes; the bottle without its bump, rotationally symmetric) to grow a catalog, e.g. to 16 parts.
+EXTRA_SHAPES: dict[int, Callable[[], ObjectModel]] = {
+    105: lambda: bottle(105, BottleSize(bump_depth_mm=0.0)),
+    106: lambda: bracket(106, BracketSize(length_mm=150.0, width_mm=30.0, height_mm=35.0, thickness_mm=10.0)),
+    107: lambda: hex_nut(107, NutSize(circumradius_mm=15.0, hole_radius_mm=7.0, height_mm=12.0)),
+    108: lambda: housing(108, HousingSize(size_mm=(120.0, 70.0, 30.0), boss_xy_mm=(-35.0, 10.0))),
+}
 
 
 def _diam_bracket(s: BracketSize = BracketSize()) -> float:
