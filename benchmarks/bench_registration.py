@@ -316,7 +316,7 @@ def main() -> int:
     ap.add_argument("what", choices=["synth", "lmo", "bin", "compare"])
     ap.add_argument("--root", type=Path, default=Path("/tmp/binreg"), help="bin: dataset made by partpose synth")
     ap.add_argument("--images", type=int, default=10, help="bin: images used at most")
-    ap.add_argument("--scenes", type=int, default=12)
+    ap.add_argument("--scenes", type=int, default=None, help="synth: 12, compare: 20 synthetic scenes by default")
     ap.add_argument("--per-scene", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-baseline", action="store_true")
@@ -335,6 +335,8 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/partpose-bench"), help="compare: scenes go here")
     ap.add_argument("--plot", type=Path, default=None, help="compare: sweep plot PNG (+ .json beside it)")
     a = ap.parse_args()
+    if a.scenes is None:
+        a.scenes = 20 if a.what == "compare" else 12
     global JSON_OUT, MASKFREE
     JSON_OUT = a.json
     MASKFREE = replace(MaskFreeConfig(), seed=a.seed if a.what == "lmo" else 0,

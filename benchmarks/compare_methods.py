@@ -488,10 +488,14 @@ def run_compare(cfg: CompareConfig, lmo: Path) -> dict:
     rows: list[dict] = []
     scenes = {}
 
+    partial = Path(cfg.out_json).with_suffix(".partial.json")
+    partial.parent.mkdir(parents=True, exist_ok=True)
+
     def add(method, seed, frame, out):
         r = {"method": method, "seed": seed, **score_outcome(frame, out, errors, cfg.min_visib)}
         rows.append(r)
         _log_row(r)
+        partial.write_text(json.dumps({"rows": rows}, default=_jsonable))  # survives a killed run
 
     notes: dict = {}
     if "partpose" in cfg.methods:
