@@ -668,3 +668,12 @@ def plot_sweeps(sw: dict, png: Path) -> None:
     fig.savefig(png, dpi=110)
     png.with_suffix(".json").write_text(json.dumps(sw, default=_jsonable, indent=1))
     print(f"wrote {png} and {png.with_suffix('.json')}")
+
+
+def summarise_file(path) -> dict:
+    """The table and per-object recall again from a compare JSON (or its ``.partial.json`` of a killed run)."""
+    rows = json.loads(Path(path).read_text())["rows"]
+    summary = summarise(rows)
+    print_table(summary)
+    per_object(rows)
+    return summary
