@@ -435,6 +435,15 @@ def per_object(rows: list[dict]) -> None:
             ts = [t for r in rows if r["method"] == m and r["variant"] != "real" for t in r["targets"] if t["obj"] == o]
             cells.append(f"{np.mean([t['right'] for t in ts]):5.2f}" if ts else "    -")
         print(f"  {m:24s} " + " ".join(cells))
+    cw: dict = {}
+    for r in rows:
+        if r["variant"] != "real":
+            for o in r["confident_wrong_ids"]:
+                cw.setdefault(r["method"], {}).setdefault(o, 0)
+                cw[r["method"]][o] += 1
+    for m, d in cw.items():
+        print(f"  confident-wrong poses by object, {m} (seeds pooled; absent parts included): "
+              + ", ".join(f"{o}: {n}" for o, n in sorted(d.items())))
 
 
 # ------------------------------------------------------------------------------------------------------- driver
