@@ -101,9 +101,11 @@ def score_outcome(frame: Frame, out: Outcome, errors: Errors, min_visib: float) 
             rows.append(dict(obj=oid, err=None, vis=None, score=None, right=False))
     conf = [(oid, pose) for oid, pose, _, c in out.poses if c]
     cw = [oid for oid, pose in conf if errors.nearest(frame, oid, pose)[0] >= 0.1]
+    poses = [dict(obj=oid, t_mm=[round(float(x), 1) for x in pose.t], score=round(float(s), 3), confident=bool(c),
+                  err=round(min(errors.nearest(frame, oid, pose)[0], 99.0), 3)) for oid, pose, s, c in out.poses]
     return dict(frame=frame.name, variant=frame.variant, t=out.t_s, n_targets=len(targets),
                 n_right=sum(r["right"] for r in rows), n_confident=len(conf), confident_wrong=len(cw),
-                confident_wrong_ids=cw, targets=rows, extra=out.extra)
+                confident_wrong_ids=cw, targets=rows, extra=out.extra, poses=poses)
 
 
 # --------------------------------------------------------------------------------------------------- partpose
