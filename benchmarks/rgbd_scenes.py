@@ -115,18 +115,29 @@ def make_scene_set(cache: Path, lmo_models: Path, cfg: SceneSetConfig = SceneSet
     return root
 
 
-def _splat(uv: np.ndarray, z: np.ndarray, w: int, h: int) -> np.ndarray:
+def _splat(uv: np.ndarray, z: np.ndarray, w: int, h: int, rel_tol: float = 0.015) -> np.ndarray:
     """Z-buffer (H, W) of points at pixel coordinates ``uv`` (N, 2, float) with depth ``z`` (N,), each written
-    to the 2 x 2 pixels around it (no cracks when the footprint grows a little); 0 = empty."""
-    buf = np.full(h * w, np.inf, np.float32)
-    u0, v0 = np.floor(uv[:, 0] - 0.5).astype(np.int64), np.floor(uv[:, 1] - 0.5).astype(np.int64)
+    to the 2 x 2 pixels around it (no cracks when the footprint grows a little): the front surface is the nearest
+    value, and the pixel gets the mean of the values within ``rel_tol`` x z of it (the plain minimum would pull
+    a slanted surface ~1 px towards the camera, -5 mm at 1.5 m); 0 = empty."""
+    us, vs, zs = [], [], []
+    u0, v0 = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)  # pixel p: uv in [p-1, p+1)
     for du in (0, 1):
         for dv in (0, 1):
             u, v = u0 + du, v0 + dv
             ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-            np.minimum.at(buf, v[ok] * w + u[ok], z[ok].astype(np.float32))
-    buf[~np.isfinite(buf)] = 0.0
-    return buf.reshape(h, w)
+            us.append(u[ok])
+            vs.append(v[ok])
+            zs.append(z[ok])
+    idx = np.concatenate(vs) * w + np.concatenate(us)
+    zz = np.concatenate(zs).astype(np.float64)
+    front = np.full(h * w, np.inf)
+    np.minimum.at(front, idx, zz)
+    near = zz <= front[idx] * (1.0 + rel_tol)
+    acc = np.bincount(idx[near], zz[near], minlength=h * w)
+    cnt = np.bincount(idx[near], minlength=h * w)
+    out = np.where(cnt > 0, acc / np.maximum(cnt, 1), 0.0)
+    return out.reshape(h, w).astype(np.float32)
 
 
 def _project(depth: np.ndarray, cam_from: Camera, to_from_from: np.ndarray, cam_to: Camera) -> np.ndarray:
