@@ -630,7 +630,8 @@ def run_sweeps(cfg: CompareConfig, catalog, frames, lmo: Path) -> dict:
             row = {"n_parts": k, **timed(fk), "load": os.getloadavg()[0]}
             out["parts"].append(row)
             print(f"  sweep parts {k:2d}: " + ", ".join(f"{a} {b:.2f}" for a, b in row.items()
-                                                        if a not in ("n_parts", "scene_points")), flush=True)
+                                                        if a not in ("n_parts", "scene_points", "load"))
+                  + f" [{load_str()}]", flush=True)
     if real:
         r0 = real[0]
         ids = [5, 6, 9, 12]
@@ -641,7 +642,8 @@ def run_sweeps(cfg: CompareConfig, catalog, frames, lmo: Path) -> dict:
             row = {"keep": keep, "valid_px": int((d > 0).sum()), **timed(fk), "load": os.getloadavg()[0]}
             out["points"].append(row)
             print(f"  sweep points keep {keep:.2f} ({row['valid_px']} px): " + ", ".join(
-                f"{a} {b:.2f}" for a, b in row.items() if a not in ("keep", "valid_px")), flush=True)
+                f"{a} {b:.2f}" for a, b in row.items() if a not in ("keep", "valid_px", "scene_points", "load"))
+                + f" (scene points after plane removal {row.get('scene_points', '-')}) [{load_str()}]", flush=True)
     if cv is not None:
         cv.close()
     if cfg.plot is not None:
