@@ -82,3 +82,11 @@ def test_mixed_folder_links_other_models(tmp_path):
     assert cat[7].symmetric and cat[7].diameter == pytest.approx(47.5395, abs=1e-3)
     with pytest.raises(ValueError):
         shapes.write_models(tmp_path / "c", [shapes.hex_nut(7)], link_from=src)
+
+
+def test_extra_shapes_grow_the_catalog_to_16(tmp_path):
+    extra = {o: f() for o, f in shapes.EXTRA_SHAPES.items()}
+    assert sorted(extra) == [105, 106, 107, 108] and all(m.obj_id == o for o, m in extra.items())
+    assert extra[105].info["symmetries_continuous"][0]["axis"] == [0, 0, 1]  # the bottle without its bump
+    assert extra[107].symmetric and extra[107].diameter == pytest.approx(np.hypot(30.0, 12.0), abs=1e-3)
+    assert extra[106].diameter == pytest.approx(np.sqrt(150**2 + 30**2 + 35**2), abs=1e-3)
