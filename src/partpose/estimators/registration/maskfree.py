@@ -77,6 +77,8 @@ class MaskFreeConfig:
     # False: Open3D ICP with a ray-cast visibility render per round, and every hypothesis rendered and scored
     rescore: int = 10
     polish: int = 3  # ... the best this many of them refined again by Open3D's ICP before the rendered score
+    icp_rounds: int = 1  # projective ICP: rounds, the seen points found again at the start of each (2 measured the
+    # same on the LM-O frame, 3 seeds, and 12 synthetic scenes, at 1.3x the time)
     icp_points: int = 400  # projective ICP: at most this many of the seen model points (evenly thinned)
     icp_window_px: int = 12  # projective ICP: correspondence search window cap (px), searched ...
     icp_window_samples: int = 4  # ... at this many steps either side of the projected point
@@ -426,10 +428,10 @@ class MaskFreePipeline(Pipeline):
         return s * self.support_plausibility(obj_id, pose, scene.plane) if scene.plane is not None else s
 
     def refine_fast(self, observation: Observation, obj_id: int, scene: Scene, poses) -> list[tuple[Pose, float]]:
-        """Each pose refined by projective ICP (``projective.icp``: ``model.refine_rounds`` rounds of the
-        ``model.icp`` stages, the seen points from the view table at the start of each round) against the search
-        region's observed points within ``icp_radius_frac_d`` x d of its origin; occlusion-aware with
-        ``icp_occlusion``. Returns (pose, ``point_score``) for the poses that kept at least 6 pairs."""
+        """Each pose refined by projective ICP (``projective.icp``: ``icp_rounds`` rounds of the ``model.icp`` stages,
+        the seen points found at the start of each round) against the search region's observed points within
+        ``icp_radius_frac_d`` x d of its origin; occlusion-aware with ``icp_occlusion``. Returns (pose,
+        ``point_score``) for every pose (a round with fewer than 6 pairs leaves it as it was)."""
         from partpose.estimators.registration.projective import icp
 
         c, mc = self.config, self.models.config
@@ -446,7 +448,7 @@ class MaskFreePipeline(Pipeline):
             R, t = p.R, p.t
             win = np.minimum(np.ceil(dists * K[0, 0] / max(p.t[2], 100.0)), c.icp_window_px).astype(np.int64)
             step = np.maximum(win // max(c.icp_window_samples, 1), 1).astype(np.int64)
-            for _ in range(mc.refine_rounds):
+            for _ in range(c.icp_rounds):
                 idx = self.seen(scene, obj_id, Pose(R, t), tau if c.icp_occlusion else 0.0)
                 if len(idx) < 6:
                     break
