@@ -31,6 +31,7 @@ OPTIONAL_VERBS: dict[str, str] = {
     "detect": "partpose.cli.detect",
     "annotate": "partpose.cli.annotate",
     "realism": "partpose.cli.realism",
+    "ros2": "partpose.cli.ros2",
 }
 
 
@@ -61,7 +62,11 @@ def build_parser(verbs: dict[str, str], only: str | None = None) -> argparse.Arg
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    argv = sys.argv[1:] if argv is None else list(argv)
+    ros_args = None  # `partpose ros2 ... --ros-args -r a:=b -p x:=1`: the tail goes to rclpy untouched
+    if "--ros-args" in argv:
+        k = argv.index("--ros-args")
+        argv, ros_args = argv[:k], argv[k:]
     verbs = _available_verbs()
     only = argv[0] if argv and argv[0] in verbs else None
     parser = build_parser(verbs, only=only)
@@ -71,6 +76,12 @@ def main(argv: list[str] | None = None) -> int:
             return int(ns._run(ns) or 0)
         mod = ns._module
         config = config_from_namespace(mod.Config, ns)
+        if ros_args is not None:
+            if "ros_args" not in getattr(mod.Config, "__dataclass_fields__", {}):
+                raise PartposeError(f"--ros-args: only partpose ros2 takes ROS arguments, not {ns.verb}")
+            import dataclasses
+
+            config = dataclasses.replace(config, ros_args=tuple(ros_args))
         return int(mod.main(config) or 0)
     except PartposeError as e:
         print(f"partpose {ns.verb}: error: {e}", file=sys.stderr)

@@ -54,6 +54,13 @@ class Config:
                                   "the verifier's calibrated threshold for the +refine presets, 0 for the others; "
                                   "--min-score 0 keeps every pose, e.g. for BOP scoring)")
     threads: int = arg(1, help="CPU threads of torch and OpenCV (1 is fastest on a busy 2-core machine)")
+    cell: Path | None = arg(None, help="--image / --bag: a robot cell JSON (docs/robot.md): grasps for the confident "
+                            "poses -> grasps.json, drawn on overlay.png (--bag: the /partpose/grasps topic)")
+    bag: Path | None = arg(None, help="a ROS 2 bag (rosbag2 folder, .mcap or .db3): run on its synchronised colour/depth/"
+                           "camera_info frames and write the partpose topics to the --out bag (OUT.mcap: one file)")
+    bag_topics: tuple[str, str, str] = arg(("/camera/color/image_raw", "/camera/aligned_depth_to_color/image_raw",
+                                            "/camera/color/camera_info"), metavar=("COLOR", "DEPTH", "INFO"),
+                                           help="--bag: the colour, depth (\"\" for none) and camera_info topics")
     working_range_mm: tuple[float, float] = arg((100.0, 3000.0), metavar=("MIN", "MAX"),
                                                 help="the camera's working range: poses whose object centre is "
                                                 "nearer or farther (mm) are never returned, with or without a "
@@ -325,10 +332,14 @@ def main(config: Config) -> int:
     from partpose.errors import InputError
     from partpose.estimators.pipeline import get_preset
 
-    if (config.dataset is None) == (config.image is None):
-        raise InputError("give exactly one of --dataset DIR or --image IMG")
+    if sum(v is not None for v in (config.dataset, config.image, config.bag)) != 1:
+        raise InputError("give exactly one of --dataset DIR, --image IMG or --bag BAG")
     if config.dataset is not None:
         return _dataset(config)
+    if config.bag is not None:
+        from partpose.ros.bag import predict_bag
+
+        return predict_bag(config)
     obs, depth_path = load_observation(config)
     name = method_name(config, obs.has_depth)
     preset = get_preset(name)
@@ -348,8 +359,23 @@ def main(config: Config) -> int:
     doc = poses_document(res, image=config.image, depth=depth_path, camera=obs.camera, method=name, time_s=dt,
                          models=models, min_score=min_score, threshold=thr)
     write_json_atomic(out / "poses.json", doc)
-    write_image_atomic(out / "overlay.png", draw_overlay(obs.image, res, obs.camera, catalog))
+    overlay = draw_overlay(obs.image, res, obs.camera, catalog)
+    grasps = None
+    if config.cell is not None:
+        from partpose.robot.plan import grasps_for_prediction
+
+        grasps, overlay = grasps_for_prediction(config.cell, res, max(min_score, thr or 0.0), obs, overlay)
+        write_json_atomic(out / "grasps.json", grasps)
+    write_image_atomic(out / "overlay.png", overlay)
     print_table(doc, n_below=len(everything) - len(res))
+    if grasps is not None:
+        best = {}
+        for g in grasps["grasps"]:
+            best.setdefault(g["instance"], g)
+        print(f"{len(grasps['grasps'])} collision-free grasps for {len(best)} confident parts "
+              f"({len(grasps['rejected'])} rejected, {len(grasps['refused_poses'])} poses refused): "
+              + ", ".join(f"obj {g['obj_id']} {g['gripper']} clear {g['clearance_mm']:.0f} mm" for g in best.values())
+              + f" -> {out / 'grasps.json'}")
     far = [d for d in doc["dropped"] if d["source"] == "working-range"]
     if far:
         print(f"  {len(far)} pose(s) never returned: " + "; ".join(f"obj {d['obj_id']} {d['reason']}" for d in far[:4])

@@ -1,0 +1,53 @@
+"""Two-process ROS 2 test plumbing: a random ROS_DOMAIN_ID, localhost-only discovery, the ``partpose ros2`` node
+and the plain-rclpy camera (``rclpy_client.py``) as subprocesses with bounded run times."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+MINI = REPO / "examples" / "lmo_mini"
+SCENE = MINI / "test" / "000002"
+CLIENT = Path(__file__).resolve().parent / "rclpy_client.py"
+
+
+def ros_env(tmp_path: Path) -> dict:
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(random.SystemRandom().randint(1, 101)), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               ROS_LOG_DIR=str(tmp_path / "roslog"), RCUTILS_COLORIZED_OUTPUT="0", PYTHONUNBUFFERED="1",
+               PYTHONPATH=os.pathsep.join([str(REPO / "src"), env.get("PYTHONPATH", "")]))
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    return env
+
+
+def start_node(env: dict, log: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "partpose.cli.main", "ros2", *args], cwd=REPO, env=env,
+                            stdout=log.open("w"), stderr=subprocess.STDOUT)
+
+
+def run_client(env: dict, out: Path, *args: str, im_id: int = 3, timeout: float = 400.0) -> tuple[int, dict]:
+    cmd = [sys.executable, str(CLIENT), "--rgb", str(SCENE / "rgb" / f"{im_id:06d}.png"),
+           "--depth", str(SCENE / "depth" / f"{im_id:06d}.png"), "--camera", str(MINI / "camera.json"),
+           "--out", str(out), *args]
+    p = subprocess.run(cmd, cwd=REPO, env=env, timeout=timeout, capture_output=True, text=True)
+    doc = json.loads(out.read_text()) if out.exists() else {}
+    return p.returncode, doc | {"_stderr": p.stderr[-3000:]}
+
+
+def stop_node(proc: subprocess.Popen, sig=signal.SIGTERM, timeout: float = 20.0) -> tuple[int, float]:
+    """Send ``sig``; (exit code, seconds to exit). Kills the node if it does not exit within ``timeout``."""
+    t = time.time()
+    proc.send_signal(sig)
+    try:
+        rc = proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        rc = proc.wait()
+    return rc, time.time() - t
