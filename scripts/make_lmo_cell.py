@@ -23,7 +23,7 @@ GRIPPERS = {
     "suction": {"type": "suction", "cup_radius_mm": 10, "cup_length_mm": 20, "shaft_radius_mm": 8,
                 "shaft_length_mm": 100},
     "two_finger": {"type": "two_finger", "finger_length_mm": 60, "finger_width_mm": 20, "finger_thickness_mm": 10,
-                   "max_opening_mm": 110, "palm_size_mm": [150, 40, 40]},
+                   "max_opening_mm": 140, "palm_size_mm": [180, 40, 40]},  # a 2F-140-like gripper
 }
 #: the robot base on the table plane, 450 mm from the parts' centre towards the table's -x
 BASE_FROM_TABLE = np.array([[1.0, 0, 0, 450.0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up partpose on a fresh Debian/Ubuntu machine: system libraries (apt), a venv at .venv, the package.
-# Idempotent: rerunning only installs what is missing. Usage: scripts/setup.sh [--dev]
+# Idempotent: rerunning only installs what is missing. Usage: scripts/setup.sh [--dev | --ros]
+# (--ros: the ROS 2 wheels of `partpose ros2` / `predict --bag`; --dev installs them too, for their tests)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -18,7 +19,7 @@ fi
 
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
-extra=""; [ "${1:-}" = "--dev" ] && extra="[dev]"
+extra=""; [ "${1:-}" = "--dev" ] && extra="[dev,ros]"; [ "${1:-}" = "--ros" ] && extra="[ros]"
 stamp=".venv/.partpose-installed$extra"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "[setup] pip install -e .$extra"

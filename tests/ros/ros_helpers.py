@@ -18,12 +18,17 @@ SCENE = MINI / "test" / "000002"
 CLIENT = Path(__file__).resolve().parent / "rclpy_client.py"
 
 
-def ros_env(tmp_path: Path) -> dict:
+def ros_env(tmp_path: Path, shm: bool = False) -> dict:
+    """The environment of both processes; ``shm``: Fast DDS shared-memory transport (examples/fastdds_shm.xml)
+    instead of the wheels' default UDP loopback."""
     env = dict(os.environ)
     env.update(ROS_DOMAIN_ID=str(random.SystemRandom().randint(1, 101)), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                ROS_LOG_DIR=str(tmp_path / "roslog"), RCUTILS_COLORIZED_OUTPUT="0", PYTHONUNBUFFERED="1",
                PYTHONPATH=os.pathsep.join([str(REPO / "src"), env.get("PYTHONPATH", "")]))
     env.pop("ROS_LOCALHOST_ONLY", None)
+    env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+    if shm:
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(REPO / "examples" / "fastdds_shm.xml")
     return env
 
 
