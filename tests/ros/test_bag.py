@@ -93,8 +93,10 @@ def test_bag_round_trip_equals_the_cli_poses(tmp_path):
     assert main(["predict", "--bag", str(tmp_path / "in"), "--out", str(out), "--cell", str(MINI / "cell.json"),
                  "--method", "rgbd-registration+refine"]) == 0
     assert main(["predict", "--image", str(SCENE / "rgb" / "000003.png"), "--depth",
-                 str(SCENE / "depth" / "000003.png"), *args, "--out", str(tmp_path / "cli")]) == 0
+                 str(SCENE / "depth" / "000003.png"), *args, "--cell", str(MINI / "cell.json"),
+                 "--out", str(tmp_path / "cli")]) == 0
     doc = json.loads((tmp_path / "cli" / "poses.json").read_text())
+    gdoc = json.loads((tmp_path / "cli" / "grasps.json").read_text())
     assert out.is_file() and not (tmp_path / ".out.mcap.partial").exists()
     got = {}
     with AnyReader([out], default_typestore=typestore()) as r:
@@ -114,4 +116,40 @@ def test_bag_round_trip_equals_the_cli_poses(tmp_path):
                for a, b in zip(conf, doc["poses"]))
     mk = got["/partpose/markers"][1].markers
     assert mk[0].action == 3 and sum(m.type == 10 for m in mk) == len(doc["poses"])
-    assert len(got["/partpose/grasps"][1].poses) == len(det["grasps"]) >= 4
+    # the README main job with --cell: >= 4 collision-free grasps, all for confident parts, the bag's the same
+    confident_ids = {p["obj_id"] for p in doc["poses"]}
+    assert len(gdoc["grasps"]) >= 4 and {g["obj_id"] for g in gdoc["grasps"]} <= confident_ids
+    assert all(g["clearance_mm"] >= 2 and not g["rejected"] for g in gdoc["grasps"])
+    assert all(doc["poses"][g["instance"]]["obj_id"] == g["obj_id"] for g in gdoc["grasps"])
+    gp = got["/partpose/grasps"][1]
+    assert gp.header.frame_id == "base_link" and len(gp.poses) == len(det["grasps"]) == len(gdoc["grasps"])
+    for p, g in zip(gp.poses, gdoc["grasps"]):
+        assert np.allclose(pose_from_msg(p).matrix.reshape(-1), g["base_from_gripper"], atol=1e-6, rtol=0)
+
+
+def test_bag_errors_are_one_line(tmp_path, capsys):
+    from partpose.cli.main import main
+
+    (tmp_path / "junk.mcap").write_bytes(b"not a bag")
+    assert main(["predict", "--bag", str(tmp_path / "junk.mcap"), "--out", str(tmp_path / "o.mcap")]) == 2
+    assert "cannot read it as a ROS 2 bag" in capsys.readouterr().err
+    write_bag(tmp_path / "in", [3])
+    assert main(["predict", "--bag", str(tmp_path / "in"), "--out", str(tmp_path / "o.mcap"), "--bag-topics",
+                 "/rgb", "", "/camera/color/camera_info"]) == 2
+    err = capsys.readouterr().err
+    assert "no colour topic '/rgb'" in err and "/camera/color/image_raw" in err
+    assert main(["predict", "--bag", str(tmp_path / "in"), "--image", str(SCENE / "rgb" / "000003.png"),
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "exactly one of --dataset DIR, --image IMG or --bag BAG" in capsys.readouterr().err
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_rviz_config_shows_the_partpose_topics():
+    from ruamel.yaml import YAML
+
+    cfg = YAML(typ="safe").load((REPO / "examples" / "partpose.rviz").read_text())
+    displays = {d["Class"]: d for d in cfg["Visualization Manager"]["Displays"]}
+    assert displays["rviz_default_plugins/MarkerArray"]["Topic"]["Value"] == "/partpose/markers"
+    topics = {d["Topic"]["Value"] for d in cfg["Visualization Manager"]["Displays"] if "Topic" in d}
+    assert {"/partpose/poses", "/partpose/grasps", "/camera/color/image_raw"} <= topics
+    assert cfg["Visualization Manager"]["Global Options"]["Fixed Frame"] == "camera_color_optical_frame"

@@ -13,7 +13,8 @@
   ``position_m``, ``orientation_xyzw``, ``cam_from_obj_mm`` (16); with a cell ``base_frame`` and ``grasps``
   (the ``grasps.json`` entries, best first; ``pose_index`` = the grasp's index in ``grasps``); ``timing_ms``.
 - ``grasps`` (geometry_msgs/PoseArray, with a cell): ``base_from_gripper`` of the accepted grasps, best first, in
-  ``base_frame``.
+  ``base_frame`` (eye-to-hand cells only: an eye-in-hand cell needs the robot pose at capture; ``grasps_error``
+  says so in the side channel).
 """
 
 from __future__ import annotations
@@ -96,7 +97,9 @@ def frame_messages(est, *, stamp_ns: int, frame_id: str, threshold: float, catal
     doc = {"stamp": {"sec": int(stamp_ns // 1_000_000_000), "nanosec": int(stamp_ns % 1_000_000_000)},
            "frame_id": frame_id, "method": method, "min_score": float(threshold), "poses": entries}
     out = {"poses": m.pose_array(hdr, confident)}
-    if cell is not None:
+    if cell is not None and cell.setup != "eye-to-hand":
+        doc["grasps_error"] = "eye-in-hand cell: the robot pose at capture is not known to the node; no grasps"
+    elif cell is not None:
         from partpose.robot.plan import detections_from_estimates, plan_confident
 
         plan = plan_confident(cell, detections_from_estimates(est), threshold)
@@ -104,8 +107,8 @@ def frame_messages(est, *, stamp_ns: int, frame_id: str, threshold: float, catal
         doc["grasps"] = [dict(c.to_dict(), pose_index=j) for j, c in enumerate(plan.accepted)]
         doc["refused_poses"] = plan.refused
         out["grasps"] = m.pose_array(m.header(stamp_ns, base_frame), [c.base_from_gripper for c in plan.accepted])
-        cam_from_base = cell.base_from_cam().inverse() if cell.setup == "eye-to-hand" else None
-        for j, c in enumerate(plan.best_per_instance().values() if cam_from_base is not None else []):
+        cam_from_base = cell.base_from_cam().inverse()
+        for j, c in enumerate(plan.best_per_instance().values()):
             a, b = (cam_from_base @ c.pre_grasp).t / 1000.0, (cam_from_base @ c.base_from_gripper).t / 1000.0
             pts = [m.make("geometry_msgs/msg/Point", x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in (a, b)]
             markers.append(_marker(hdr, "grasp", j, 0, points=pts, scale=_vec(0.006, 0.012, 0.02),
