@@ -4,8 +4,9 @@ Starts the node (reliable QoS, so that every frame arrives exactly once and the 
 and the plain-rclpy camera of ``tests/ros/rclpy_client.py`` as two processes (random ROS_DOMAIN_ID, localhost
 discovery), publishes the bundled RGB-D frame ``--frames`` times (each after the previous answer) and prints per
 frame: the node's estimate time, the end-to-end latency (camera publish -> /partpose/markers received by the
-camera process), the overhead = latency - estimate (decoding, pairing, output messages, grasp planning, DDS
-transport both ways), and the node-side overhead (frame complete -> published, minus the estimate).
+camera process), the overhead = latency - estimate (decoding, pairing, output messages, DDS transport both ways),
+the node-side overhead (frame complete -> poses and markers published, minus the estimate) and the grasp planning
+time (with the cell; published after the poses, on /partpose/grasps and in /partpose/detections).
 
     .venv/bin/python benchmarks/bench_ros2_latency.py                           # README preset + cell, 3 frames
     .venv/bin/python benchmarks/bench_ros2_latency.py --method tests/serve/blob_estimator.py:BlobEstimator
@@ -54,7 +55,7 @@ def main(argv=None) -> int:
           f"Fast DDS transport {a.transport}; "
           f"load {os.getloadavg()[0]:.2f} at the end; target: overhead <= {TARGET_MS:.0f} ms")
     print(f"{'frame':>5} {'estimate ms':>12} {'latency ms':>11} {'overhead ms':>12} {'node-side ms':>13} "
-          f"{'confident':>9}")
+          f"{'confident':>9} {'grasps ms':>10}")
     worst = 0.0
     for k, f in enumerate(doc["frames"]):
         tm = f["detections"]["timing_ms"]
@@ -63,7 +64,7 @@ def main(argv=None) -> int:
         worst = max(worst, over)
         n = sum(p["confident"] for p in f["detections"]["poses"])
         print(f"{k:>5} {tm['estimate']:12.1f} {lat:11.1f} {over:12.1f} "
-              f"{tm['publish_after_arrival'] - tm['estimate']:13.1f} {n:>9}")
+              f"{tm['publish_poses_after_arrival'] - tm['estimate']:13.1f} {n:>9} {tm.get('grasps', 0):10.1f}")
     ok = worst <= TARGET_MS
     print(f"worst overhead {worst:.1f} ms: {'within' if ok else 'OVER'} the {TARGET_MS:.0f} ms target")
     return 0 if ok else 1

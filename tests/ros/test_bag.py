@@ -102,7 +102,8 @@ def test_bag_round_trip_equals_the_cli_poses(tmp_path):
     with AnyReader([out], default_typestore=typestore()) as r:
         for conn, t_ns, raw in r.messages():
             got[conn.topic] = (t_ns, r.deserialize(raw, conn.msgtype))
-    assert set(got) == {"/partpose/poses", "/partpose/markers", "/partpose/detections", "/partpose/grasps"}
+    assert set(got) == {"/partpose/poses", "/partpose/markers", "/partpose/detections", "/partpose/grasps",
+                        "/partpose/grasp_markers"}
     t_ns, pa = got["/partpose/poses"]
     assert t_ns == stamps[0] + 1000 and pa.header.frame_id == "cam_optical"
     assert pa.header.stamp.sec * 10**9 + pa.header.stamp.nanosec == stamps[0]
@@ -148,8 +149,8 @@ def test_rviz_config_shows_the_partpose_topics():
     from ruamel.yaml import YAML
 
     cfg = YAML(typ="safe").load((REPO / "examples" / "partpose.rviz").read_text())
-    displays = {d["Class"]: d for d in cfg["Visualization Manager"]["Displays"]}
-    assert displays["rviz_default_plugins/MarkerArray"]["Topic"]["Value"] == "/partpose/markers"
-    topics = {d["Topic"]["Value"] for d in cfg["Visualization Manager"]["Displays"] if "Topic" in d}
-    assert {"/partpose/poses", "/partpose/grasps", "/camera/color/image_raw"} <= topics
+    by_topic = {d["Topic"]["Value"]: d["Class"] for d in cfg["Visualization Manager"]["Displays"] if "Topic" in d}
+    assert by_topic["/partpose/markers"] == by_topic["/partpose/grasp_markers"] == "rviz_default_plugins/MarkerArray"
+    assert by_topic["/partpose/poses"] == by_topic["/partpose/grasps"] == "rviz_default_plugins/PoseArray"
+    assert by_topic["/camera/color/image_raw"] == "rviz_default_plugins/Image"
     assert cfg["Visualization Manager"]["Global Options"]["Fixed Frame"] == "camera_color_optical_frame"

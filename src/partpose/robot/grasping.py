@@ -49,7 +49,8 @@ class GraspCandidate:
                 "symmetry_index": self.symmetry_index, "gripper": self.gripper,
                 "base_from_gripper": self.base_from_gripper.to_list16(),
                 "pre_grasp_base_from_gripper": self.pre_grasp.to_list16(), "score": self.score,
-                "approach_angle_deg": round(self.approach_angle_deg, 4), "clearance_mm": round(self.clearance_mm, 3),
+                "approach_angle_deg": round(self.approach_angle_deg, 4),
+                "clearance_mm": None if np.isnan(self.clearance_mm) else round(self.clearance_mm, 3),
                 "nearest_obstacle": self.nearest, "rank_value": round(self.rank_value, 6), "rejected": self.rejected}
 
 
@@ -96,13 +97,15 @@ def plan_grasps(cell: Cell, detections: list[ObjectDetection], base_from_gripper
             angle = float(np.degrees(np.arccos(np.clip(a_base @ pref, -1, 1))))
             pre = bfg @ Pose(np.eye(3), -pl.approach_distance_mm * tg.approach)
             sweep = pre.t - bfg.t
-            clear, nearest = float("inf"), ""
-            for shape in cell.grippers[tg.gripper].shapes(tg.opening_mm):
-                sw = shape.transformed(bfg).swept(sweep)
-                for ob in obstacles:
-                    s = separation(sw, ob)
-                    if s < clear:
-                        clear, nearest = s, f"{shape.name} vs {ob.name}"
+            clear, nearest = float("nan"), "not checked: approach too steep"
+            if angle <= pl.max_approach_angle_deg:  # the collision test only for grasps the angle admits
+                clear, nearest = float("inf"), ""
+                for shape in cell.grippers[tg.gripper].shapes(tg.opening_mm):
+                    sw = shape.transformed(bfg).swept(sweep)
+                    for ob in obstacles:
+                        s = separation(sw, ob)
+                        if s < clear:
+                            clear, nearest = s, f"{shape.name} vs {ob.name}"
             c = GraspCandidate(i, d.obj_id, gi, si, tg.gripper, bfg, pre, float(d.score), angle, clear, nearest)
             if angle > pl.max_approach_angle_deg:
                 c.rejected = f"approach angle {angle:.1f} deg > {pl.max_approach_angle_deg} deg"

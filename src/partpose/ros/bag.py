@@ -3,7 +3,7 @@
 The colour / depth / camera_info topics (``--bag-topics``) are paired by stamp as the node pairs them
 (``sync.FrameSync``, 20 ms slop); each frame is estimated and the node's output topics
 (``outputs.frame_messages``: ``/partpose/poses``, ``/partpose/markers``, ``/partpose/detections`` and, with
-``--cell``, ``/partpose/grasps``) are written to a new bag at the colour message's log time. ``OUT`` ending in
+``--cell``, ``/partpose/grasps`` and ``/partpose/grasp_markers``) are written to a new bag at the colour message's log time. ``OUT`` ending in
 ``.mcap`` is one MCAP file (``ros2 bag play OUT.mcap``, ``rosbags`` read it), anything else a rosbag2 folder.
 The output appears only when complete (written beside it, then renamed).
 """
@@ -99,13 +99,12 @@ def predict_bag(config) -> int:
     tmp = out.parent / f".{out.name}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
     topics = Topics()
-    names = {"poses": topics.poses, "markers": topics.markers, "detections": topics.detections,
-             "grasps": topics.grasps}
+    names = {k: getattr(topics, k) for k in TYPES}
     n_bad, n_confident = 0, 0
     with _writer(tmp) as w, Progress(TextColumn("predict --bag"), BarColumn(), MofNCompleteColumn(),
                                      TextColumn("frames"), TimeElapsedColumn()) as bar:
         conns = {k: w.add_connection(t, TYPES[k], typestore=m.typestore()) for k, t in names.items()
-                 if k != "grasps" or cell is not None}
+                 if k not in ("grasps", "grasp_markers") or cell is not None}
         task = bar.add_task("predict", total=len(frames))
         for f, t_ns in zip(frames, times):
             try:

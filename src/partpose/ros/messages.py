@@ -1,5 +1,5 @@
 """ROS 2 messages <-> numpy, without rclpy: messages are ``rosbags`` dataclasses of the Jazzy type store,
-(de)serialised as CDR byte-identically to rclpy, so the same code serves the node (raw publish/subscribe) and bags.
+(de)serialised as the same CDR as rclpy (values and layout; padding bytes may differ), so the same code serves the node (raw publish/subscribe) and bags.
 
 Inputs (REP 118, RealSense driver defaults): ``sensor_msgs/Image`` colour ``rgb8``/``bgr8`` (also ``rgba8``,
 ``bgra8``, ``mono8``), depth ``16UC1`` (mm) or ``32FC1`` (m; NaN/inf = no measurement), ``sensor_msgs/CameraInfo``

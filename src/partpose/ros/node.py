@@ -4,7 +4,7 @@ Threads: the executor's threads only decode and pair messages (``sync.FrameSync`
 worker thread runs the estimator on the newest paired frame and publishes (``outputs.frame_messages``). While an
 estimate runs, ``busy_policy`` ``latest`` keeps only the newest frame for the next estimate (older ones are
 dropped and counted), ``drop`` drops every frame that arrives meanwhile: nothing queues up. Messages are taken
-and published as raw CDR and (de)serialised by ``partpose.ros.messages`` (rosbags), byte-identical to rclpy.
+and published as raw CDR and (de)serialised by ``partpose.ros.messages`` (rosbags), the same CDR as rclpy's.
 A bad message (encoding, size, NaN intrinsics, empty data) is logged once per reason and skipped. A frame whose
 stamp is not newer than the last one taken (a re-sent frame, or one up to 1 s older) is ignored, so a camera
 may re-send a frame over a lossy best-effort link without it being estimated twice.
@@ -19,7 +19,7 @@ from dataclasses import dataclass, fields, replace
 
 from partpose.errors import InputError
 from partpose.ros import messages as m
-from partpose.ros.outputs import TYPES, Topics, frame_messages
+from partpose.ros.outputs import TYPES, Topics, frame_messages, grasp_messages, pose_messages
 from partpose.ros.sync import Frame, FrameSync
 
 
@@ -83,10 +83,11 @@ class PartposeNode:
         self._subs = [self.node.create_subscription(cls, topic, self._on_raw(add, tname, what), qos_in, raw=True)
                       for topic, cls, add, tname, what in inputs]
         t = Topics()
-        self.topics = {"poses": t.poses, "markers": t.markers, "detections": t.detections, "grasps": t.grasps}
+        self.topics = {"poses": t.poses, "markers": t.markers, "detections": t.detections, "grasps": t.grasps,
+                       "grasp_markers": t.grasp_markers}
         msg_cls = {m.POSE_ARRAY: PoseArray, m.MARKER_ARRAY: MarkerArray, m.STRING: String}
         self._pubs = {k: self.node.create_publisher(msg_cls[TYPES[k]], topic, 10) for k, topic in self.topics.items()
-                      if k != "grasps" or self.cell is not None}
+                      if k not in ("grasps", "grasp_markers") or self.cell is not None}
         self._srv = self.node.create_service(Trigger, "~/estimate_once", self._on_trigger,
                                              callback_group=MutuallyExclusiveCallbackGroup())
         self._warm_outputs()
@@ -234,19 +235,24 @@ class PartposeNode:
         t2 = time.perf_counter()
         thr = self.p.min_score if self.p.min_score >= 0 else confidence_threshold(self.estimator, obs)
         timing = {"decode": decode_ms, "queue": 1000 * (t1 - arrived), "estimate": 1000 * (t2 - t1)}
+        kw = {"stamp_ns": frame.stamp_ns, "frame_id": frame.frame_id, "threshold": thr}
+        out, doc, est = pose_messages(est, catalog=self.catalog, method=estimator_name(self.estimator), **kw)
+        for k in ("poses", "markers"):  # at once: grasp planning must not delay the poses
+            self._pubs[k].publish(m.serialize(out[k]))
+        timing["publish_poses_after_arrival"] = 1000 * (time.perf_counter() - arrived)
+        if self.cell is not None:
+            t3 = time.perf_counter()
+            out = grasp_messages(est, doc, self.cell, base_frame=self.p.base_frame, **kw)
+            for k, msg in out.items():
+                self._pubs[k].publish(m.serialize(msg))
+            timing["grasps"] = 1000 * (time.perf_counter() - t3)
         with self._lock:
             self.stats["estimates"] += 1
             stats = dict(self.stats, bad_by_reason=dict(self._bad_seen))
-        out = frame_messages(est, stamp_ns=frame.stamp_ns, frame_id=frame.frame_id, threshold=thr,
-                             catalog=self.catalog, cell=self.cell, base_frame=self.p.base_frame,
-                             method=estimator_name(self.estimator), timing_ms=timing)
-        doc = json.loads(out["detections"].data)
-        doc["timing_ms"]["publish_after_arrival"] = round(1000 * (time.perf_counter() - arrived), 3)
+        timing["publish_after_arrival"] = 1000 * (time.perf_counter() - arrived)
+        doc["timing_ms"] = {k: round(float(v), 3) for k, v in timing.items()}
         doc["stats"] = stats
-        out["detections"] = m.string_msg(json.dumps(doc))
-        for k in ("detections", "poses", "grasps", "markers"):  # markers last: a reader of all topics waits on it
-            if k in out and k in self._pubs:
-                self._pubs[k].publish(m.serialize(out[k]))
+        self._pubs["detections"].publish(m.serialize(m.string_msg(json.dumps(doc))))  # last: the full record
         confident = [p["obj_id"] for p in doc["poses"] if p["confident"]]
         self.log.info(f"frame {frame.stamp_ns}: {len(confident)} confident poses {confident} in "
                       f"{timing['estimate']:.0f} ms")

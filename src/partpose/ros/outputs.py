@@ -1,12 +1,15 @@
-"""The messages partpose publishes for one frame (the node and ``predict --bag`` write the same ones).
+"""The messages partpose publishes for one frame (the node and ``predict --bag`` write the same ones), in two
+phases: ``pose_messages`` (poses, markers: published as soon as the estimate ends) and ``grasp_messages`` (grasp
+planning takes 0.1-0.5 s on the bundled frame; then the side channel with everything).
 
 - ``poses`` (geometry_msgs/PoseArray): the confident poses, best first, metres + quaternions, header = the image's
   stamp and frame (REP 103 / the camera's optical frame).
 - ``markers`` (visualization_msgs/MarkerArray): a DELETEALL marker first, then per confident pose one
   MESH_RESOURCE marker (``ns`` = ``obj_<6-digit id>``, ``id`` = the instance number of that part in this frame,
   ``mesh_resource`` = the CAD model as a ``file://`` URI, scale 0.001: models are in mm) and one TEXT_VIEW_FACING
-  marker (same ``ns``, ``id`` = 1000 + the instance number, text ``obj <id> <confidence>``); with a cell, the
-  best grasp of each part as an ARROW (``ns`` = ``grasp``, pre-grasp -> grasp) in the image frame.
+  marker (same ``ns``, ``id`` = 1000 + the instance number, text ``obj <id> <confidence>``).
+- ``grasp_markers`` (MarkerArray, with a cell): DELETEALL, then the best grasp of each part as an ARROW (``ns`` =
+  ``grasp``, pre-grasp -> grasp) in the image frame (no TF needed in RViz).
 - ``detections`` (std_msgs/String, JSON): the machine-readable side channel: ``stamp`` {sec, nanosec},
   ``frame_id``, ``method``, ``min_score``, every pose (confident or not) with ``obj_id``, ``score``,
   ``confident``, ``pose_index`` (into ``poses``; null when not confident), ``marker`` {ns, id},
@@ -38,9 +41,11 @@ class Topics:
     markers: str = "/partpose/markers"
     detections: str = "/partpose/detections"
     grasps: str = "/partpose/grasps"
+    grasp_markers: str = "/partpose/grasp_markers"
 
 
-TYPES = {"poses": m.POSE_ARRAY, "markers": m.MARKER_ARRAY, "detections": m.STRING, "grasps": m.POSE_ARRAY}
+TYPES = {"poses": m.POSE_ARRAY, "markers": m.MARKER_ARRAY, "detections": m.STRING, "grasps": m.POSE_ARRAY,
+         "grasp_markers": m.MARKER_ARRAY}
 
 
 def marker_ns(obj_id: int) -> str:
@@ -65,14 +70,11 @@ def mesh_uri(catalog, obj_id: int) -> str:
     return "" if path is None else path.resolve().as_uri()
 
 
-def frame_messages(est, *, stamp_ns: int, frame_id: str, threshold: float, catalog=None, cell=None,
-                   base_frame: str = "base_link", method: str = "", timing_ms: dict | None = None) -> dict:
-    """``{"poses", "markers", "detections"[, "grasps"]}`` -> rosbags messages for one frame's ``est``
-    (``PoseEstimates``; see the module doc). ``threshold``: a pose is confident at ``score >= threshold``;
-    ``cell``: a ``partpose.robot.cell.Cell`` (grasps for the confident poses only)."""
+def pose_messages(est, *, stamp_ns: int, frame_id: str, threshold: float, catalog=None, method: str = ""):
+    """Phase 1 of a frame (published at once): ``({"poses", "markers"}, the side-channel document without grasps
+    and timings, the estimates sorted best first)``. ``threshold``: a pose is confident at ``score >= threshold``."""
     hdr = m.header(stamp_ns, frame_id)
-    order = sorted(range(len(est)), key=lambda i: -est.scores[i])
-    est = est.select(order)
+    est = est.select(sorted(range(len(est)), key=lambda i: -est.scores[i]))
     markers = [m.make("visualization_msgs/msg/Marker", header=hdr, action=3)]  # DELETEALL: RViz drops stale parts
     confident, entries, count = [], [], {}
     for oid, pose, score, _ in est:
@@ -85,9 +87,8 @@ def frame_messages(est, *, stamp_ns: int, frame_id: str, threshold: float, catal
             ns = marker_ns(oid)
             entry["pose_index"], entry["marker"] = len(confident), {"ns": ns, "id": k}
             confident.append(pose)
-            pm = m.pose_msg(pose)
-            markers.append(_marker(hdr, ns, k, 10, pose=pm, scale=_vec(0.001, 0.001, 0.001), color=_color(oid, 0.85),
-                                   mesh_resource=mesh_uri(catalog, oid)))
+            markers.append(_marker(hdr, ns, k, 10, pose=m.pose_msg(pose), scale=_vec(0.001, 0.001, 0.001),
+                                   color=_color(oid, 0.85), mesh_resource=mesh_uri(catalog, oid)))
             diam = float(catalog.info(oid).get("diameter", 100.0)) if catalog is not None and oid in catalog else 100.0
             above = m.pose_msg(Pose(np.eye(3), pose.t + np.array([0.0, -0.6 * diam, 0.0])))  # image "up" is -y
             markers.append(_marker(hdr, ns, TEXT_ID_OFFSET + k, 9, pose=above, scale=_vec(0, 0, 0.025),
@@ -96,25 +97,44 @@ def frame_messages(est, *, stamp_ns: int, frame_id: str, threshold: float, catal
         entries.append(entry)
     doc = {"stamp": {"sec": int(stamp_ns // 1_000_000_000), "nanosec": int(stamp_ns % 1_000_000_000)},
            "frame_id": frame_id, "method": method, "min_score": float(threshold), "poses": entries}
-    out = {"poses": m.pose_array(hdr, confident)}
-    if cell is not None and cell.setup != "eye-to-hand":
-        doc["grasps_error"] = "eye-in-hand cell: the robot pose at capture is not known to the node; no grasps"
-    elif cell is not None:
-        from partpose.robot.plan import detections_from_estimates, plan_confident
+    return {"poses": m.pose_array(hdr, confident), "markers": m.make(m.MARKER_ARRAY, markers=markers)}, doc, est
 
-        plan = plan_confident(cell, detections_from_estimates(est), threshold)
-        doc["base_frame"] = base_frame
-        doc["grasps"] = [dict(c.to_dict(), pose_index=j) for j, c in enumerate(plan.accepted)]
-        doc["refused_poses"] = plan.refused
-        out["grasps"] = m.pose_array(m.header(stamp_ns, base_frame), [c.base_from_gripper for c in plan.accepted])
-        cam_from_base = cell.base_from_cam().inverse()
-        for j, c in enumerate(plan.best_per_instance().values()):
-            a, b = (cam_from_base @ c.pre_grasp).t / 1000.0, (cam_from_base @ c.base_from_gripper).t / 1000.0
-            pts = [m.make("geometry_msgs/msg/Point", x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in (a, b)]
-            markers.append(_marker(hdr, "grasp", j, 0, points=pts, scale=_vec(0.006, 0.012, 0.02),
-                                   color=m.make("std_msgs/msg/ColorRGBA", r=1.0, g=0.86, b=0.0, a=1.0),
-                                   pose=m.pose_msg(Pose.identity())))
+
+def grasp_messages(est, doc: dict, cell, *, stamp_ns: int, frame_id: str, threshold: float,
+                   base_frame: str = "base_link") -> dict:
+    """Phase 2 (with a cell): ``{"grasps", "grasp_markers"}``; adds ``base_frame``, ``grasps`` and
+    ``refused_poses`` (or ``grasps_error`` for an eye-in-hand cell) to ``doc``. ``est`` sorted as by phase 1."""
+    if cell.setup != "eye-to-hand":
+        doc["grasps_error"] = "eye-in-hand cell: the robot pose at capture is not known to the node; no grasps"
+        return {}
+    from partpose.robot.plan import detections_from_estimates, plan_confident
+
+    hdr = m.header(stamp_ns, frame_id)
+    plan = plan_confident(cell, detections_from_estimates(est), threshold)
+    doc["base_frame"] = base_frame
+    doc["grasps"] = [dict(c.to_dict(), pose_index=j) for j, c in enumerate(plan.accepted)]
+    doc["refused_poses"] = plan.refused
+    markers = [m.make("visualization_msgs/msg/Marker", header=hdr, action=3)]
+    cam_from_base = cell.base_from_cam().inverse()
+    for j, c in enumerate(plan.best_per_instance().values()):
+        a, b = (cam_from_base @ c.pre_grasp).t / 1000.0, (cam_from_base @ c.base_from_gripper).t / 1000.0
+        pts = [m.make("geometry_msgs/msg/Point", x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in (a, b)]
+        markers.append(_marker(hdr, "grasp", j, 0, points=pts, scale=_vec(0.006, 0.012, 0.02),
+                               color=m.make("std_msgs/msg/ColorRGBA", r=1.0, g=0.86, b=0.0, a=1.0),
+                               pose=m.pose_msg(Pose.identity())))
+    return {"grasps": m.pose_array(m.header(stamp_ns, base_frame), [c.base_from_gripper for c in plan.accepted]),
+            "grasp_markers": m.make(m.MARKER_ARRAY, markers=markers)}
+
+
+def frame_messages(est, *, stamp_ns: int, frame_id: str, threshold: float, catalog=None, cell=None,
+                   base_frame: str = "base_link", method: str = "", timing_ms: dict | None = None) -> dict:
+    """Every message of one frame (both phases): ``{"poses", "markers", "detections"[, "grasps",
+    "grasp_markers"]}`` (rosbags messages; see the module doc). ``cell``: a ``partpose.robot.cell.Cell``."""
+    out, doc, est = pose_messages(est, stamp_ns=stamp_ns, frame_id=frame_id, threshold=threshold, catalog=catalog,
+                                  method=method)
+    if cell is not None:
+        out.update(grasp_messages(est, doc, cell, stamp_ns=stamp_ns, frame_id=frame_id, threshold=threshold,
+                                  base_frame=base_frame))
     doc["timing_ms"] = {k: round(float(v), 3) for k, v in (timing_ms or {}).items()}
-    out["markers"] = m.make(m.MARKER_ARRAY, markers=markers)
     out["detections"] = m.string_msg(json.dumps(doc))
     return out
