@@ -192,9 +192,12 @@ class PartposeNode:
                 return response
             self._trigger.append((done, box))
             self._lock.notify_all()
-        if not done.wait(self.p.service_timeout_s):
-            response.success, response.message = False, f"no estimate within {self.p.service_timeout_s:g} s"
-            return response
+        t_end = time.monotonic() + self.p.service_timeout_s
+        while not done.wait(0.25):  # in steps, so that a shutdown never waits for an estimate in flight
+            if self._stop or time.monotonic() > t_end:
+                why = "the node is shutting down" if self._stop else f"no estimate within {self.p.service_timeout_s:g} s"
+                response.success, response.message = False, why
+                return response
         response.success = bool(box.get("ok"))
         response.message = json.dumps(box.get("summary", {}))
         return response
@@ -277,7 +280,7 @@ def run(params: NodeParams, node_name: str = "partpose", ros_args: tuple[str, ..
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
     rclpy.init(args=["partpose", *ros_args])
-    node = None
+    node, ex = None, None
     try:
         node = PartposeNode(params, node_name)
         ex = MultiThreadedExecutor(num_threads=3)
@@ -288,6 +291,10 @@ def run(params: NodeParams, node_name: str = "partpose", ros_args: tuple[str, ..
     finally:
         if node is not None:
             node.log.info(f"shutting down ({node.stats})")
+            node.stop()
+        if ex is not None:
+            ex.shutdown(timeout_sec=2.0)  # its threads must not outlive the node (they would hold the exit)
+        if node is not None:
             node.close()
         rclpy.try_shutdown()
     return 0
