@@ -112,3 +112,10 @@ def test_sync_pairs_by_stamp_within_the_slop_newest_first_and_never_waits_for_ol
     rgb_only = FrameSync(use_depth=False)
     rgb_only.add_info(_msg(0, "info"))
     assert rgb_only.add_color(_msg(50)).depth is None
+
+
+def test_ros_args_go_only_to_partpose_ros2(capsys):
+    from partpose.cli.main import main
+
+    assert main(["info", "examples/lmo_mini/models", "--ros-args", "-p", "x:=1"]) == 2
+    assert "only partpose ros2 takes ROS arguments" in capsys.readouterr().err
