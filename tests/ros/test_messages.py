@@ -65,7 +65,7 @@ def test_camera_info_round_trip_and_observation_size_check():
                       info)
 
 
-def test_outputs_are_byte_identical_to_rclpy_and_in_metres():
+def test_outputs_decode_in_rclpy_to_the_same_values_in_metres():
     """Our CDR decodes in rclpy to the same poses (metres, unit quaternions); rclpy's re-encoding has the same
     length and decodes back to the same values (only alignment padding bytes may differ: rosbags leaves them
     unset)."""
