@@ -30,8 +30,10 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   touch "$stamp"
 fi
 if [ "${1:-}" != "--dev" ]; then
-  # the refiner's and verifier's viewpoint models of the bundled example parts: built once (~2-3 min on 2 cores),
-  # cached in examples/lmo_mini/models/.partpose/; the README's main job then runs in ~25 s
+  # the refiner's and verifier's viewpoint models of the bundled example parts: built once (~1.5 min on 2 cores),
+  # cached in examples/lmo_mini/models/.partpose/ (with the parsed meshes); then the compiled (numba) loops of the
+  # depth registration, cached beside their source, so that the README's main job does not compile them (~10-30 s)
   .venv/bin/partpose info examples/lmo_mini/models --views | grep -v "^[│┃┏┡└━─ ]" || true
+  .venv/bin/python -c "from partpose.estimators.registration.projective import compile_kernels; compile_kernels()"
 fi
 echo "[setup] ready: .venv/bin/partpose"

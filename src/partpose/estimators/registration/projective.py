@@ -226,3 +226,22 @@ def visible(P, Nm, R, t, depth, fx, fy, cx, cy, cell_px, self_tol_mm, occl_tau_m
                 if occ[i]:
                     vis[i] = False
     return vis
+
+
+def compile_kernels() -> None:
+    """Run every compiled loop of the mask-free path once on tiny inputs, so that numba compiles them into its
+    on-disk cache now (``scripts/setup.sh``) rather than in a user's first estimate (~10 s)."""
+    from partpose.estimators.registration.ppf import PpfConfig, PpfModel, cluster_poses
+
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(40, 3)) * 20.0
+    N = P / np.linalg.norm(P, axis=1, keepdims=True)
+    pm = PpfModel(P, N, 80.0, PpfConfig())
+    cluster_poses(pm.match_arrays(P + [0.0, 0.0, 500.0], N), 80.0)
+    depth = np.full((8, 8), 500.0)
+    X = np.zeros((8, 8, 3))
+    R, t = np.eye(3), np.array([0.0, 0.0, 500.0])
+    icp(P, N, R, t, X, X, 10.0, 10.0, 4.0, 4.0, t, 100.0, 0.0, np.array([5.0]), np.array([2]), 1.0,
+        np.array([2]), np.array([1]))
+    point_score(P, N, R, t, depth, X, 10.0, 10.0, 4.0, 4.0, 5.0, 0.5)
+    visible(P, N, R, t, depth, 10.0, 10.0, 4.0, 4.0, 2.0, 5.0, 5.0)
