@@ -38,7 +38,11 @@ def test_a_lambertian_image_is_explained_exactly_and_noise_is_not(vm_albedo):
     light = np.array([0.3, -0.5, -0.6])  # towards the light, camera frame: shading = l0 + l . n
     value = alb[v] * (0.45 + n @ light * 0.5) * 0.9
     grey = np.zeros((480, 640), np.float32)
-    grey[w, u] = value  # every visible point reads exactly its Lambertian value (later writes win on a shared pixel)
+    grey[w, u] = value  # every visible point reads exactly its Lambertian value ...
+    _, inv, count = np.unique(w * 640 + u, return_inverse=True, return_counts=True)
+    shared = count[inv] > 1
+    grey[w[shared], u[shared]] = 0.0  # ... except where two points share a pixel: left dark, so the fit skips them
+    assert (~shared).sum() > 60
     exact = shading_fit(grey, K, vm, GT, alb, trim=1.0)
     assert exact > 0.99
     rng = np.random.default_rng(1)

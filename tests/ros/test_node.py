@@ -96,7 +96,7 @@ def test_node_decodes_bgr8_and_32fc1_on_remapped_topics_and_runs_without_depth(t
                              "--color-encoding", "bgr8", "--timeout", "60",
                              *([] if depth else ["--no-depth-node"]), timeout=120)
     finally:
-        code, _ = stop_node(node, signal.SIGTERM)
+        code, _ = stop_node(node, signal.SIGTERM, timeout=60)  # a loaded 2-core box: 20 s was not always enough
     assert rc == 0, doc.get("_stderr", "") + log.read_text()
     mk = _mesh_markers(doc["frames"][0])
     assert len(mk) == 1 and doc["frames"][0]["detections"]["min_score"] == 0.0

@@ -337,9 +337,7 @@ def main(config: Config) -> int:
     if config.dataset is not None:
         return _dataset(config)
     if config.bag is not None:
-        from partpose.ros.bag import predict_bag
-
-        return predict_bag(config)
+        return _bag(config)
     obs, depth_path = load_observation(config)
     name = method_name(config, obs.has_depth)
     preset = get_preset(name)
@@ -382,3 +380,30 @@ def main(config: Config) -> int:
               + (" ..." if len(far) > 4 else ""))
     print(f"wrote {out / 'poses.json'} and {out / 'overlay.png'}")
     return 0
+
+
+def _bag(config: Config) -> int:
+    """``predict --bag IN --out OUT``: the bag's frames (``ros.bag.read_frames``) through the method, the node's
+    topics written into a new bag (``ros.bag.predict_frames``)."""
+    from partpose.errors import InputError
+    from partpose.estimators.pipeline import get_preset
+    from partpose.ros.bag import predict_frames, read_frames
+
+    color_t, depth_t, info_t = config.bag_topics
+    frames, times, has_depth = read_frames(config.bag, color_t, depth_t, info_t)
+    if not frames:
+        raise InputError(f"--bag {config.bag}: no frame with colour" + (" + depth" if depth_t else "") +
+                         " + camera_info within 20 ms of each other")
+    name = method_name(config, has_depth)
+    if get_preset(name).needs_depth and not has_depth:
+        raise InputError(f"--method {name} needs depth: the bag has no {depth_t!r} topic")
+    catalog = load_catalog(find_models(config), True, name)
+    est = make_estimator(name, config, catalog)
+    thr = confidence_threshold(est)
+    threshold = config.min_score if config.min_score is not None else (thr or 0.0)
+    cell = None
+    if config.cell is not None:
+        from partpose.robot.cell import Cell
+
+        cell = Cell.from_json(config.cell)
+    return predict_frames(frames, times, est, catalog, threshold, cell, name, config.out)

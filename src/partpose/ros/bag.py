@@ -66,33 +66,17 @@ def _writer(tmp: Path):
     return Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP)
 
 
-def predict_bag(config) -> int:
-    """The ``predict --bag`` verb (``config``: ``partpose.cli.predict.Config``). Returns the exit code."""
+def predict_frames(frames, times, est, catalog, threshold: float, cell, name: str, out) -> int:
+    """The ``predict --bag`` loop: each of ``read_frames``' ``frames`` (log ``times`` ns) through the estimator
+    ``est`` (its ``catalog``), the node's output topics written into a new bag ``out`` (.mcap file, else a rosbag2
+    folder; never overwritten, written beside it and moved into place), confident = score >= ``threshold``; grasp
+    topics with a robot ``cell``; ``name``: the method. The CLI (``cli/predict.py``) builds the arguments from its
+    config. Returns the exit code."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from partpose.cli.predict import confidence_threshold, find_models, load_catalog, make_estimator, method_name
-    from partpose.estimators.pipeline import get_preset
     from partpose.serve.estimator import estimator_name
 
-    color_t, depth_t, info_t = config.bag_topics
-    frames, times, has_depth = read_frames(config.bag, color_t, depth_t, info_t)
-    if not frames:
-        raise InputError(f"--bag {config.bag}: no frame with colour" + (" + depth" if depth_t else "") +
-                         " + camera_info within 20 ms of each other")
-    name = method_name(config, has_depth)
-    if get_preset(name).needs_depth and not has_depth:
-        raise InputError(f"--method {name} needs depth: the bag has no {depth_t!r} topic")
-    models = find_models(config)
-    catalog = load_catalog(models, True, name)
-    est = make_estimator(name, config, catalog)
-    thr = confidence_threshold(est)
-    threshold = config.min_score if config.min_score is not None else (thr or 0.0)
-    cell = None
-    if config.cell is not None:
-        from partpose.robot.cell import Cell
-
-        cell = Cell.from_json(config.cell)
-    out = Path(config.out)
+    out = Path(out)
     if out.exists():
         raise InputError(f"--out {out} exists: a bag is never overwritten; remove it or choose another name")
     out.parent.mkdir(parents=True, exist_ok=True)

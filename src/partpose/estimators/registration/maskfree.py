@@ -505,10 +505,12 @@ class MaskFreePipeline(Pipeline):
 
 
 def _dominant_plane(pts: np.ndarray, dist_mm: float) -> tuple[tuple[np.ndarray, float], np.ndarray]:
-    """The dominant plane of ``pts`` (N, 3) mm: Open3D's seeded RANSAC (500 iterations) over every point. Returns
-    ((n, d) with n . p + d = 0, the inlier indices). Kept on the whole cloud although it takes ~1 s: planes from a
-    sample (numpy RANSAC, 0.07-0.7 s) moved the search region by a few mm and lost or mis-posed the LM-O glue (a
-    thin part whose base the 8 mm plane margin cuts), measured over 3 seeds."""
+    """The dominant plane of ``pts`` (N, 3) mm: Open3D's seeded RANSAC over every point, at most 500 iterations,
+    stopping once a better plane is 99.99 % unlikely given the best inlier ratio so far (the standard RANSAC rule;
+    on the LM-O frame the same plane as all 500, in half the time). Returns ((n, d) with n . p + d = 0, the inlier
+    indices). Kept on the whole cloud: planes from a sample (numpy RANSAC, 0.07-0.7 s) moved the search region by a
+    few mm and lost or mis-posed the LM-O glue (a thin part whose base the 8 mm plane margin cuts), measured over
+    3 seeds."""
     import open3d as o3d
 
     from partpose.estimators.registration.points import cloud
@@ -516,5 +518,5 @@ def _dominant_plane(pts: np.ndarray, dist_mm: float) -> tuple[tuple[np.ndarray, 
     if len(pts) < 3:
         return (np.array([0.0, 0.0, 1.0]), 0.0), np.zeros(0, np.int64)
     o3d.utility.random.seed(0)  # deterministic plane
-    plane, inl = cloud(pts).segment_plane(dist_mm, 3, 500)
+    plane, inl = cloud(pts).segment_plane(dist_mm, 3, 500, probability=0.9999)
     return (np.asarray(plane[:3], np.float64), float(plane[3])), np.asarray(inl, np.int64)

@@ -1,0 +1,337 @@
+"""The GL side of a viewpoint-model build (``viewpoints.build_viewpoint_model``): many views rendered per
+read-back in the build's own EGL context (``_DepthBatch``), the render mesh (decimated, back-face culling when
+closed), the view poses on the sphere, and the SRT3D line lengths (``_march``). Split from ``viewpoints.py``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from partpose.geometry.pose import Pose
+from partpose.geometry.rotations import look_at_rotmat
+
+_BATCH = 16
+
+_VS_Z = """
+#version 330
+uniform mat4 u_mv;
+uniform mat4 u_proj;
+in vec3 in_pos;
+out float v_z;
+void main() {
+    vec4 p = u_mv * vec4(in_pos, 1.0);
+    v_z = p.z;
+    gl_Position = u_proj * p;
+}
+"""
+
+_FS_Z = """
+#version 330
+in float v_z;
+layout(location = 0) out float f_z;
+void main() {
+    f_z = v_z;
+}
+"""
+
+
+class _DepthBatch:
+    """Camera-z renders of one mesh, ``batch`` views per read-back, each into its own ``px`` x ``px`` framebuffer with
+    the vertex shader and near/far of ``Renderer.render_depth``: for the same mesh the same pixels and z values, bit
+    for bit (tiles of one large framebuffer were not: the viewport offset changes the rasteriser's sub-pixel
+    rounding, a pixel every few hundred views, and the interpolated z by up to 0.01 mm); with ``front`` (the far
+    side culled) the same pixels, z within a few float steps.
+
+    Its own moderngl context (standalone EGL), not a ``Renderer``'s, whose one read-back per view serialises the
+    draw and the rasterisation."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, px: int, batch: int = _BATCH,
+                 front: str | None = None):
+        import moderngl
+
+        from partpose.errors import InputError
+
+        v = np.ascontiguousarray(vertices, np.float32).reshape(-1, 3)
+        f = np.ascontiguousarray(faces, np.uint32).reshape(-1, 3)
+        if len(v) == 0 or len(f) == 0:
+            raise InputError("viewpoint model: the mesh has no vertices or faces")
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        # the Renderer's bounding sphere: its near/far per view, so the same depth-test precision
+        self.center = ((lo + hi) / 2).astype(np.float64)
+        self.radius = float(np.linalg.norm(v - self.center, axis=1).max()) + 1e-3
+        self.px, self.batch, self.front = int(px), int(batch), front  # front: cull the other side (front_winding)
+        try:
+            self.ctx = moderngl.create_standalone_context(backend="egl")
+        except Exception as e:  # noqa: BLE001 - report the driver problem in one line
+            raise InputError(f"could not create an EGL OpenGL context ({type(e).__name__}: {e})") from None
+        ctx = self.ctx
+        self.prog = ctx.program(vertex_shader=_VS_Z, fragment_shader=_FS_Z)
+        self.vbo = ctx.buffer(v.tobytes())
+        self.ibo = ctx.buffer(f.tobytes())
+        self.vao = ctx.vertex_array(self.prog, [(self.vbo, "3f", "in_pos")], self.ibo, 4)
+        size = (self.px, self.px)
+        self.rbs = [(ctx.renderbuffer(size, components=1, dtype="f4"), ctx.depth_renderbuffer(size))
+                    for _ in range(self.batch)]
+        self.fbos = [ctx.framebuffer([z], d) for z, d in self.rbs]
+
+    def render(self, cam_from_obj: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """``cam_from_obj`` (B, 4, 4) mm, B <= ``batch``; ``K`` (3, 3) of a ``px`` x ``px`` camera -> (B, px, px)
+        float32 camera z in mm, 0 = background, image rows top first (the projection flips v)."""
+        from partpose.render import projection_from_K
+
+        ctx, S = self.ctx, self.px
+        if len(cam_from_obj) > self.batch:
+            raise ValueError(f"{len(cam_from_obj)} views for a batch of {self.batch}")
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.disable(ctx.BLEND)
+        if self.front is None:
+            ctx.disable(ctx.CULL_FACE)
+        else:  # a closed mesh: the triangles facing away are never the nearest (llvmpipe sets up ~half as many)
+            ctx.enable(ctx.CULL_FACE)
+            ctx.front_face, ctx.cull_face = self.front, "back"
+        u_mv, u_proj = self.prog["u_mv"], self.prog["u_proj"]
+        for T, fbo in zip(cam_from_obj, self.fbos):
+            zc = float((T[:3, :3] @ self.center + T[:3, 3])[2])
+            far = max((zc + self.radius) * 1.01 + 1.0, 2.0)
+            near = max((zc - self.radius) * 0.99, 1.0)
+            if near >= far:
+                near, far = 1.0, 2.0
+            fbo.use()
+            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            u_proj.write(_gl_mat(projection_from_K(K, S, S, near, far)))
+            u_mv.write(_gl_mat(T))
+            self.vao.render()
+        out = np.empty((len(cam_from_obj), S, S), np.float32)
+        for j in range(len(out)):
+            self.fbos[j].read_into(out[j], components=1, attachment=0, alignment=1, dtype="f4")
+        return out
+
+    def release(self) -> None:
+        for o in (self.vao, self.vbo, self.ibo, self.prog, *self.fbos, *(r for zd in self.rbs for r in zd)):
+            o.release()
+        self.ctx.release()
+
+
+def _egl_current():
+    """The calling thread's current EGL context (display, draw and read surfaces, context) with the library, or
+    None (none current, no libEGL): a build makes its own context current and releases it, which would leave a
+    ``Renderer`` that drew before it drawing into no context (docs/ARCHITECTURE.md, "Two Renderers in one
+    thread"); ``_egl_restore`` makes the caller's current again."""
+    import ctypes
+
+    try:
+        egl = ctypes.CDLL("libEGL.so.1")
+    except OSError:
+        return None
+    for fn in (egl.eglGetCurrentDisplay, egl.eglGetCurrentContext, egl.eglGetCurrentSurface):
+        fn.restype = ctypes.c_void_p
+    egl.eglGetCurrentSurface.argtypes = [ctypes.c_int]
+    ctx = egl.eglGetCurrentContext()
+    if not ctx:
+        return None
+    EGL_DRAW, EGL_READ = 0x3059, 0x305A
+    return (egl, egl.eglGetCurrentDisplay(), egl.eglGetCurrentSurface(EGL_DRAW), egl.eglGetCurrentSurface(EGL_READ),
+            ctx)
+
+
+def _egl_restore(saved) -> None:
+    import ctypes
+
+    if saved is None:
+        return
+    egl, *args = saved
+    egl.eglMakeCurrent.argtypes = [ctypes.c_void_p] * 4
+    egl.eglMakeCurrent.restype = ctypes.c_uint
+    egl.eglMakeCurrent(*args)
+
+
+def _gl_mat(m: np.ndarray) -> bytes:
+    return np.ascontiguousarray(np.asarray(m).T, dtype=np.float32).tobytes()  # GL is column-major
+
+
+def render_mesh(model, max_faces: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The triangles the views are rendered from: ``model``'s mesh, quadric-decimated (``ObjectModel.decimated``) to
+    at most ``max_faces`` triangles when it has more (0: never) -> vertices (n, 3) float32 mm, faces (m, 3) int64,
+    in the Morton order of the faces' centres. The order changes no pixel (the depth test keeps the nearest surface;
+    only exactly coincident triangles could trade places); it lets llvmpipe reuse shaded vertices (measured: a
+    quarter less draw time than the order of the LM-O PLY files)."""
+    m = model.decimated(int(max_faces)) if 0 < max_faces < len(model.faces) else model
+    v = np.asarray(m.vertices, np.float32).reshape(-1, 3)
+    f = np.asarray(m.faces, np.int64).reshape(-1, 3)
+    c = v[f].mean(axis=1)
+    lo, span = c.min(axis=0), max(float(np.ptp(c, axis=0).max()), 1e-9)
+    q = ((c - lo) / span * 1023).astype(np.int64)  # 10 bits per axis
+    code = np.zeros(len(f), np.int64)
+    for b in range(10):
+        for a in range(3):
+            code |= ((q[:, a] >> b) & 1) << (3 * b + a)
+    return v, f[np.argsort(code, kind="stable")]
+
+
+def front_winding(vertices: np.ndarray, faces: np.ndarray) -> str | None:
+    """The window-space winding ('cw' / 'ccw') of the triangles that face the camera in this module's renders, when
+    the mesh is closed and consistently wound (then the nearest surface along every ray from outside is one of
+    them, so drawing only those changes no pixel); None otherwise (draw both sides). The projection flips image
+    rows (``projection_from_K``), so outward-wound triangles (positive volume) appear clockwise."""
+    import trimesh
+
+    t = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
+    if not (t.is_watertight and t.is_winding_consistent):
+        return None
+    vol = float(t.volume)
+    return None if abs(vol) < 1e-9 else ("cw" if vol > 0 else "ccw")
+
+
+def view_poses(dirs: np.ndarray, centre: np.ndarray, dist: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cameras of the views: for unit ``dirs`` (V, 3) (object centre -> camera), cameras ``dist`` mm from
+    ``centre`` looking at it (up = +z, or +y near the poles) -> ``obj_from_cam`` rotations (V, 3, 3), camera
+    centres ``eye`` (V, 3) and ``cam_from_obj`` (V, 4, 4), object frame mm."""
+    V = len(dirs)
+    R_oc, eyes, T = np.zeros((V, 3, 3)), np.zeros((V, 3)), np.zeros((V, 4, 4))
+    for i, d in enumerate(dirs):
+        eye = centre + d * dist
+        up = (0.0, 0.0, 1.0) if abs(d[2]) < 0.99 else (0.0, 1.0, 0.0)
+        R_oc[i] = look_at_rotmat(eye, centre, up)
+        eyes[i] = eye
+        T[i] = Pose(R_oc[i], eye).inverse().matrix
+    return R_oc, eyes, T
+
+
+def _march(mask: np.ndarray, pix: np.ndarray, nrm2: np.ndarray, sign: float, want: int) -> np.ndarray:
+    """SRT3D's line lengths in pixels: for each line (its view ``b`` of ``mask`` (B, S, S) uint8, start ``pix``
+    (B, N, 2) px and unit direction ``sign`` x ``nrm2`` (B, N, 2)), the first step k = 1..S-1 whose rounded
+    position ``round(pix + sign k nrm2)`` is in the image and has ``mask == want`` -> (B, N) int, S where there is
+    none.
+
+    The same answers as testing all S - 1 steps of every line, for a few per cent of the look-ups. The first steps
+    are tested together; from then on a step's pixel q rules out every later step j whose pixel is nearer than
+    the chessboard distance D(q) to the nearest wanted pixel (a distance transform), i.e. j |nrm2|_inf + 1 < D(q)
+    (a rounding moves a pixel by at most 1/2 per coordinate); lines still open after a few such jumps (along an
+    edge) test all their remaining steps. Everything happens inside the box around the batch's silhouettes grown
+    by one pixel: a line that leaves it has left its silhouette's box (for want = 1 it can never come back) or
+    stepped on its ring of background (for want = 0 a hit on the way), or left the image."""
+    import cv2
+
+    B, S = mask.shape[0], mask.shape[1]
+    N = pix.shape[1]
+    ys, xs = np.nonzero(mask.any(axis=0))
+    if len(ys) == 0:
+        return np.full((B, N), S, np.int64)
+    y0, y1, x0, x1 = max(ys.min() - 1, 0), min(ys.max() + 2, S), max(xs.min() - 1, 0), min(xs.max() + 2, S)
+    h, w = y1 - y0, x1 - x0
+    box = np.ascontiguousarray(mask[:, y0:y1, x0:x1])
+    # distance to the nearest wanted pixel of the same view (views stacked: near a view's top or bottom it may be
+    # one of the next view, shorter, so still a safe bound; outside the box counts as far, which it is for
+    # want = 1 and behind the ring of background for want = 0)
+    dt = cv2.distanceTransform((box != want).astype(np.uint8).reshape(B * h, w), cv2.DIST_C, 3).reshape(-1)
+    flat = box.reshape(-1)
+    p, n = pix.reshape(-1, 2) - (x0, y0), nrm2.reshape(-1, 2)
+    base = np.repeat(np.arange(B) * h * w, N)
+    first = np.full(B * N, S, np.int64)
+
+    def look(lines, k):  # (L,), (L, J) steps -> in the box (L, J), flat index (L, J)
+        q = np.round(p[lines, None, :] + (sign * k)[..., None] * n[lines, None, :]).astype(np.int64)
+        qx, qy = q[..., 0], q[..., 1]
+        inb = (qx >= 0) & (qx < w) & (qy >= 0) & (qy < h)
+        return inb, base[lines, None] + np.clip(qy, 0, h - 1) * w + np.clip(qx, 0, w - 1)
+
+    def brute(lines, k0):  # every remaining step of these lines, from step k0 (L,)
+        J = int(S - k0.min())
+        for c0 in range(0, J, 64):
+            if not len(lines):
+                break
+            k = k0[:, None] + np.arange(c0, min(c0 + 64, J))[None, :]
+            inb, at = look(lines, k)
+            hit = (flat[at] == want) & inb & (k < S)
+            got = hit.any(axis=1)
+            first[lines[got]] = k[got, hit[got].argmax(axis=1)]
+            keep = ~got & inb.all(axis=1) & (k[:, -1] < S - 1)
+            lines, k0 = lines[keep], k0[keep]
+
+    ninf = np.maximum(np.abs(n).max(axis=1), 1e-12)
+    lines = np.arange(B * N)
+    k = np.full(B * N, 1.0)
+    for it in range(14):
+        if it == 0:  # the first 6 steps of every line at once (next to the silhouette D(q) is 1 or 2 anyway)
+            ks = np.arange(1.0, 7.0)[None, :].repeat(len(lines), 0)
+            inb, at = look(lines, ks)
+            hit = (flat[at] == want) & inb
+            got = hit.any(axis=1)
+            first[lines[got]] = ks[got, hit[got].argmax(axis=1)]
+            keep = ~got & inb.all(axis=1)
+            lines, k = lines[keep], np.full(int(keep.sum()), 6.0)
+            D = dt[at[keep, -1]]
+        else:
+            inb, at = look(lines, k[:, None])
+            inb, at = inb[:, 0], at[:, 0]
+            lines, k, at = lines[inb], k[inb], at[inb]
+            D = dt[at]
+            hit = D == 0
+            first[lines[hit]] = k[hit]
+            lines, k, D = lines[~hit], k[~hit], D[~hit]
+        k = k + np.maximum(1.0, np.ceil((D - 1.0) / ninf[lines] - 1e-6))
+        lines, k = lines[k < S], k[k < S]
+        if not len(lines):
+            break
+    if len(lines):
+        brute(lines, k.astype(np.int64))
+    return first.reshape(B, N)
+
+
+def interior_edges(depth: np.ndarray, rgb: np.ndarray, f: float, diameter: float, n: int, config,
+                   rng) -> tuple[np.ndarray, np.ndarray]:
+    """Edge pixels inside the silhouette of one rendered view (``config``: the ``ViewpointConfig``): inner occluding contours (depth steps), creases
+    (normals from the depth image turning by more than ``interior_crease_deg``) and vertex-colour edges (Canny
+    on the flat-lit colours, per channel); at least 3 px from the silhouette. -> up to ``n`` pixels (k, 2) drawn
+    at random and their unit directions across the edge (k, 2), from the second moments of the edge pixels
+    around each (edges that are not locally straight are left out)."""
+    import cv2
+
+    mask = depth > 0
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0  # >= 3 px inside
+    z = np.where(mask, depth, 0).astype(np.float32)
+    edge = np.zeros_like(mask)
+    edge[:-1] |= np.abs(np.diff(z, axis=0)) > config.interior_depth_frac_d * diameter
+    edge[:, :-1] |= np.abs(np.diff(z, axis=1)) > config.interior_depth_frac_d * diameter
+    # normals of the depth image (camera frame, px units: z / f mm per px)
+    zx = cv2.Sobel(z, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    zy = cv2.Sobel(z, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    s = np.maximum(z, 1e-6) / f
+    nrm = np.stack([-zx, -zy, s], axis=-1)
+    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    cos_t = np.cos(np.radians(config.interior_crease_deg))
+    crease = np.zeros_like(mask)
+    crease[:-2] |= (nrm[:-2] * nrm[2:]).sum(-1) < cos_t
+    crease[:, :-2] |= (nrm[:, :-2] * nrm[:, 2:]).sum(-1) < cos_t
+    edge |= crease
+    lo, hi = config.interior_colour_canny
+    for ch in range(3):
+        edge |= cv2.Canny(np.ascontiguousarray(rgb[..., ch]), lo, hi) > 0
+    edge &= inner
+    ys, xs = np.nonzero(edge)
+    if len(xs) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    # local line direction: second moments of the edge pixels in a 7x7 window
+    e = edge.astype(np.float32)
+    yy, xx = np.mgrid[0 : e.shape[0], 0 : e.shape[1]].astype(np.float32)
+    box = lambda a: cv2.boxFilter(a, -1, (7, 7), normalize=False)  # noqa: E731
+    m0, mx, my = box(e), box(e * xx), box(e * yy)
+    mxx, mxy, myy = box(e * xx * xx), box(e * xx * yy), box(e * yy * yy)
+    c0 = np.maximum(m0[ys, xs], 1.0)
+    ux, uy = mx[ys, xs] / c0, my[ys, xs] / c0
+    cxx, cxy, cyy = mxx[ys, xs] / c0 - ux * ux, mxy[ys, xs] / c0 - ux * uy, myy[ys, xs] / c0 - uy * uy
+    tr, det = cxx + cyy, cxx * cyy - cxy * cxy
+    l1 = tr / 2 + np.sqrt(np.maximum(tr * tr / 4 - det, 0))
+    l2 = tr - l1
+    straight = (m0[ys, xs] >= 4) & (l2 < 0.15 * np.maximum(l1, 1e-9))
+    # the minor eigenvector (across the line) of [[cxx, cxy], [cxy, cyy]]
+    nx, ny = cxy, l2 - cxx
+    bad = np.hypot(nx, ny) < 1e-9
+    nx, ny = np.where(bad, l2 - cyy, nx), np.where(bad, cxy, ny)
+    nn = np.maximum(np.hypot(nx, ny), 1e-9)
+    keep = np.flatnonzero(straight & (np.hypot(nx, ny) > 1e-9))
+    if len(keep) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    pick = keep if len(keep) <= n else rng.choice(keep, n, replace=False)
+    pix = np.stack([xs[pick], ys[pick]], axis=1).astype(np.float64)
+    return pix, np.stack([nx[pick] / nn[pick], ny[pick] / nn[pick]], axis=1)
