@@ -9,21 +9,11 @@ import numpy as np
 
 from partpose.geometry.pose import Pose
 from partpose.geometry.rotations import look_at_rotmat
+from partpose.render.passes import _VS_GEOM
 
 _BATCH = 16
 
-_VS_Z = """
-#version 330
-uniform mat4 u_mv;
-uniform mat4 u_proj;
-in vec3 in_pos;
-out float v_z;
-void main() {
-    vec4 p = u_mv * vec4(in_pos, 1.0);
-    v_z = p.z;
-    gl_Position = u_proj * p;
-}
-"""
+_VS_Z = _VS_GEOM  # the Renderer's geometry-pass vertex shader: the same depth bit for bit
 
 _FS_Z = """
 #version 330
