@@ -318,24 +318,19 @@ def model_digest(model, config: ViewpointConfig) -> str:
 
 def cache_dir() -> Path:
     """Where viewpoint models go when the models folder is not writable: ``$PARTPOSE_CACHE`` or
-    ``$XDG_CACHE_HOME/partpose`` (default ``~/.cache/partpose``)."""
-    env = os.environ.get("PARTPOSE_CACHE")
-    if env:
-        return Path(env)
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "partpose"
+    ``$XDG_CACHE_HOME/partpose`` (default ``~/.cache/partpose``) -- ``data.cache.user_cache_dir``."""
+    from partpose.data.cache import user_cache_dir
+
+    return user_cache_dir()
 
 
 def viewpoint_model_path(model, config: ViewpointConfig) -> list[Path]:
     """Candidate cache files, preferred first: ``$PARTPOSE_CACHE`` alone when set; else beside the model file
-    (``<models>/.partpose/``), then the user cache."""
+    (``<models>/.partpose/``), then the user cache (``data.cache.cache_paths``)."""
+    from partpose.data.cache import cache_paths
+
     name = f"obj_{int(model.obj_id):06d}.views-{model_digest(model, config)}.npz"
-    if os.environ.get("PARTPOSE_CACHE"):
-        return [cache_dir() / "views" / name]
-    out = []
-    if getattr(model, "path", None):
-        out.append(Path(model.path).parent / ".partpose" / name)
-    out.append(cache_dir() / "views" / name)
-    return out
+    return cache_paths(getattr(model, "path", None) or None, "views", name)
 
 
 def check_model(vm: SparseViewpointModel, model, config: ViewpointConfig) -> None:

@@ -287,7 +287,7 @@ def run(params: NodeParams, node_name: str = "partpose", ros_args: tuple[str, ..
         ex.add_node(node.node)
         ex.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        pass  # SIGINT / SIGTERM: the normal way to stop; the clean-up below runs either way
     finally:
         if node is not None:
             node.log.info(f"shutting down ({node.stats})")

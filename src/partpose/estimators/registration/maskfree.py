@@ -56,8 +56,7 @@ class MaskFreeConfig:
     support_float_frac_d: float = 0.15  # ... and this x d above the table plane (0: not checked; stacked parts: 0)
     support_floor: float = 0.1  # ... the factor never drops below this (a wrong plane does not zero every score)
     ppf: PpfConfig = PpfConfig(dist_step_frac_d=0.07, model_voxel_frac_d=0.07)  # point-pair-feature voting
-    scene_normal_radius_mm: float = 10.0  # scene normals for PPF from this neighbourhood ...
-    organised_normals: bool = False  # ... or from the depth image's normal map (no 3-D neighbour search)
+    scene_normal_radius_mm: float = 10.0  # scene normals for PPF from this neighbourhood
     refs: int = 1500  # scene reference points (random subset) voted with per object
     seed: int = 0  # seed of that random subset (with the obj_id)
     clusters: int = 16  # heaviest pose clusters refined by ICP and scored ...
@@ -228,7 +227,7 @@ class MaskFreePipeline(Pipeline):
                 sel = np.flatnonzero(keep)
                 keep[sel[~np.isfinite(near)]] = False
             pts = pts[keep]
-        return Scene(observation, pts, found, c.scene_normal_radius_mm, c.organised_normals)
+        return Scene(observation, pts, found, c.scene_normal_radius_mm)
 
     def ppf_model(self, obj_id: int) -> PpfModel:
         """The PPF table of ``obj_id``: its surface samples at ``ppf.model_voxel_frac_d`` x d."""
@@ -369,7 +368,7 @@ class MaskFreePipeline(Pipeline):
                     break
                 idx = idx[:: -(-len(idx) // c.icp_points)]  # evenly thinned to at most icp_points
                 R2, t2, n = icp(P[idx], Nm[idx], R, t, X, Nx, K[0, 0], K[1, 1], K[0, 2], K[1, 2], p.t,
-                                c.icp_radius_frac_d * m.diameter, 0.0, dists, iters, mc.icp.tukey_factor, win, step)
+                                c.icp_radius_frac_d * m.diameter, dists, iters, mc.icp.tukey_factor, win, step)
                 if n < 6:  # too few pairs: the pose as it was before this round
                     break
                 R, t = R2, t2

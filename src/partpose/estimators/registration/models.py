@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from partpose.estimators.depth import CloudConfig
-from partpose.estimators.registration.points import FeatureConfig, PointSet, cloud, make_point_set
+from partpose.estimators.registration.points import FeatureConfig, PointSet, cloud, fpfh_features, make_point_set
 from partpose.estimators.registration.scoring import DepthScorer
 from partpose.estimators.registration.strategies import Icp, IcpConfig
 from partpose.geometry.camera import Camera, project
@@ -72,14 +72,9 @@ class ModelStore:
 
     def with_features(self, obj_id: int) -> ModelData:
         """``get`` with the point set's FPFH features computed (once)."""
-        import open3d as o3d
-
         md = self.get(obj_id)
         if md.point_set.fpfh is None and len(md.point_set):
-            fc = FeatureConfig(md.voxel_mm)
-            md.point_set.fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-                md.point_set.pcd, o3d.geometry.KDTreeSearchParamHybrid(fc.voxel_mm * fc.fpfh_radius_factor,
-                                                                       fc.fpfh_max_nn))
+            md.point_set.fpfh = fpfh_features(md.point_set.pcd, FeatureConfig(md.voxel_mm))
         return md
 
     def visible_points(self, obj_id: int, pose: Pose, camera: Camera, voxel: float, depth: np.ndarray | None = None,

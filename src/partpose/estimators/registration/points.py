@@ -62,11 +62,15 @@ def make_point_set(points, normals=None, config: FeatureConfig = FeatureConfig()
             pcd.orient_normals_towards_camera_location(np.zeros(3))
     else:
         pcd.normalize_normals()
-    f = None
-    if fpfh and len(pcd.points) > 0:
-        f = o3d.pipelines.registration.compute_fpfh_feature(
-            pcd, o3d.geometry.KDTreeSearchParamHybrid(config.voxel_mm * config.fpfh_radius_factor, config.fpfh_max_nn))
-    return PointSet(pcd, f)
+    return PointSet(pcd, fpfh_features(pcd, config) if fpfh and len(pcd.points) > 0 else None)
+
+
+def fpfh_features(pcd, config: FeatureConfig):
+    """FPFH features (Open3D ``Feature``, 33 x N) of a cloud with normals, radius ``fpfh_radius_factor`` x voxel."""
+    import open3d as o3d
+
+    return o3d.pipelines.registration.compute_fpfh_feature(
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(config.voxel_mm * config.fpfh_radius_factor, config.fpfh_max_nn))
 
 
 def subset(ps: PointSet, idx) -> PointSet:

@@ -27,16 +27,16 @@ def _rodrigues(w):
 
 
 @njit(cache=True, nogil=True)
-def icp(P, Nm, R0, t0, X, Nx, fx, fy, cx, cy, centre_mm, radius_mm, occl_tau_mm, dists_mm, iters, tukey_factor,
-        window_px, stride_px):
+def icp(P, Nm, R0, t0, X, Nx, fx, fy, cx, cy, centre_mm, radius_mm, dists_mm, iters, tukey_factor, window_px,
+        stride_px):
     """Point-to-plane ICP of the model points ``P`` (n, 3) mm, object frame, with normals ``Nm`` from the pose
     (``R0``, ``t0``) against the organised observed points ``X`` (H, W, 3) mm (z = 0: none) with normals ``Nx``.
 
     Per stage ``s``: ``iters[s]`` Gauss-Newton steps, pairs farther than ``dists_mm[s]`` dropped, Tukey width
     ``tukey_factor`` x that. A model point is paired with the nearest observed point among the pixels within
     ``window_px[s]`` (every ``stride_px[s]``-th) of its projection and within ``radius_mm`` of ``centre_mm``; it is left
-    out when the observed surface there lies more than ``occl_tau_mm`` in front of it (an occluder; 0: never), or
-    when its normal turns away from the camera. Returns (R, t, pairs of the last step)."""
+    out when its normal turns away from the camera (``P`` holds the points ``visible`` found: occluders are left
+    out there). Returns (R, t, pairs of the last step)."""
     H, W = X.shape[0], X.shape[1]
     R = R0.copy()
     t = t0.copy()
@@ -66,10 +66,6 @@ def icp(P, Nm, R0, t0, X, Nx, fx, fy, cx, cy, centre_mm, radius_mm, occl_tau_mm,
                 v = int(fy * qy / qz + cy + 0.5)
                 if u < 0 or v < 0 or u >= W or v >= H:
                     continue
-                if occl_tau_mm > 0:
-                    zo = X[v, u, 2]
-                    if zo > 0 and zo < qz - occl_tau_mm:
-                        continue
                 best = dmax * dmax
                 bu = -1
                 bv = -1
@@ -241,7 +237,7 @@ def compile_kernels() -> None:
     depth = np.full((8, 8), 500.0)
     X = np.zeros((8, 8, 3))
     R, t = np.eye(3), np.array([0.0, 0.0, 500.0])
-    icp(P, N, R, t, X, X, 10.0, 10.0, 4.0, 4.0, t, 100.0, 0.0, np.array([5.0]), np.array([2]), 1.0,
-        np.array([2]), np.array([1]))
+    icp(P, N, R, t, X, X, 10.0, 10.0, 4.0, 4.0, t, 100.0, np.array([5.0]), np.array([2]), 1.0, np.array([2]),
+        np.array([1]))
     point_score(P, N, R, t, depth, X, 10.0, 10.0, 4.0, 4.0, 5.0, 0.5)
     visible(P, N, R, t, depth, 10.0, 10.0, 4.0, 4.0, 2.0, 5.0, 5.0)

@@ -9,7 +9,6 @@ import numpy as np
 from partpose.estimators.base import Observation
 from partpose.estimators.registration.points import PointSet, cloud
 from partpose.estimators.registration.scoring import observed_normals
-from partpose.geometry.camera import project
 
 
 class Scene:
@@ -17,10 +16,8 @@ class Scene:
     ``(n, d)`` (unit normal towards the camera side, ``n . p + d`` = height above it, mm) or None, and lazily the
     scene cloud with normals, its voxel versions and the observed normal map (H, W, 3)."""
 
-    def __init__(self, observation: Observation, points: np.ndarray, plane, normal_radius_mm: float,
-                 organised_normals: bool = False):
+    def __init__(self, observation: Observation, points: np.ndarray, plane, normal_radius_mm: float):
         self.observation = observation
-        self.organised_normals = organised_normals
         self.points = points
         self.plane = plane
         self.normal_radius_mm = normal_radius_mm
@@ -75,20 +72,9 @@ class Scene:
 
         key = round(float(voxel_mm), 1)
         if self._pcd is None:
-            if self.organised_normals:
-                # the normal map's normal at each point's pixel (box-filtered depth, ~ the same neighbourhood at
-                # 1 m as the 10 mm radius fit, without a 3-D neighbour search); points without one are left out
-                cam = self.observation.camera
-                uv = np.round(project(self.points, cam.K)).astype(np.int64)
-                u = np.clip(uv[:, 0], 0, cam.width - 1)
-                v = np.clip(uv[:, 1], 0, cam.height - 1)
-                nrm = self.normals[v, u].astype(np.float64)
-                ok = np.abs(nrm).sum(axis=1) > 0
-                self._pcd = cloud(self.points[ok], nrm[ok])
-            else:
-                self._pcd = cloud(self.points)
-                self._pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(self.normal_radius_mm, 30))
-                self._pcd.orient_normals_towards_camera_location(np.zeros(3))
+            self._pcd = cloud(self.points)
+            self._pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(self.normal_radius_mm, 30))
+            self._pcd.orient_normals_towards_camera_location(np.zeros(3))
         if key not in self._voxels:
             ds = self._pcd.voxel_down_sample(key)
             ds.normalize_normals()
