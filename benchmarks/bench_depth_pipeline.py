@@ -1,0 +1,64 @@
+"""Warm timing of the README main job's pipeline in one process, with each pose checked against the ground truth.
+
+Builds ``make_pipeline(METHOD, catalog)`` for the bundled LM-O RGB-D frame, estimates ``--runs`` times (the first
+is the cold one: model caches, viewpoint models, compiled loops), and prints per run the stage timings and per part
+the confidence and ADD(-S) / d. Run it with ``PYTHONPATH=<other checkout>/src`` to time another version in the same
+session.
+
+    .venv/bin/python benchmarks/bench_depth_pipeline.py [--runs 3] [--method rgbd-registration+refine]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if not os.environ.get("PYTHONPATH"):
+    sys.path.insert(0, str(REPO / "src"))
+
+from partpose.data.bop import BopDataset  # noqa: E402
+from partpose.data.catalog import Catalog  # noqa: E402
+from partpose.estimators.base import Observation  # noqa: E402
+from partpose.estimators.pipeline import make_pipeline  # noqa: E402
+from partpose.eval.pose_error import add, adi  # noqa: E402
+
+MINI = REPO / "examples" / "lmo_mini"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--method", default="rgbd-registration+refine")
+    a = ap.parse_args()
+    import partpose
+
+    ds = BopDataset(MINI, "test")
+    cat = Catalog.from_dir(MINI / "models")
+    obs = Observation(ds.rgb(2, 3), ds.camera(2, 3), ds.depth(2, 3))
+    gt = {g.obj_id: g.cam_from_obj for g in ds.gt(2, 3)}
+    pipe = make_pipeline(a.method, cat)
+    print(f"{a.method} from {Path(partpose.__file__).parent}; load {os.getloadavg()[0]:.1f}")
+    for k in range(a.runs):
+        t0 = time.perf_counter()
+        est = pipe.estimate(obs, cat)
+        wall = time.perf_counter() - t0
+        stages = {s: round(v, 2) for s, v in est.timings.items() if "." not in s}
+        print(f"run {k}: {wall:.2f} s {stages} load {os.getloadavg()[0]:.1f}")
+        rows = []
+        for oid, pose, score, _ in est:
+            m = cat[oid]
+            err = (adi if m.symmetric else add)(pose.R, pose.t, gt[oid].R, gt[oid].t,
+                                                np.asarray(m.vertices[:: max(1, len(m.vertices) // 3000)], np.float64))
+            rows.append(f"{oid}:{score:.2f}/{err / m.diameter:.3f}d{'*' if score >= pipe.min_score else ''}")
+        print("   obj:confidence/ADD(-S) (* confident):", " ".join(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
