@@ -23,6 +23,13 @@ Terms (``extras['verify']``), all from the pose's projected contour (a sparse vi
   agrees within ``depth_tau_frac_d`` / ``depth_close_frac_d`` x the diameter, and those with the observed surface
   behind the model (free space).
 
+With depth the terms are occlusion-aware (``occlusion_aware``): contour lines and surface points behind a nearer
+observed surface are left out of every term's denominator and ``visible`` (the unhidden fraction of the measured
+visible points) is reported -- a part half hidden behind another is judged on what the camera sees of it (the
+egg box of the real LM-O frame, 50 % visible: 0.26 -> 0.98). And poses explain away (``explain_away``,
+``explained.py``): taken by confidence, a pose loses the fraction of its depth-agreeing points that lie in pixels a
+more confident pose covers (a mostly hidden ape put on the egg box's surface there: 0.66 -> 0.34).
+
 The confidence is a logistic model of these terms fitted on synthetic renders (``benchmarks/calibrate_verifier.py``
 writes ``assets/verifier.json``); ``threshold`` is the default below which nothing counts as confident. Poses behind
 or too near/far from the camera (``min_depth_mm`` .. ``max_depth_mm``), or whose contour misses the image, are
@@ -86,6 +93,14 @@ class VerifyConfig:
     # The confidence reported stays the calibrated one
     pick_shading_weight: float = 0.25
     shading_blur_px: float = 1.0
+    # with depth: contour lines and surface points hidden behind a nearer observed surface (observed depth more than
+    # depth_tau_frac_d x d in front of the model) are left out of every term's denominator -- an occluded part is
+    # judged on what the camera sees of it; ``visible`` (the unhidden fraction) joins the terms
+    occlusion_aware: bool = True
+    occlusion_probe_px: float = 3.0  # a contour line is hidden when the depth this far inside its point is nearer
+    # with depth: poses in order of confidence claim the pixels of their visible surface; a later pose loses the
+    # fraction of its depth-agreeing points already claimed by a confident one (``explained.py``)
+    explain_away: bool = True
     viewpoints: ViewpointConfig = field(default_factory=ViewpointConfig)
 
 
@@ -198,15 +213,23 @@ class PoseVerifier:
             return {}, f"projection misses the image ({100 * inimg.mean():.0f} % of the contour inside)"
         t: dict = {}
         in_image = float(inimg.mean())
+        hidden_c = None
+        if c.occlusion_aware and observation.has_depth:
+            hidden_c = self._hidden_contour(observation, X, uv, n2, c.depth_tau_frac_d * vm.diameter_mm,
+                                            c.occlusion_probe_px)
         if observation.has_rgb:
-            meas = measure_lines(observation.image, uv[inimg], n2[inimg], c.line_step_px, LineConfig(),
-                                 fg_len_px=fg_len[inimg], bg_len_px=bg_len[inimg])
+            sel = inimg if hidden_c is None else inimg & ~hidden_c  # the lines measured: the unhidden ones
+            if not sel.any():
+                return {}, "contour hidden: every contour point is behind a nearer observed surface"
+            meas = measure_lines(observation.image, uv[sel], n2[sel], c.line_step_px, LineConfig(),
+                                 fg_len_px=fg_len[sel], bg_len_px=bg_len[sel])
             if not meas.valid.any():
                 return {}, "empty contour: no correspondence line can be measured"
             good = meas.valid & (np.abs(meas.mean_px) < c.contour_tol_px) & (np.sqrt(meas.var_px2) < c.contour_max_sd_px)
-            t["contour"] = float(good.sum() / len(uv))
+            n_lines = len(uv) if hidden_c is None else int((~hidden_c).sum())
+            t["contour"] = float(good.sum() / n_lines)
+            t["edge"] = edge_agreement(grad, uv[sel], n2[sel], c.edge_min_grad, c.edge_search_px) * in_image
             t["separation"] = float(meas.sep)
-            t["edge"] = edge_agreement(grad, uv[inimg], n2[inimg], c.edge_min_grad, c.edge_search_px) * in_image
             if grey is not None:
                 t["shading"] = shading_fit(grey, cam.K, vm, pose, colours)
         Xs = pose.apply(vm.surface_pts[v].astype(np.float64))
@@ -218,12 +241,22 @@ class PoseVerifier:
             si, sm = img.sum(axis=1), mod.sum(axis=1)
             use = (si > c.colour_min_sum) & (sm > c.colour_min_sum)
             chroma = np.abs(img[:, :2] / np.maximum(si, 1)[:, None] - mod[:, :2] / np.maximum(sm, 1)[:, None]).sum(axis=1)
-            t["colour"] = float(np.sum(use & (chroma < c.colour_tol)) / max(len(z), 1))
+            n_col = len(z)
+            if c.occlusion_aware and observation.has_depth:
+                dd = observation.depth[w_[ok], u[ok]]
+                shown = ~((dd > 0) & (dd < z[ok] - c.depth_tau_frac_d * vm.diameter_mm))
+                use &= shown
+                n_col = int(shown.sum()) + int((~ok).sum())
+            t["colour"] = float(np.sum(use & (chroma < c.colour_tol)) / max(n_col, 1))
         if observation.has_depth:
             d = np.zeros(len(z))
             d[ok] = observation.depth[w_[ok], u[ok]]
             tau = c.depth_tau_frac_d * vm.diameter_mm
             meas_ok = d > 0
+            if c.occlusion_aware:
+                hidden = meas_ok & (d < z - tau)
+                t["visible"] = float(1.0 - hidden.sum() / max(int(meas_ok.sum()), 1))
+                meas_ok &= ~hidden
             n = max(int(meas_ok.sum()), 1)
             t["depth_fit"] = float(np.sum(meas_ok & (np.abs(d - z) < tau)) / n)
             t["depth_close"] = float(np.sum(meas_ok & (np.abs(d - z) < c.depth_close_frac_d * vm.diameter_mm)) / n)
@@ -235,6 +268,19 @@ class PoseVerifier:
                 return t, (f"disagrees with the depth image ({100 * t['depth_fit']:.0f} % of its measured visible "
                            f"points within {tau:.1f} mm)")
         return t, None
+
+    @staticmethod
+    def _hidden_contour(observation: Observation, X: np.ndarray, uv: np.ndarray, n2: np.ndarray, tau_mm: float,
+                        probe_px: float = 3.0) -> np.ndarray:
+        """(N,) bool: contour points whose observed depth ``probe_px`` inside the contour (against the outward
+        image normal ``n2``) is more than ``tau_mm`` nearer than the model there -- the outline is hidden by an
+        occluder, not missing."""
+        h, w = observation.depth.shape
+        p = np.round(uv - probe_px * n2).astype(np.int64)
+        ok = (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
+        d = np.zeros(len(uv))
+        d[ok] = observation.depth[p[ok, 1], p[ok, 0]]
+        return (d > 0) & (d < X[:, 2] - tau_mm)
 
     def _probability(self, terms: dict, names: tuple[str, ...]) -> float:
         model = self.calibration["models"].get("+".join(names))
@@ -279,6 +325,27 @@ class PoseVerifier:
         rival = max((c for p, c in group if pose_distance_mm(p, pose, pts, model.symmetries) > tol), default=0.0)
         return conf * (1.0 - rival), {**extras, "unrivalled_confidence": conf, "rival_confidence": rival}
 
+    def _explained_away(self, observation: Observation, catalog, kept: list) -> list:
+        """``kept`` [(obj_id, pose, conf, extras)] most confident first, each conf x (1 - the fraction of its
+        depth-agreeing visible points in pixels that a more confident, still confident pose covers);
+        ``extras["explained"]`` that fraction."""
+        from partpose.estimators.explained import claim, explained_fraction, footprint
+
+        K, depth = observation.camera.K, observation.depth
+        claimed = np.zeros(depth.shape, bool)
+        out = {}
+        for i in sorted(range(len(kept)), key=lambda i: -kept[i][2]):
+            oid, pose, conf, extras = kept[i]
+            vm = self.views.get(catalog[oid])
+            fp = footprint(depth, K, vm.surface_pts[vm.closest_view(pose)], pose,
+                           self.config.depth_tau_frac_d * vm.diameter_mm)
+            frac = explained_fraction(claimed, fp)
+            conf = conf * (1.0 - frac)
+            out[i] = (oid, pose, conf, {**extras, "explained": frac})
+            if conf >= self.threshold:
+                claim(claimed, fp)
+        return [out[i] for i in range(len(kept))]  # in the order given
+
     def _rival_points(self, model) -> np.ndarray:
         key = (model.obj_id, len(model.vertices), model.diameter)  # one verifier may see several catalogs
         if key not in self._rival_pts:  # 200 surface points are plenty for a max distance at 0.3 d
@@ -319,9 +386,14 @@ class PoseVerifier:
                 best[key] = (oid, pose, conf, extras, rank)
             else:
                 out.dropped.append(PoseHypothesis(oid, pose, conf, self.name, {**extras, "reason": "a better hypothesis"}))
+        kept = []
         for key, (oid, pose, conf, extras, _) in best.items():
             if self.config.rival_frac_d is not None and len(scored[key]) > 1:
                 conf, extras = self._rivalled(catalog[oid], pose, conf, extras, scored[key])
+            kept.append((oid, pose, conf, extras))
+        if self.config.explain_away and observation.has_depth:
+            kept = self._explained_away(observation, catalog, kept)
+        for oid, pose, conf, extras in kept:
             out.append(oid, pose, conf, {**extras, "confident": bool(conf >= self.threshold)})
         out.timings["verify"] = out.timings.get("verify", 0.0) + time.perf_counter() - t0
         return out
