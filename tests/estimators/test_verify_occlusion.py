@@ -106,7 +106,7 @@ def test_pixels_a_confident_pose_explains_are_no_evidence_for_another(scene):
     out = PoseVerifier(CONFIG).verify(obs, cat, est)
     assert len(out) == 2
     (s0, s1), (e0, e1) = out.scores, out.extras
-    assert e0["explained"] == 0.0 and e0["confident"]
+    assert e0["explained"] == 0.0 and e0["confident"] and s0 >= 0.5
     assert e1["explained"] == pytest.approx(1.0) and s1 == pytest.approx(0.0) and not e1["confident"]
     off = dataclasses.replace(CONFIG, explain_away=False)
     assert all(e["confident"] for e in PoseVerifier(off).verify(obs, cat, est).extras)
