@@ -32,10 +32,10 @@ METRICS = [("recall_add_s_0.02d", "ADD(-S) 0.02d"), ("recall_add_s_0.05d", "ADD(
 
 def build_estimator(kind: str, weights: str, detector: str | None):
     if kind == "keypoint":
-        from partpose.estimators.keypoint import KeypointPoseEstimator
+        from partpose.estimators.coarse.keypoint import KeypointPoseEstimator
 
         return KeypointPoseEstimator.from_weights(weights)
-    from partpose.estimators.dense import DenseConfig, DensePoseEstimator
+    from partpose.estimators.coarse.dense import DenseConfig, DensePoseEstimator
 
     return DensePoseEstimator.from_weights(weights, detector, DenseConfig(pose=kind.split("_")[1]))
 

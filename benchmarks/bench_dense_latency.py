@@ -33,8 +33,8 @@ def main() -> int:
 
     from partpose.data.bop import BopDataset
     from partpose.estimators.base import Observation
-    from partpose.estimators.dense import DEFAULT_DENSE_WEIGHTS, DenseConfig
-    from partpose.estimators.pipeline import make_pipeline
+    from partpose.estimators.coarse.dense import DEFAULT_DENSE_WEIGHTS, DenseConfig
+    from partpose.estimators.presets import make_pipeline
     from partpose.models.dense import load_dense_weights
 
     kp_pipe = make_pipeline("rgb-keypoint", None, weights=args.keypoint or None, threads=args.threads)

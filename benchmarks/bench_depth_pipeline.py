@@ -25,7 +25,7 @@ if not os.environ.get("PYTHONPATH"):
 from partpose.data.bop import BopDataset  # noqa: E402
 from partpose.data.catalog import Catalog  # noqa: E402
 from partpose.estimators.base import Observation  # noqa: E402
-from partpose.estimators.pipeline import make_pipeline  # noqa: E402
+from partpose.estimators.presets import make_pipeline  # noqa: E402
 from partpose.eval.pose_error import add, adi  # noqa: E402
 
 MINI = REPO / "examples" / "lmo_mini"

@@ -42,9 +42,9 @@ def main(argv=None) -> int:
 
     from partpose.data.bop import BopDataset
     from partpose.data.catalog import Catalog
-    from partpose.estimators.detector import DetectorStageConfig, KeypointDetectorStage
-    from partpose.estimators.pipeline import make_pipeline
-    from partpose.estimators.presets import KeypointStage
+    from partpose.estimators.detect.detector import DetectorStageConfig, KeypointDetectorStage
+    from partpose.estimators.presets import make_pipeline
+    from partpose.estimators.presets.stages import KeypointStage
     from partpose.estimators.runner import predict_dataset
     from partpose.train.deveval import add_recall
 

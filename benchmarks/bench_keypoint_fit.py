@@ -114,11 +114,11 @@ def main(argv=None) -> int:
     model, payload = load_weights(a.weights)
     keypoints = {int(k): np.asarray(v, np.float64) for k, v in payload["keypoints"].items()}
     if a.whole:
-        from partpose.estimators.keypoint import KeypointPoseEstimator
+        from partpose.estimators.coarse.keypoint import KeypointPoseEstimator
 
         est = KeypointPoseEstimator.from_weights(a.weights)
     else:
-        from partpose.estimators.keypoint_zoom import ZoomKeypointEstimator
+        from partpose.estimators.coarse.keypoint_zoom import ZoomKeypointEstimator
 
         est = ZoomKeypointEstimator.from_weights(a.weights)
     print(f"weights {a.weights} ({'whole image' if a.whole else 'zoom-in'})")

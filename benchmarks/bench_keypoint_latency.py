@@ -33,7 +33,7 @@ def main() -> int:
 
     from partpose.data.bop import BopDataset
     from partpose.estimators.base import Observation
-    from partpose.estimators.pipeline import make_pipeline
+    from partpose.estimators.presets import make_pipeline
 
     pipe = make_pipeline("rgb-keypoint", None, weights=args.weights or None, threads=args.threads)
     est = pipe.coarse.estimator  # the keypoint estimator (weights loaded here)

@@ -30,7 +30,7 @@ def main() -> int:
     import numpy as np
 
     from partpose.data.bop import BopDataset
-    from partpose.estimators.pipeline import make_pipeline
+    from partpose.estimators.presets import make_pipeline
     from partpose.estimators.runner import dataset_catalog, dataset_observation
 
     ds = BopDataset(args.dataset, "test")

@@ -84,8 +84,8 @@ def main(argv=None) -> int:
 
     from partpose.data.bop import BopDataset
     from partpose.data.catalog import Catalog
-    from partpose.estimators.detector import DetectorStageConfig, KeypointDetectorStage
-    from partpose.estimators.pipeline import make_pipeline
+    from partpose.estimators.detect.detector import DetectorStageConfig, KeypointDetectorStage
+    from partpose.estimators.presets import make_pipeline
     from partpose.estimators.runner import predict_dataset
     from partpose.train.deveval import add_recall, detection_scores
 

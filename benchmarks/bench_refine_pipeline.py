@@ -57,9 +57,9 @@ def config_kwargs(kwargs: dict) -> dict:
     """``{"verify.x": "0.1", "boxes": "detector"}`` -> ``{"verify": VerifyConfig(x=0.1), "boxes": "detector"}``."""
     from dataclasses import replace
 
-    from partpose.estimators.refine import RefineConfig
-    from partpose.estimators.template_search import TemplateSearchConfig
-    from partpose.estimators.verify import VerifyConfig
+    from partpose.estimators.coarse.template import TemplateSearchConfig
+    from partpose.estimators.refine.region import RefineConfig
+    from partpose.estimators.verify.verifier import VerifyConfig
 
     classes = {"verify": VerifyConfig, "search": TemplateSearchConfig, "refine": RefineConfig}
     out = {k: v for k, v in kwargs.items() if "." not in k}
@@ -94,7 +94,7 @@ def main(argv=None) -> int:
     from partpose.data.bop import BopDataset
     from partpose.data.catalog import Catalog
     from partpose.estimators.base import Observation
-    from partpose.estimators.pipeline import make_pipeline
+    from partpose.estimators.presets import make_pipeline
 
     ds = BopDataset(a.data)
     cat = Catalog.from_dir(ds.models_dir)

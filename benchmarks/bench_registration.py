@@ -1,4 +1,4 @@
-"""Benchmark of the depth-based registration estimator (``partpose.estimators.registration``).
+"""Benchmark of the depth-based registration estimator (``partpose.estimators.coarse.registration``).
 
     .venv/bin/python benchmarks/bench_registration.py synth [--scenes 12]   # recall vs visibility, errors, time
     .venv/bin/python benchmarks/bench_registration.py lmo                   # the real LM-O frame with depth
@@ -38,8 +38,7 @@ if not os.environ.get("PYTHONPATH"):  # PYTHONPATH=/work/main/src measures anoth
 
 from partpose.data.catalog import Catalog  # noqa: E402
 from partpose.estimators.base import Detection2D, Observation  # noqa: E402
-from partpose.estimators.depth import depth_to_cloud  # noqa: E402
-from partpose.estimators.registration import (  # noqa: E402
+from partpose.estimators.coarse.registration import (  # noqa: E402
     FeatureConfig,
     FpfhRansac,
     FpfhRansacConfig,
@@ -50,7 +49,8 @@ from partpose.estimators.registration import (  # noqa: E402
     RegistrationEstimator,
     make_point_set,
 )
-from partpose.estimators.registration.segments import SegmentConfig  # noqa: E402
+from partpose.estimators.coarse.registration.segments import SegmentConfig  # noqa: E402
+from partpose.estimators.common.depth import depth_to_cloud  # noqa: E402
 from partpose.geometry.rotations import rotation_angle_deg  # noqa: E402
 from partpose.render.raycast import RaycastRenderer  # noqa: E402
 from partpose.synth.depth_scenes import make_scene  # noqa: E402

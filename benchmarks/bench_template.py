@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     from partpose.data.bop import BopDataset
     from partpose.data.catalog import Catalog
     from partpose.estimators.base import Observation
-    from partpose.estimators.pipeline import make_pipeline
+    from partpose.estimators.presets import make_pipeline
 
     ds = BopDataset(a.data)
     cat = Catalog.from_dir(ds.models_dir)
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
         if a.search:
             from dataclasses import replace
 
-            from partpose.estimators.template_search import TemplateSearchConfig
+            from partpose.estimators.coarse.template import TemplateSearchConfig
 
             kw = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.search).items()}
             over["search"] = replace(TemplateSearchConfig(), **kw)

@@ -77,9 +77,9 @@ def main(argv=None) -> int:
     from partpose.data.catalog import Catalog
     from partpose.data.io import write_json_atomic
     from partpose.estimators.base import Observation, PoseEstimates
-    from partpose.estimators.refine import RefineConfig, RegionRefiner
-    from partpose.estimators.shading import blurred_grey
-    from partpose.estimators.verify import PoseVerifier, VerifyConfig, observation_kind, term_names
+    from partpose.estimators.refine.region import RefineConfig, RegionRefiner
+    from partpose.estimators.verify.shading import blurred_grey
+    from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig, observation_kind, term_names
     from partpose.geometry.pose import Pose
 
     ds = BopDataset(a.data, a.split)

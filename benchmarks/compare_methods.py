@@ -127,8 +127,8 @@ class Partpose:
     coarse stage."""
 
     def __init__(self, catalog, seed: int, reg_min_score: float = 0.5):
-        from partpose.estimators.pipeline import make_pipeline
-        from partpose.estimators.registration import MaskFreeConfig, RegistrationConfig
+        from partpose.estimators.coarse.registration import MaskFreeConfig, RegistrationConfig
+        from partpose.estimators.presets import make_pipeline
 
         cfg = RegistrationConfig(maskfree=replace(MaskFreeConfig(), seed=seed))
         self.pipe = make_pipeline("rgbd-registration+refine", catalog, registration=cfg)
@@ -583,7 +583,7 @@ def run_sweeps(cfg: CompareConfig, catalog, frames, lmo: Path) -> dict:
 
     from partpose.data.catalog import Catalog
     from partpose.estimators.base import Observation
-    from partpose.estimators.registration import MaskFreeConfig, RegistrationConfig, RegistrationEstimator
+    from partpose.estimators.coarse.registration import MaskFreeConfig, RegistrationConfig, RegistrationEstimator
 
     EXTRA_SHAPES, write_models = shapes_module().EXTRA_SHAPES, shapes_module().write_models
 

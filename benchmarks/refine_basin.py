@@ -104,8 +104,8 @@ def main(argv=None) -> int:
     from partpose.data.bop import BopDataset
     from partpose.data.catalog import Catalog
     from partpose.estimators.base import Observation, PoseEstimates
-    from partpose.estimators.refine import RefineConfig, RegionRefiner
-    from partpose.estimators.verify import PoseVerifier, VerifyConfig
+    from partpose.estimators.refine.region import RefineConfig, RegionRefiner
+    from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig
 
     levels = LEVELS if not a.levels else tuple(tuple(float(x) for x in lv.split(",")) for lv in a.levels.split(";"))
     ds = BopDataset(a.data)
@@ -113,12 +113,12 @@ def main(argv=None) -> int:
     ecat = Catalog.from_dir(ds.models_eval_dir) if ds.models_eval_dir.is_dir() else cat
     over = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.config).items()}
     if isinstance(over.get("lines"), dict):
-        from partpose.estimators.contour import LineConfig
+        from partpose.estimators.common.contour import LineConfig
 
         over["lines"] = LineConfig(**over["lines"])
     for key in ("edges", "interior"):
         if isinstance(over.get(key), dict):
-            from partpose.estimators.edges import EdgeConfig
+            from partpose.estimators.refine.edges import EdgeConfig
 
             over[key] = EdgeConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in over[key].items()})
     if isinstance(over.get("interior_views"), dict):

@@ -1,4 +1,4 @@
-"""Feasibility of the training-free template search (``estimators/template_search.py``) on LM-O dev instances
+"""Feasibility of the training-free template search (``estimators/coarse/template.py``) on LM-O dev instances
 with GT visible boxes: rank of the candidate nearest the GT rotation among all coarse candidates (views x in-plane
 angles), the fraction of instances with a top-1 / 10 / 50 distinct hypothesis within 15 / 25 deg of the GT, time
 per detection; then top-k -> RegionRefiner -> PoseVerifier pick: ADD(-S) 0.1 d of the picked pose (and of the best
@@ -50,9 +50,7 @@ def main(argv=None) -> int:
     from partpose.data.bop import BopDataset
     from partpose.data.catalog import Catalog
     from partpose.estimators.base import Observation, PoseEstimates
-    from partpose.estimators.edges import projected_interior
-    from partpose.estimators.refine import RegionRefiner
-    from partpose.estimators.template_search import (
+    from partpose.estimators.coarse.template import (
         TemplateSearch,
         TemplateSearchConfig,
         _bins,
@@ -63,7 +61,9 @@ def main(argv=None) -> int:
         ray_rotation,
         search_box,
     )
-    from partpose.estimators.verify import PoseVerifier
+    from partpose.estimators.refine.edges import projected_interior
+    from partpose.estimators.refine.region import RegionRefiner
+    from partpose.estimators.verify.verifier import PoseVerifier
     from partpose.geometry.symmetry import symmetry_transforms
     from partpose.render.viewpoints import ViewpointCache, ViewpointConfig
 
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     ecat = Catalog.from_dir(ds.models_eval_dir) if ds.models_eval_dir.is_dir() else cat
     images = sorted({(t.scene_id, t.im_id) for t in ds.targets()})[a.first: a.first + a.images]
     ts = TemplateSearch(cfg)
-    from partpose.estimators.refine import RefineConfig
+    from partpose.estimators.refine.region import RefineConfig
 
     rover = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.refine_config).items()}
     refiner = RegionRefiner(replace(RefineConfig(), **rover), views=ts.views)

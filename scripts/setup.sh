@@ -34,6 +34,6 @@ if [ "${1:-}" != "--dev" ]; then
   # cached in examples/lmo_mini/models/.partpose/ (with the parsed meshes); then the compiled (numba) loops of the
   # depth registration, cached beside their source, so that the README's main job does not compile them (~10-30 s)
   .venv/bin/partpose info examples/lmo_mini/models --views | grep -v "^[│┃┏┡└━─ ]" || true
-  .venv/bin/python -c "from partpose.estimators.registration.projective import compile_kernels; compile_kernels()"
+  .venv/bin/python -c "from partpose.estimators.coarse.registration.projective import compile_kernels; compile_kernels()"
 fi
 echo "[setup] ready: .venv/bin/partpose"

@@ -1,4 +1,5 @@
-"""The package layout rules of docs/ARCHITECTURE.md: no import cycle between partpose modules, no long files."""
+"""The package layout rules of docs/ARCHITECTURE.md: no import cycle between partpose modules, no long files, no
+estimator stage importing another stage of its level."""
 
 from __future__ import annotations
 
@@ -7,9 +8,8 @@ from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "partpose"
 MAX_LINES = 450
-#: estimators/ is regrouped by stage in the second half of issue 26 (after the registration speed work); its files
-#: join the line limit then.
-LINE_LIMIT_LATER = ("estimators",)
+#: The stage packages of ``partpose.estimators``: each may import ``base``, ``common`` and itself, never another.
+STAGES = ("detect", "coarse", "refine", "verify")
 
 
 def _modules() -> dict[str, Path]:
@@ -62,6 +62,43 @@ def test_no_import_cycle_between_modules():
 
 
 def test_no_file_over_the_line_limit():
-    long = {str(p.relative_to(SRC)): n for p in SRC.rglob("*.py")
-            if (n := len(p.read_text().splitlines())) > MAX_LINES and p.relative_to(SRC).parts[0] not in LINE_LIMIT_LATER}
+    long = {str(p.relative_to(SRC)): n for p in SRC.rglob("*.py") if (n := len(p.read_text().splitlines())) > MAX_LINES}
     assert not long, f"over {MAX_LINES} lines (split along a seam): {long}"
+
+
+def stage_crossings(sources: dict[str, str], mods: dict[str, Path]) -> list[str]:
+    """``module -> imported module`` for every import (module level or in a function body) from one estimator
+    stage package into another; ``sources``: module name -> its text."""
+    out = []
+    for m, text in sorted(sources.items()):
+        parts = m.split(".")
+        if len(parts) < 3 or parts[1] != "estimators" or parts[2] not in STAGES:
+            continue
+        for d in sorted(_imports(ast.parse(text), m, mods)):
+            dp = d.split(".")
+            if len(dp) >= 3 and dp[1] == "estimators" and dp[2] in STAGES and dp[2] != parts[2]:
+                out.append(f"{m} -> {d}")
+    return out
+
+
+def test_no_stage_imports_another_stage():
+    """detect / coarse / refine / verify are one level: maths two of them need lives in ``estimators.common``."""
+    mods = _modules()
+    assert {m.split(".")[2] for m in mods if m.startswith("partpose.estimators.") and m.count(".") >= 2} >= set(STAGES)
+    crossings = stage_crossings({m: p.read_text() for m, p in mods.items()}, mods)
+    assert not crossings, "a stage imports another stage (move the shared code to estimators/common): " + "; ".join(
+        crossings)
+
+
+def test_the_stage_rule_sees_module_and_function_body_imports():
+    mods = _modules()
+    sources = {
+        "partpose.estimators.refine.probe": "def f():\n    from partpose.estimators.verify.verifier import PoseVerifier\n",
+        "partpose.estimators.coarse.probe": "import partpose.estimators.detect.detector\n",
+        "partpose.estimators.verify.probe": "from partpose.estimators.common.contour import pixels_of\n"
+                                            "from partpose.estimators.verify.shading import shading_fit\n",
+        "partpose.estimators.presets.probe": "from partpose.estimators.refine.region import RegionRefiner\n",
+    }
+    assert stage_crossings(sources, mods) == [
+        "partpose.estimators.coarse.probe -> partpose.estimators.detect.detector",
+        "partpose.estimators.refine.probe -> partpose.estimators.verify.verifier"]

@@ -111,7 +111,7 @@ def _rgb_catalog():
 
 
 def case_rgb_keypoint() -> Case:
-    from partpose.estimators.keypoint import KeypointPoseEstimator
+    from partpose.estimators.coarse.keypoint import KeypointPoseEstimator
 
     cat = _rgb_catalog()
     kp = np.asarray(cat[OBJ].keypoints, np.float64)
@@ -122,8 +122,8 @@ def case_rgb_keypoint() -> Case:
 
 
 def case_rgb_dense() -> Case:
-    from partpose.estimators.dense import DenseConfig, DensePoseEstimator
-    from partpose.estimators.keypoint import KeypointPoseEstimator
+    from partpose.estimators.coarse.dense import DenseConfig, DensePoseEstimator
+    from partpose.estimators.coarse.keypoint import KeypointPoseEstimator
 
     cat = _rgb_catalog()
     kp = np.asarray(cat[OBJ].keypoints, np.float64)
@@ -138,7 +138,7 @@ def case_rgb_dense() -> Case:
 def case_rgbd_registration() -> Case:
     from reg_helpers import DictCatalog, l_part
 
-    from partpose.estimators.registration import RegistrationEstimator
+    from partpose.estimators.coarse.registration import RegistrationEstimator
     from partpose.synth.depth_scenes import NoiseConfig, make_scene
 
     part = l_part(OBJ, rgb=(200, 60, 40))
@@ -186,7 +186,7 @@ class FakeDetectorNet(torch.nn.Module):
 
 
 def case_yolo_keypoints() -> Case:
-    from partpose.estimators.detector import KeypointDetectorStage
+    from partpose.estimators.detect.detector import KeypointDetectorStage
 
     cat = _rgb_catalog()
     kp = np.asarray(cat[OBJ].keypoints, np.float64)
@@ -202,8 +202,8 @@ def case_rgb_keypoint_zoom() -> Case:
     estimator cuts exactly those crops)."""
     from zoom_fakes import FakeZoomKeypointNet
 
-    from partpose.estimators.keypoint import KeypointPoseEstimator
-    from partpose.estimators.keypoint_zoom import ZoomKeypointEstimator, zoom_affine, zoom_box
+    from partpose.estimators.coarse.keypoint import KeypointPoseEstimator
+    from partpose.estimators.coarse.keypoint_zoom import ZoomKeypointEstimator, zoom_affine, zoom_box
 
     cat = _rgb_catalog()
     kp = np.asarray(cat[OBJ].keypoints, np.float64)
@@ -233,7 +233,7 @@ def case_rgb_template() -> Case:
     detection; the template search on a 300-view viewpoint model (the refiner and verifier use the same); the
     pick must be within 0.1 d (9 mm; measured 4.8 mm: the true rotation is the 4th of the 10 hypotheses)."""
     from partpose.estimators.base import Detection2D
-    from partpose.estimators.template_search import TemplateSearch, TemplateSearchConfig
+    from partpose.estimators.coarse.template import TemplateSearch, TemplateSearchConfig
     from partpose.render import Renderer
     from partpose.render.viewpoints import ViewpointConfig
 
@@ -247,8 +247,8 @@ def case_rgb_template() -> Case:
     det = Detection2D.from_xyxy(OBJ, (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1))
     cfg = TemplateSearchConfig(viewpoints=ViewpointConfig(n_views=300))
     obs = Observation(out.rgb, CAMERA)
-    from partpose.estimators.refine import RefineConfig, RegionRefiner
-    from partpose.estimators.verify import PoseVerifier, VerifyConfig
+    from partpose.estimators.refine.region import RefineConfig, RegionRefiner
+    from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig
 
     stage = TemplateSearch(cfg)
     chain = (RegionRefiner(RefineConfig(viewpoints=cfg.viewpoints), views=stage.views),

@@ -1,4 +1,4 @@
-"""Conformance suite: every registered preset (``pipeline.list_presets()``) and every bare estimator follows
+"""Conformance suite: every registered preset (``presets.list_presets()``) and every bare estimator follows
 ``base.PoseEstimator``, returns ``base.PoseEstimates`` of the right types, and finds a known answer (fake networks
 computed from a ground-truth pose; a rendered depth scene for registration). A preset added later is covered
 automatically: it names an existing case in ``Preset.known_answer`` or gets its own in ``pipeline_cases.CASES``."""
@@ -9,7 +9,8 @@ from pipeline_cases import CASES
 
 from partpose.errors import InputError
 from partpose.estimators.base import Detection2D, Observation, PoseEstimates, PoseEstimator
-from partpose.estimators.pipeline import STAGES, Pipeline, get_preset, list_presets, make_pipeline, register_preset
+from partpose.estimators.pipeline import STAGES, Pipeline
+from partpose.estimators.presets import get_preset, list_presets, make_pipeline, register_preset
 from partpose.eval.pose_error import add
 from partpose.geometry.pose import Pose
 
@@ -136,9 +137,9 @@ def test_register_preset_extends_the_registry():
         check_known_answer(make_pipeline("test-dense-copy", case.catalog, **case.overrides).estimate(
             case.observation, case.catalog), case)
     finally:
-        from partpose.estimators import pipeline
+        from partpose.estimators.presets import registry
 
-        pipeline._PRESETS.pop("test-dense-copy")
+        registry._PRESETS.pop("test-dense-copy")
 
 
 def test_rgb_presets_refine_with_the_edge_term_and_rgbd_without():
@@ -147,7 +148,7 @@ def test_rgb_presets_refine_with_the_edge_term_and_rgbd_without():
     from pathlib import Path
 
     from partpose.data.catalog import Catalog
-    from partpose.estimators.refine import EDGE_OPTION, RefineConfig, RegionRefiner
+    from partpose.estimators.refine.region import EDGE_OPTION, RefineConfig, RegionRefiner
 
     cat = Catalog.from_dir(Path(__file__).resolve().parents[2] / "examples" / "lmo_mini" / "models")
     for name, weight in (("rgb-dense+refine", 1.0), ("rgb-keypoint+refine", 1.0), ("rgbd-registration+refine", 0.0)):

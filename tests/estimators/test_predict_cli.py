@@ -96,14 +96,14 @@ def test_predict_image_same_schema_and_overlay_for_every_method(tiny_weights, rg
         assert doc["depth"].endswith("000000.png") and p["source"] == "registration"
 
 
-def test_predict_registration_alias_default_and_min_score(rgbd, tmp_path, capsys):
-    """--method registration (the old name), the default method with depth beside a BOP image, --min-score."""
+def test_predict_registration_default_and_min_score(rgbd, tmp_path, capsys):
+    """--method rgbd-registration, the default method with depth beside a BOP image, --min-score."""
     from partpose.cli.main import main
 
     root = rgbd[0]
     img = root / "test" / "000000" / "rgb" / "000001.png"
     out = tmp_path / "a"
-    assert main(["predict", "--method", "registration", "--image", str(img), "--out", str(out)]) == 0
+    assert main(["predict", "--method", "rgbd-registration", "--image", str(img), "--out", str(out)]) == 0
     doc = _check_doc(out, "rgbd-registration")
     assert doc["depth"].endswith("depth/000001.png")  # found beside the image; camera from scene_camera.json
     out2 = tmp_path / "b"  # the default method with depth: the verified preset
@@ -225,10 +225,10 @@ def test_predict_bad_input_is_one_line_error(tmp_path, capsys):
 def verified_preset(monkeypatch):
     """``f(threshold)`` -> the name of a registered rgbd-registration+refine preset with cheap 200-view viewpoint
     models and that verifier threshold (None: the calibration's); the registry is restored after the test."""
-    from partpose.estimators import pipeline as pl
-    from partpose.estimators.presets import refined, rgbd_registration
-    from partpose.estimators.refine import RefineConfig
-    from partpose.estimators.verify import VerifyConfig
+    from partpose.estimators.presets import registry as pl
+    from partpose.estimators.presets.factories import refined, rgbd_registration
+    from partpose.estimators.refine.region import RefineConfig
+    from partpose.estimators.verify.verifier import VerifyConfig
     from partpose.render.viewpoints import ViewpointConfig
 
     vp = ViewpointConfig(n_views=200)
@@ -250,7 +250,7 @@ def test_predict_with_a_verifier_gates_by_its_threshold(rgbd, tmp_path, capsys, 
     """The default --min-score is the verifier's threshold; each pose is printed with its confidence; a threshold
     above every confidence leaves no pose ("no confident pose found"), and --min-score 0 lists it, not confident."""
     from partpose.cli.predict import Config, main
-    from partpose.estimators.verify import PoseVerifier
+    from partpose.estimators.verify.verifier import PoseVerifier
 
     img = rgbd[0] / "test" / "000000" / "rgb" / "000000.png"
     thr = PoseVerifier().threshold

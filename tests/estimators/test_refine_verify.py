@@ -7,8 +7,8 @@ import pytest
 
 from partpose.data.catalog import Catalog
 from partpose.estimators.base import Observation, PoseEstimates
-from partpose.estimators.refine import RefineConfig, RegionRefiner, ray_basis, tilted
-from partpose.estimators.verify import PoseVerifier, VerifyConfig
+from partpose.estimators.refine.region import RefineConfig, RegionRefiner, ray_basis, tilted
+from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose, half_turns_about
 from partpose.geometry.rotations import axis_angle_to_rotmat
@@ -230,7 +230,7 @@ def test_tilted_starts_are_out_of_plane_turns_about_the_centre():
 
 
 def test_pose_distance_is_the_symmetry_aware_max_surface_distance():
-    from partpose.estimators.verify import pose_distance_mm
+    from partpose.estimators.verify.verifier import pose_distance_mm
 
     cat = Catalog.from_dir(MODELS)
     pts = cat[OBJ].sample_surface(200, seed=0)[0].astype(np.float64)

@@ -87,7 +87,7 @@ def test_catalog_subset():
 
 def test_registration_preset_over_an_rgbd_dataset_finds_every_part(depth_dataset):
     from partpose.data.catalog import Catalog
-    from partpose.estimators.pipeline import make_pipeline
+    from partpose.estimators.presets import make_pipeline
 
     root, gts, part = depth_dataset
     cat = Catalog.from_dir(root / "models")

@@ -64,7 +64,7 @@ class FakeZoomKeypointNet(torch.nn.Module):
             if given is None:
                 F = self._full_from_crop(x[i].numpy())
             else:
-                from partpose.estimators.keypoint_zoom import invert_affine
+                from partpose.estimators.coarse.keypoint_zoom import invert_affine
 
                 F = invert_affine(given[i])
             fu = F[0, 0] * cu + F[0, 1] * cv + F[0, 2]

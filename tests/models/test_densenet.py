@@ -167,7 +167,7 @@ def test_bad_inputs():
         get_dense_preset("dense_nope")
     with pytest.raises(InputError, match="not found"):
         load_dense_weights("/nonexistent/w.pt")
-    from partpose.estimators.keypoint import DEFAULT_WEIGHTS
+    from partpose.estimators.coarse.keypoint import DEFAULT_WEIGHTS
 
     with pytest.raises(InputError, match="not a partpose dense"):
         load_dense_weights(DEFAULT_WEIGHTS)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from partpose.data.catalog import Catalog
-from partpose.estimators.edges import EdgeConfig, image_gradients, measure_edges, projected_interior
+from partpose.estimators.refine.edges import EdgeConfig, image_gradients, measure_edges, projected_interior
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
 from partpose.geometry.rotations import look_at_rotmat

@@ -62,7 +62,7 @@ def write_bag(path: Path, im_ids, depth_encoding="16UC1", color_encoding="rgb8",
 def test_bag_frames_decode_to_the_files_pixels(tmp_path, depth_encoding, color_encoding):
     """Two frames (the bundled RGB-D frame twice, 100 ms apart) read back from a bag pair up by stamp and decode to exactly the PNGs' pixels (mm)."""
     from partpose.data.io import read_image
-    from partpose.estimators.depth import read_depth_image
+    from partpose.estimators.common.depth import read_depth_image
     from partpose.geometry.camera import Camera
     from partpose.ros.bag import read_frames
     from partpose.ros.messages import observation

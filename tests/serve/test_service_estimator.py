@@ -63,7 +63,7 @@ def test_auto_service_registers_the_bundled_rgbd_frame(mini_catalog, lmo_image_b
 
 def test_confidence_threshold_is_the_verifier_threshold_of_the_pipeline_that_runs():
     from partpose.estimators.base import Observation
-    from partpose.estimators.verify import PoseVerifier, VerifyConfig
+    from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig
     from partpose.geometry.camera import Camera
     from partpose.serve.estimator import confidence_threshold
 

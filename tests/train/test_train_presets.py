@@ -84,7 +84,7 @@ def test_targets_point_at_projected_keypoints(fixture_root):
     """Without augmentation, voting on the target vectors gives the keypoints projected with the GT pose."""
     from partpose.data.bop import BopDataset
     from partpose.data.catalog import Catalog
-    from partpose.estimators.voting import ransac_vote
+    from partpose.estimators.coarse.voting import ransac_vote
     from partpose.geometry.camera import project_points
     from partpose.train.data import AugmentConfig, KeypointTrainSet
 

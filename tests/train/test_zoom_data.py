@@ -1,5 +1,5 @@
 """Zoom-in training samples (train/zoom_data.py, preset lite0_zoom): the targets decode to the GT keypoints'
-projections, and perfect network outputs through the inference path (estimators/keypoint_zoom.py) give the GT pose."""
+projections, and perfect network outputs through the inference path (estimators/coarse/keypoint_zoom.py) give the GT pose."""
 
 import numpy as np
 import pytest
@@ -55,8 +55,8 @@ def test_make_task_picks_the_zoom_dataset(fx):
 def test_jittered_targets_decode_to_the_gt_keypoint_projections(fx):
     """With augmentation (box jitter, rotation, photometric, erasing): only the crop's instance is labelled, and
     RANSAC voting on its target vectors, mapped back through the crop's affine, gives the GT projections < 0.01 px."""
-    from partpose.estimators.keypoint_zoom import cells_to_crop, points_to_full
-    from partpose.estimators.voting import ransac_vote
+    from partpose.estimators.coarse.keypoint_zoom import cells_to_crop, points_to_full
+    from partpose.estimators.coarse.voting import ransac_vote
 
     ds, cfg = _dataset(fx, augment=True)
     angles, n = [], 0
@@ -107,7 +107,7 @@ def test_perfect_outputs_through_the_inference_path_give_the_gt_pose(fx, im):
     """No augmentation: the training crop is the one inference cuts for the instance's visible box (same pixels);
     its targets, returned by a 'network', go through the estimator (crop, voting, inverse affine, PnP): ADD < 1 mm."""
     from partpose.estimators.base import Detection2D, Observation
-    from partpose.estimators.keypoint_zoom import ZoomKeypointEstimator
+    from partpose.estimators.coarse.keypoint_zoom import ZoomKeypointEstimator
     from partpose.eval.pose_error import add
 
     root, cat, bop = fx
@@ -131,8 +131,8 @@ def test_perfect_outputs_through_the_inference_path_give_the_gt_pose(fx, im):
 def test_jittered_sample_through_vote_and_pnp_gives_the_gt_pose(fx):
     """A rotated, shifted, rescaled training crop: the estimator's voting + inverse affine + PnP on its targets."""
     from partpose.estimators.base import Detection2D
-    from partpose.estimators.keypoint_zoom import ZoomCrop, ZoomKeypointEstimator
-    from partpose.estimators.pnp import solve_pnp
+    from partpose.estimators.coarse.keypoint_zoom import ZoomCrop, ZoomKeypointEstimator
+    from partpose.estimators.common.pnp import solve_pnp
     from partpose.eval.pose_error import add
 
     root, cat, bop = fx

@@ -1,5 +1,5 @@
 """CAD registration into the fused scene (world = board frame, mm), reusing the registration stage
-(``estimators.registration``: FPFH point sets, ``FpfhRansac``, point-to-plane ``Icp``).
+(``estimators.coarse.registration``: FPFH point sets, ``FpfhRansac``, point-to-plane ``Icp``).
 
 The scene is cut to what stands on the board (farther than ``board_clearance_mm`` above its plane, inside its
 footprint). Per part, largest first: global registration (FPFH-RANSAC, a few seeds, plus the 180-degree turns of
@@ -94,8 +94,8 @@ def align_depth(points, normals, catalog, obj_ids, board_size_mm, cfg: AlignConf
     """``world_from_obj`` for every part in ``obj_ids`` from the fused scene ``points`` / ``normals`` (N, 3)."""
     from scipy.spatial import cKDTree
 
-    from partpose.estimators.registration.points import FeatureConfig, PointSet, cloud, make_point_set
-    from partpose.estimators.registration.strategies import FpfhRansac, FpfhRansacConfig, Icp, IcpConfig
+    from partpose.estimators.coarse.registration.points import FeatureConfig, PointSet, cloud, make_point_set
+    from partpose.estimators.coarse.registration.strategies import FpfhRansac, FpfhRansacConfig, Icp, IcpConfig
 
     pts, nrm = scene_on_board(points, normals, board_size_mm, cfg.board_clearance_mm)
     if len(pts) < 100:

@@ -71,7 +71,7 @@ def main(config: Config) -> int:
     from partpose.data.io import write_image_atomic, write_json_atomic
     from partpose.errors import InputError
     from partpose.estimators.base import Observation
-    from partpose.estimators.detector import DetectorStageConfig, KeypointDetectorStage
+    from partpose.estimators.detect.detector import DetectorStageConfig, KeypointDetectorStage
 
     if (config.dataset is None) == (config.image is None):
         raise InputError("give exactly one of --dataset DIR or --image IMG")

@@ -1,6 +1,7 @@
 """``partpose info MODELS_DIR``: list the parts in a models folder with their size, symmetry and unit check;
 ``--views`` also builds (or loads) each part's sparse viewpoint model for the refiner and verifier and reports the
-build time (cached beside the models in ``.partpose/``, or in ``$PARTPOSE_CACHE``)."""
+build time (cached beside the models in ``.partpose/``, or in ``$PARTPOSE_CACHE``). ``partpose info --methods``:
+the preset methods of ``predict --method``, what each needs and its dev-set status."""
 
 from __future__ import annotations
 
@@ -9,14 +10,17 @@ from pathlib import Path
 
 from partpose.cli.config import arg
 
-HELP = "Show the parts of a models folder: diameter, extents, symmetries; flags unit mistakes."
+HELP = ("Show the parts of a models folder: diameter, extents, symmetries; flags unit mistakes. --methods: the "
+        "predict methods, what they need and their dev-set status.")
 
 
 @dataclass(frozen=True)
 class Config:
-    models: Path = arg(help="folder of meshes (PLY/OBJ/STL), e.g. a BOP models/ folder", positional=True)
+    models: Path | None = arg(None, help="folder of meshes (PLY/OBJ/STL), e.g. a BOP models/ folder",
+                              positional=True)
     units: str = arg("mm", help="units of the mesh files", choices=["mm", "m"])
     views: bool = arg(False, help="build the viewpoint models the refiner and verifier use (once per part; cached)")
+    methods: bool = arg(False, help="print the methods of `predict --method`: stages, needs, dev-set status")
 
 
 def main(config: Config) -> int:
@@ -24,7 +28,16 @@ def main(config: Config) -> int:
     from rich.table import Table
 
     from partpose.data.catalog import Catalog
+    from partpose.errors import InputError
 
+    if config.methods:
+        from partpose.estimators.presets import methods_table
+
+        print(methods_table())
+        if config.models is None:
+            return 0
+    elif config.models is None:
+        raise InputError("give a models folder (partpose info MODELS_DIR), or --methods")
     cat = Catalog.from_dir(config.models, units=config.units)
     table = Table(title=f"{config.models} ({len(cat)} parts, mm)")
     for col in ("obj_id", "file", "vertices", "faces", "diameter", "size x/y/z", "symmetric", "colours"):

@@ -55,7 +55,9 @@ def build_parser(verbs: dict[str, str], only: str | None = None) -> argparse.Arg
             p = sub.add_parser(name, help=getattr(mod, "HELP", ""))
             mod.add_subcommands(p)
         else:
-            p = sub.add_parser(name, help=getattr(mod, "HELP", ""), description=getattr(mod, "HELP", ""))
+            extra = ({"epilog": mod.EPILOG, "formatter_class": argparse.RawDescriptionHelpFormatter}
+                     if hasattr(mod, "EPILOG") else {})  # e.g. predict's table of methods, as printed
+            p = sub.add_parser(name, help=getattr(mod, "HELP", ""), description=getattr(mod, "HELP", ""), **extra)
             add_dataclass_arguments(p, mod.Config)
             p.set_defaults(_module=mod)
     return parser

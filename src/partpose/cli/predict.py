@@ -1,4 +1,4 @@
-"""``partpose predict``: part poses with any preset pipeline (``--method``; ``partpose.estimators.pipeline``).
+"""``partpose predict``: part poses with any preset pipeline (``--method``; ``partpose.estimators.presets``).
 
 - ``partpose predict --dataset DIR --out results.csv``: BOP results CSV over the dataset's test targets (depth is
   passed when the dataset has it).
@@ -18,13 +18,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from partpose.cli.config import arg
-from partpose.estimators.pipeline import list_presets
+from partpose.estimators.presets import methods_table
 
 HELP = ("Estimate part poses with a preset pipeline (RGB networks or RGB-D registration): a BOP dataset -> results "
         "CSV, or one image (+ depth) -> poses.json + overlay.png.")
-
-#: Method names of earlier releases -> presets.
-ALIASES = {"keypoint": "rgb-keypoint", "dense": "rgb-dense", "registration": "rgbd-registration"}
+#: Printed below the options of ``predict --help``: every method, what it needs, its dev-set status.
+EPILOG = "methods (--method):\n" + methods_table()
 #: Where the bundled example models are looked for when nothing else gives a models folder (relative to the cwd).
 BUNDLED_MODELS = Path("examples") / "lmo_mini" / "models"
 
@@ -32,8 +31,8 @@ BUNDLED_MODELS = Path("examples") / "lmo_mini" / "models"
 @dataclass(frozen=True)
 class Config:
     out: Path = arg(help="results CSV (with --dataset) or an output folder (with --image)")
-    method: str | None = arg(None, help="preset pipeline (default: rgbd-registration+refine with depth, else rgb-dense+refine)",
-                             choices=[*list_presets(), *ALIASES])
+    method: str | None = arg(None, help="preset pipeline, one of the methods below (default: rgbd-registration+refine "
+                             "with depth, else rgb-dense+refine)", metavar="METHOD")
     dataset: Path | None = arg(None, help="BOP dataset folder: predict every test target image")
     image: Path | None = arg(None, help="one RGB image (PNG/JPEG)")
     depth: Path | None = arg(None, help="--image: its depth PNG (scaled by the camera JSON's depth_scale; default: "
@@ -68,28 +67,29 @@ class Config:
 
 
 def method_name(config: Config, has_depth: bool) -> str:
-    from partpose.estimators.pipeline import default_preset
+    from partpose.estimators.presets import default_preset, get_preset
 
     if config.method is None:
         return default_preset(has_depth)
-    return ALIASES.get(config.method, config.method)
+    return get_preset(config.method).name  # an unknown or retired name: an InputError naming the presets
 
 
 def make_estimator(name: str, config: Config, catalog):
     """The preset pipeline with the CLI's options (only those set away from their defaults are passed on)."""
     from partpose.errors import InputError
-    from partpose.estimators.pipeline import WorkingRange, make_pipeline
+    from partpose.estimators.pipeline import WorkingRange
+    from partpose.estimators.presets import make_pipeline
 
     over = {}
     wr = WorkingRange(*(float(v) for v in config.working_range_mm))
     if config.detector_weights is not None:
         over["detector_weights"] = config.detector_weights
     if config.dense_pose != "patch":
-        from partpose.estimators.dense import DenseConfig
+        from partpose.estimators.coarse.dense import DenseConfig
 
         over["dense"] = DenseConfig(pose=config.dense_pose)
     if config.pnp != "epnp":
-        from partpose.estimators.keypoint import VotingConfig
+        from partpose.estimators.coarse.keypoint import VotingConfig
 
         over["voting"] = VotingConfig(pnp=config.pnp)
     try:
@@ -141,7 +141,7 @@ def load_observation(config: Config):
     from partpose.data.io import read_image, read_json
     from partpose.errors import InputError
     from partpose.estimators.base import Observation
-    from partpose.estimators.depth import read_depth_image
+    from partpose.estimators.common.depth import read_depth_image
     from partpose.geometry.camera import Camera
 
     image = read_image(config.image, "color")
@@ -292,7 +292,7 @@ def _dataset(config: Config) -> int:
     from partpose.data.bop import BopDataset
     from partpose.data.results import write_results_csv
     from partpose.errors import InputError
-    from partpose.estimators.pipeline import get_preset
+    from partpose.estimators.presets import get_preset
     from partpose.estimators.runner import predict_dataset
 
     if config.out.suffix.lower() != ".csv":
@@ -330,10 +330,12 @@ def main(config: Config) -> int:
 
     from partpose.data.io import write_image_atomic, write_json_atomic
     from partpose.errors import InputError
-    from partpose.estimators.pipeline import get_preset
+    from partpose.estimators.presets import get_preset
 
     if sum(v is not None for v in (config.dataset, config.image, config.bag)) != 1:
         raise InputError("give exactly one of --dataset DIR, --image IMG or --bag BAG")
+    if config.method is not None:
+        get_preset(config.method)  # an unknown or retired name fails before any input is read
     if config.dataset is not None:
         return _dataset(config)
     if config.bag is not None:
@@ -386,7 +388,7 @@ def _bag(config: Config) -> int:
     """``predict --bag IN --out OUT``: the bag's frames (``ros.bag.read_frames``) through the method, the node's
     topics written into a new bag (``ros.bag.predict_frames``)."""
     from partpose.errors import InputError
-    from partpose.estimators.pipeline import get_preset
+    from partpose.estimators.presets import get_preset
     from partpose.ros.bag import predict_frames, read_frames
 
     color_t, depth_t, info_t = config.bag_topics

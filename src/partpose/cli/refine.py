@@ -1,7 +1,7 @@
 """``partpose refine --dataset DIR --poses IN.csv --out OUT.csv``: refine any BOP results CSV (any method, any tool).
 
 Per image of the CSV: an ``Observation`` of the dataset's image (depth when the dataset has it), the CSV's
-estimates of that image -> ``estimators.refine.RegionRefiner`` -> ``estimators.verify.PoseVerifier`` (unless
+estimates of that image -> ``estimators.refine.region.RegionRefiner`` -> ``estimators.verify.verifier.PoseVerifier`` (unless
 ``--no-verify``) -> BOP rows: the refined pose, the verifier's calibrated confidence as score (``--no-verify``:
 the input score), ``time`` = the input row's time + the image's refine/verify time (s; -1 stays -1: unknown).
 Rows the verifier refuses (outside the working range, projection missing the image) and rows below
@@ -84,7 +84,7 @@ def make_stages(config: Config, log=None):
     """(refiner, verifier or None) with the CLI's options."""
     from dataclasses import replace
 
-    from partpose.estimators.refine import RefineConfig, RegionRefiner
+    from partpose.estimators.refine.region import RefineConfig, RegionRefiner
 
     rc = RefineConfig(keep_start=config.verify)  # without a verifier nothing could choose between start and refined
     vp = None if config.views is None else replace(rc.viewpoints, n_views=int(config.views))
@@ -92,7 +92,7 @@ def make_stages(config: Config, log=None):
         rc = replace(rc, viewpoints=vp)
     verifier = None
     if config.verify:
-        from partpose.estimators.verify import PoseVerifier, VerifyConfig
+        from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig
 
         vc = VerifyConfig()
         verifier = PoseVerifier(vc if vp is None else replace(vc, viewpoints=vp), log=log)

@@ -44,7 +44,7 @@ class Observation:
                 raise InputError(f"image is {im.shape[1]}x{im.shape[0]} but the camera is "
                                  f"{self.camera.width}x{self.camera.height}")
         if self.depth is not None:
-            from partpose.estimators.depth import check_depth
+            from partpose.estimators.common.depth import check_depth
 
             object.__setattr__(self, "depth", check_depth(self.depth, self.camera, name="depth image"))
 
@@ -78,7 +78,7 @@ class Observation:
         from pathlib import Path
 
         from partpose.data.io import read_image, read_json
-        from partpose.estimators.depth import read_depth_image
+        from partpose.estimators.common.depth import read_depth_image
 
         camera = Camera.from_json(camera_path)
         depth = None

@@ -1,18 +1,16 @@
-"""One pipeline for every method: detect -> coarse pose -> refine -> verify, itself a ``base.PoseEstimator``; and
-the registry of named presets (``make_pipeline("rgbd-registration", catalog)``).
+"""One pipeline for every method: detect -> coarse pose -> refine -> verify, itself a ``base.PoseEstimator``, and
+the working-range gate every pipeline ends with.
 
 Every stage is a small strategy object with its own frozen config, written against the protocols of
 ``partpose.estimators.base`` (``Detector``, ``PoseEstimator``, ``Refiner``, ``Verifier``); the pipeline only chains
-them and times them. Presets are factories ``factory(catalog, weights=None, **overrides) -> Pipeline`` registered
-with :func:`register_preset`; the built-in ones live in ``partpose.estimators.presets``, other modules add theirs by
-calling :func:`register_preset` at import and being listed in :data:`PRESET_MODULES`.
+them and times them. The named presets (``make_pipeline("rgbd-registration", catalog)``) are in
+``partpose.estimators.presets``.
 """
 
 from __future__ import annotations
 
-import importlib
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -137,92 +135,3 @@ class Pipeline:
         t["total"] = t4 - t0
         est.timings = {**t, **inner}
         return est
-
-
-# ---------------------------------------------------------------------------------------------- preset registry
-@dataclass(frozen=True)
-class Preset:
-    """A named pipeline. ``factory(catalog, weights=None, **overrides) -> Pipeline``; ``needs_depth`` /
-    ``needs_rgb``: what the observation must carry; ``known_answer``: the preset whose conformance-test fixture
-    (tests/estimators/test_pipeline.py) this one is checked with (itself when empty), e.g. ``"rgb-dense"`` for a
-    refined dense preset whose factory forwards the overrides (``network=``...) to the dense factory."""
-
-    name: str
-    factory: Callable[..., Pipeline]
-    description: str
-    needs_depth: bool = False
-    needs_rgb: bool = True
-    known_answer: str = ""
-
-
-#: Modules imported (once) by the registry functions; each registers its presets at import.
-PRESET_MODULES: list[str] = ["partpose.estimators.presets", "partpose.estimators.zoom_presets",
-                              "partpose.estimators.template_presets"]
-_PRESETS: dict[str, Preset] = {}
-_loaded: set[str] = set()
-
-
-def register_preset(name: str, factory: Callable[..., Pipeline], description: str, *, needs_depth: bool = False,
-                    needs_rgb: bool = True, known_answer: str = "", replace: bool = False) -> Preset:
-    """Add a preset (``replace=True`` to overwrite one of the same name)."""
-    if name in _PRESETS and not replace:
-        raise ValueError(f"preset {name!r} is already registered")
-    p = Preset(name, factory, description, needs_depth, needs_rgb, known_answer)
-    _PRESETS[name] = p
-    return p
-
-
-def _load() -> None:
-    for mod in PRESET_MODULES:
-        if mod not in _loaded:
-            _loaded.add(mod)
-            importlib.import_module(mod)
-
-
-def list_presets() -> list[str]:
-    """Names of every registered preset, sorted."""
-    _load()
-    return sorted(_PRESETS)
-
-
-def get_preset(name: str) -> Preset:
-    _load()
-    if name not in _PRESETS:
-        raise InputError(f"unknown method {name!r}; the presets are: {', '.join(sorted(_PRESETS))}")
-    return _PRESETS[name]
-
-
-def default_preset(has_depth: bool) -> str:
-    """The best measured preset for an observation with / without depth (README, docs/refine.md): the verified
-    ones, whose confidence refuses the wrong poses that the unverified presets return unmarked (the bundled LM-O
-    frame: same 6 of 8 right with depth, both wrong poses refused)."""
-    return "rgbd-registration+refine" if has_depth else "rgb-dense+refine"
-
-
-def set_threads(threads: int | None) -> None:
-    """CPU threads of torch and OpenCV (None or 0: leave the libraries' defaults)."""
-    if threads:
-        import cv2
-        import torch
-
-        torch.set_num_threads(int(threads))
-        cv2.setNumThreads(int(threads))
-
-
-def make_pipeline(name: str, catalog, weights=None, threads: int | None = None,
-                  working_range: WorkingRange | None = None, **overrides) -> Pipeline:
-    """The preset ``name`` built for ``catalog`` (weights load on first use); ``overrides`` go to its factory.
-    ``working_range`` replaces the default :class:`WorkingRange` (0.1-3 m), the verifier's range included."""
-    p = get_preset(name)
-    set_threads(threads)
-    pipe = p.factory(catalog, weights=weights, **overrides)
-    pipe.name = name
-    if working_range is not None:
-        pipe.working_range = working_range
-        cfg = getattr(pipe.verifier, "config", None)
-        if cfg is not None and hasattr(cfg, "min_depth_mm"):  # one range for the verifier's drop and the gate
-            import dataclasses
-
-            pipe.verifier.config = dataclasses.replace(cfg, min_depth_mm=working_range.min_depth_mm,
-                                                       max_depth_mm=working_range.max_depth_mm)
-    return pipe

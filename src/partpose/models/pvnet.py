@@ -46,7 +46,7 @@ class KeypointNetConfig(ConfigMixin):
     input_scale: float = 0.5
     crop_size: tuple[int, int] = (160, 128)
     out_stride: int = 4
-    # zoom-in mode (docs/keypoint.md "Zoom-in crops"; train/zoom_data.py, estimators/keypoint_zoom.py): one detection
+    # zoom-in mode (docs/keypoint.md "Zoom-in crops"; train/zoom_data.py, estimators/coarse/keypoint_zoom.py): one detection
     # per input, a square of side zoom_pad_scale x the box's longer side (>= zoom_min_side_px) cut from the FULL-
     # resolution image and resized to crop_size (input_scale unused); training jitters the box centre by
     # U(-/+ zoom_shift) x box w/h, the side by U(1 -/+ zoom_scale) and the angle by U(-/+ zoom_rot_deg)

@@ -2,7 +2,7 @@
 PoseEstimates``), normally a preset pipeline.
 
 ``load_estimator(spec, catalog)``: ``spec`` is ``"auto"`` (as ``partpose predict``: ``rgbd-registration+refine`` for a
-request with depth, ``rgb-dense+refine`` without), a preset name (``partpose.estimators.pipeline.list_presets()``), or
+request with depth, ``rgb-dense+refine`` without), a preset name (``partpose.estimators.presets.list_presets()``), or
 ``"package.module:Factory"`` / ``"path/to/file.py:Factory"`` -- ``Factory`` is called with ``catalog=`` when it
 accepts it, else with no argument, and must return a ``PoseEstimator``.
 """
@@ -89,7 +89,7 @@ def _load_attr(spec: str):
 
 def load_estimator(spec: str = "auto", catalog=None, threads: int | None = None) -> PoseEstimator:
     """Build the estimator named by ``spec`` (see the module doc)."""
-    from partpose.estimators.pipeline import default_preset, list_presets, make_pipeline
+    from partpose.estimators.presets import default_preset, list_presets, make_pipeline
 
     if spec == "auto":
         return ByModality(make_pipeline(default_preset(True), catalog, threads=threads),

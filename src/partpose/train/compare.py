@@ -75,7 +75,7 @@ def synthetic_quality(model, keypoints, root, skip: int = 0, n: int = 40) -> dic
 
 
 def compare(runs, dev, synth=None, synth_skip: int = 0, weights_name: str = "weights_last.pt") -> list[dict]:
-    from partpose.estimators.keypoint import KeypointPoseEstimator
+    from partpose.estimators.coarse.keypoint import KeypointPoseEstimator
     from partpose.train.curve import read_curve
     from partpose.train.deveval import add_recall, predict_dataset
 

@@ -63,7 +63,7 @@ class KeypointTask:
         save_weights(path, model, self.keypoints, extra=extra)
 
     def estimator(self, model):
-        from partpose.estimators.keypoint import KeypointPoseEstimator
+        from partpose.estimators.coarse.keypoint import KeypointPoseEstimator
 
         return KeypointPoseEstimator(model, self.keypoints)
 
@@ -124,8 +124,8 @@ class DenseTask:
         save_dense_weights(path, model, extra=extra)
 
     def estimator(self, model):
-        from partpose.estimators.dense import DenseConfig, DensePoseEstimator
-        from partpose.estimators.keypoint import KeypointPoseEstimator
+        from partpose.estimators.coarse.dense import DenseConfig, DensePoseEstimator
+        from partpose.estimators.coarse.keypoint import KeypointPoseEstimator
 
         if self._detector is None:
             self._detector = KeypointPoseEstimator.from_weights(self.detector_weights)
@@ -201,7 +201,7 @@ class DetectTask(KeypointTask):
                                             **extra})
 
     def estimator(self, model):
-        from partpose.estimators.detector import KeypointDetectorStage
+        from partpose.estimators.detect.detector import KeypointDetectorStage
 
         return KeypointDetectorStage(model=model, keypoints=self.keypoints)
 
@@ -232,8 +232,8 @@ class ZoomKeypointTask(KeypointTask):
                                     augment=augment, seed=seed, items=items)
 
     def estimator(self, model):
-        from partpose.estimators.detector import KeypointDetectorStage
-        from partpose.estimators.keypoint_zoom import ZoomKeypointEstimator
+        from partpose.estimators.coarse.keypoint_zoom import ZoomKeypointEstimator
+        from partpose.estimators.detect.detector import KeypointDetectorStage
 
         if getattr(self, "_detector", None) is None:
             self._detector = KeypointDetectorStage()  # the shipped part detector, loaded once

@@ -48,7 +48,7 @@ class ZoomKeypointTrainSet(KeypointTrainSet):
     def crop_for(self, inst_mask: np.ndarray, rng: np.random.Generator | None):
         """Visible mask (H, W) bool of the instance -> (``box`` unjittered (cx, cy, side), jittered box, angle deg).
         ``rng`` None: no jitter."""
-        from partpose.estimators.keypoint_zoom import zoom_box
+        from partpose.estimators.coarse.keypoint_zoom import zoom_box
 
         c = self.cfg
         ys, xs = np.nonzero(inst_mask)
@@ -64,7 +64,7 @@ class ZoomKeypointTrainSet(KeypointTrainSet):
     def _sample(self, sid: int, im: int, rng: np.random.Generator) -> dict:
         import cv2
 
-        from partpose.estimators.keypoint_zoom import grid_from_full, zoom_affine
+        from partpose.estimators.coarse.keypoint_zoom import grid_from_full, zoom_affine
         from partpose.geometry.camera import project_points
 
         rgb, cam, gts, inst = self._load_cached(sid, im)

@@ -1,0 +1,1 @@
+"""Detect stage: part boxes (+ surface keypoints) from RGB, ``base.Detector``."""
