@@ -41,11 +41,11 @@ def rgb_dense(catalog, weights=None, detector_weights=None, network=None, detect
               boxes: str = "keypoint-net") -> Pipeline:
     """Boxes -> dense correspondences -> Patch-PnP (or PnP-RANSAC with ``dense.pose='pnp'``). ``boxes``:
     ``keypoint-net`` (the keypoint network's class-map blobs) or ``detector`` (the part detector,
-    ``estimators/detector.py``); ``detector``: any ``base.Detector`` instead; ``network``: a ready dense model."""
+    ``estimators/detect/detector.py``); ``detector``: any ``base.Detector`` instead; ``network``: a ready dense model."""
     if detector is not None:
         det = detector
     elif boxes == "detector":
-        from partpose.estimators.detector import DetectorStageConfig, KeypointDetectorStage
+        from partpose.estimators.detect.detector import DetectorStageConfig, KeypointDetectorStage
 
         det = KeypointDetectorStage(DetectorStageConfig(_path(detector_weights)))
     elif boxes == "keypoint-net":
@@ -60,7 +60,7 @@ def rgb_dense(catalog, weights=None, detector_weights=None, network=None, detect
 def yolo_keypoints(catalog, weights=None, model=None, keypoints=None, stage=None) -> Pipeline:
     """Seed 000's system: the part detector's boxes and K surface keypoints -> EPnP. ``weights``: detector file
     (None: shipped); ``model``/``keypoints``: a ready network (tests); ``stage``: DetectorStageConfig."""
-    from partpose.estimators.detector import DetectorStageConfig, KeypointDetectorStage
+    from partpose.estimators.detect.detector import DetectorStageConfig, KeypointDetectorStage
 
     cfg = stage or DetectorStageConfig()
     if weights is not None:
@@ -94,8 +94,8 @@ def refined(base: Callable[..., Pipeline], edges: bool = False) -> Callable[...,
     def factory(catalog, weights=None, refine=None, verify=None, **overrides) -> Pipeline:
         import sys
 
-        from partpose.estimators.refine import EDGE_OPTION, RefineConfig, RegionRefiner
-        from partpose.estimators.verify import PoseVerifier, VerifyConfig
+        from partpose.estimators.refine.region import EDGE_OPTION, RefineConfig, RegionRefiner
+        from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig
         from partpose.render.viewpoints import ViewpointCache
 
         refine = refine or (RefineConfig(**EDGE_OPTION) if edges else RefineConfig())
@@ -127,7 +127,7 @@ def _detector(boxes: str, detector_weights, detector, who: str):
     if boxes == "keypoint-net":
         return KeypointStage(KeypointStageConfig(_path(detector_weights)))
     if boxes == "detector":
-        from partpose.estimators.detector import DetectorStageConfig, KeypointDetectorStage
+        from partpose.estimators.detect.detector import DetectorStageConfig, KeypointDetectorStage
 
         return KeypointDetectorStage(DetectorStageConfig(_path(detector_weights)))
     raise InputError(f"{who}: boxes must be 'keypoint-net', 'detector' or 'both', got {boxes!r}")
@@ -145,9 +145,9 @@ def rgb_template_refined(catalog, weights=None, detector_weights=None, detector=
     PoseVerifier (``verify``: VerifyConfig), one viewpoint-model cache for the three when their viewpoint
     configs agree."""
     from partpose.errors import InputError
-    from partpose.estimators.refine import RefineConfig, RegionRefiner
-    from partpose.estimators.template_search import TemplateSearch, TemplateSearchConfig
-    from partpose.estimators.verify import PoseVerifier, VerifyConfig
+    from partpose.estimators.coarse.template import TemplateSearch, TemplateSearchConfig
+    from partpose.estimators.refine.region import RefineConfig, RegionRefiner
+    from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig
     from partpose.render.viewpoints import ViewpointCache
 
     if weights is not None:
@@ -166,7 +166,7 @@ def rgb_template_refined(catalog, weights=None, detector_weights=None, detector=
 
 
 def rgb_template_detector_refined(catalog, weights=None, boxes: str = "detector", **overrides) -> Pipeline:
-    """``rgb-template+refine`` on the part detector's boxes (``estimators/detector.py``)."""
+    """``rgb-template+refine`` on the part detector's boxes (``estimators/detect/detector.py``)."""
     pipe = rgb_template_refined(catalog, weights=weights, boxes=boxes, **overrides)
     pipe.name = "rgb-template-detector+refine"
     return pipe
@@ -200,14 +200,14 @@ def zoom_weights(weights) -> Path:
 def rgb_keypoint_zoom(catalog, weights=None, detector_weights=None, network=None, keypoints=None, detector=None,
                       voting=None, boxes: str = "detector") -> Pipeline:
     """Boxes -> zoom-in crops -> keypoint voting + PnP. ``boxes``: ``detector`` (the part detector,
-    ``estimators/detector.py``) or ``keypoint-net`` (the shipped keypoint network's class-map blobs);
+    ``estimators/detect/detector.py``) or ``keypoint-net`` (the shipped keypoint network's class-map blobs);
     ``detector``: any ``base.Detector`` instead; ``network``/``keypoints``: a ready zoom network (tests)."""
     from partpose.errors import InputError
 
     if detector is not None:
         det = detector
     elif boxes == "detector":
-        from partpose.estimators.detector import DetectorStageConfig, KeypointDetectorStage
+        from partpose.estimators.detect.detector import DetectorStageConfig, KeypointDetectorStage
 
         det = KeypointDetectorStage(DetectorStageConfig(_path(detector_weights)))
     elif boxes == "keypoint-net":
