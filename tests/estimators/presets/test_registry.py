@@ -59,3 +59,11 @@ def test_predict_help_and_info_methods_print_the_table(capsys):
     assert main(["info", "--methods"]) == 0
     assert capsys.readouterr().out.strip() == methods_table()
     assert main(["info"]) == 2  # neither a models folder nor --methods
+
+
+def test_readme_method_table_is_the_registry():
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[3] / "README.md").read_text()
+    rows = [ln for ln in readme.splitlines() if ln.startswith("| `") and ln.count(" | ") == 2]
+    assert rows == [f"| `{p.name}` | {p.needs} | {p.status} |" for p in _PRESETS.values()]
