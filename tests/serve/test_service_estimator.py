@@ -22,6 +22,8 @@ def test_load_presets_auto_and_factories(mini_catalog, tmp_path):
     assert type(blob).__name__ == "BlobEstimator"
     with pytest.raises(InputError, match="not a preset"):
         load_estimator("no-such-preset")
+    with pytest.raises(InputError, match="'registration' is gone: use 'rgbd-registration'"):
+        load_estimator("registration")
     (tmp_path / "bad.py").write_text("class NotAnEstimator:\n    pass\n")
     with pytest.raises(InputError, match="has no estimate"):
         load_estimator(f"{tmp_path / 'bad.py'}:NotAnEstimator")

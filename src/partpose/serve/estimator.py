@@ -89,7 +89,7 @@ def _load_attr(spec: str):
 
 def load_estimator(spec: str = "auto", catalog=None, threads: int | None = None) -> PoseEstimator:
     """Build the estimator named by ``spec`` (see the module doc)."""
-    from partpose.estimators.presets import default_preset, list_presets, make_pipeline
+    from partpose.estimators.presets import RETIRED, default_preset, get_preset, list_presets, make_pipeline
 
     if spec == "auto":
         return ByModality(make_pipeline(default_preset(True), catalog, threads=threads),
@@ -98,6 +98,8 @@ def load_estimator(spec: str = "auto", catalog=None, threads: int | None = None)
     if ":" not in spec:
         if spec in list_presets():
             return make_pipeline(spec, catalog, threads=threads)
+        if spec in RETIRED:
+            get_preset(spec)  # the InputError naming its new name
         raise InputError(f"estimator {spec!r}: not a preset ({', '.join(list_presets())}) nor "
                          "'package.module:Name' / 'file.py:Name'")
     factory = _load_attr(spec)
