@@ -67,3 +67,19 @@ def test_readme_method_table_is_the_registry():
     readme = (Path(__file__).resolve().parents[3] / "README.md").read_text()
     rows = [ln for ln in readme.splitlines() if ln.startswith("| `") and ln.count(" | ") == 2]
     assert rows == [f"| `{p.name}` | {p.needs} | {p.status} |" for p in _PRESETS.values()]
+
+
+def test_the_shipped_assets_are_found_from_the_stage_folders():
+    """The default weights and the verifier calibration are read relative to their modules, one folder deeper now."""
+    from pathlib import Path
+
+    import partpose
+    from partpose.estimators.coarse.dense import DEFAULT_DENSE_WEIGHTS
+    from partpose.estimators.coarse.keypoint import DEFAULT_WEIGHTS
+    from partpose.estimators.detect.detector import DEFAULT_DETECTOR_WEIGHTS
+    from partpose.estimators.presets.stages import DEFAULT_ZOOM_WEIGHTS
+    from partpose.estimators.verify.verifier import DEFAULT_CALIBRATION
+
+    for p in (DEFAULT_DENSE_WEIGHTS, DEFAULT_WEIGHTS, DEFAULT_DETECTOR_WEIGHTS, DEFAULT_CALIBRATION):
+        assert p.is_file() and p.relative_to(Path(partpose.__file__).parent).parts[0] == "assets", p
+    assert DEFAULT_ZOOM_WEIGHTS.parent == DEFAULT_WEIGHTS.parent and DEFAULT_ZOOM_WEIGHTS.parent.is_dir()

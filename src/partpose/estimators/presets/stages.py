@@ -14,7 +14,7 @@ from pathlib import Path
 
 from partpose.estimators.base import Detection2D, Observation, PoseEstimates
 
-#: Same path as ``coarse.keypoint_zoom``'s default (kept here so that listing presets imports no torch).
+#: Where shipped zoom-in keypoint weights go (none yet: ``factories.zoom_weights`` says so); torch-free here.
 DEFAULT_ZOOM_WEIGHTS = Path(__file__).resolve().parents[2] / "assets" / "weights" / "keypointnet_zoom_lmo.pt"
 
 
