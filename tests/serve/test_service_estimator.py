@@ -22,6 +22,8 @@ def test_load_presets_auto_and_factories(mini_catalog, tmp_path):
     assert type(blob).__name__ == "BlobEstimator"
     with pytest.raises(InputError, match="not a preset"):
         load_estimator("no-such-preset")
+    with pytest.raises(InputError, match="'registration' is gone: use 'rgbd-registration'"):
+        load_estimator("registration")
     (tmp_path / "bad.py").write_text("class NotAnEstimator:\n    pass\n")
     with pytest.raises(InputError, match="has no estimate"):
         load_estimator(f"{tmp_path / 'bad.py'}:NotAnEstimator")
@@ -63,7 +65,7 @@ def test_auto_service_registers_the_bundled_rgbd_frame(mini_catalog, lmo_image_b
 
 def test_confidence_threshold_is_the_verifier_threshold_of_the_pipeline_that_runs():
     from partpose.estimators.base import Observation
-    from partpose.estimators.verify import PoseVerifier, VerifyConfig
+    from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig
     from partpose.geometry.camera import Camera
     from partpose.serve.estimator import confidence_threshold
 
