@@ -329,7 +329,7 @@ class PoseVerifier:
         """``kept`` [(obj_id, pose, conf, extras)] most confident first, each conf x (1 - the fraction of its
         depth-agreeing visible points in pixels that a more confident, still confident pose covers);
         ``extras["explained"]`` that fraction."""
-        from partpose.estimators.explained import claim, explained_fraction, footprint
+        from partpose.estimators.verify.explained import claim, explained_fraction, footprint
 
         K, depth = observation.camera.K, observation.depth
         claimed = np.zeros(depth.shape, bool)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from partpose.estimators.contour import pixels_of
+from partpose.estimators.common.contour import pixels_of
 
 
 @dataclass(frozen=True)

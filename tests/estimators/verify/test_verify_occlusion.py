@@ -8,14 +8,14 @@ import pytest
 
 from partpose.data.catalog import Catalog
 from partpose.estimators.base import Observation, PoseEstimates
-from partpose.estimators.explained import claim, explained_fraction, footprint
-from partpose.estimators.verify import PoseVerifier, VerifyConfig
+from partpose.estimators.verify.explained import claim, explained_fraction, footprint
+from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
 from partpose.geometry.rotations import axis_angle_to_rotmat
 from partpose.render.viewpoints import ViewpointConfig
 
-MODELS = Path(__file__).resolve().parents[2] / "examples" / "lmo_mini" / "models"
+MODELS = Path(__file__).resolve().parents[3] / "examples" / "lmo_mini" / "models"
 K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]])
 CAM = Camera(K, 640, 480)
 OBJ = 6
