@@ -5,6 +5,7 @@ beside the model file in ``<models>/.partpose/`` when that folder is writable, e
 from __future__ import annotations
 
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +53,6 @@ def load_npz(paths: list[Path], keys: tuple[str, ...]) -> dict | None:
             with np.load(p, allow_pickle=False) as z:
                 if all(k in z.files for k in keys):
                     return {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError, KeyError):
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):  # damaged: the caller rebuilds
             continue
     return None

@@ -100,19 +100,56 @@ class ObjectModel:
     def bbox_corners(self) -> np.ndarray:
         return bbox_corners(self.info)
 
+    @cached_property
+    def content_key(self) -> str:
+        """16 hex digits of the geometry (vertices and faces): the key of every cache derived from it."""
+        import hashlib
+
+        h = hashlib.sha1(np.ascontiguousarray(self.vertices, np.float32).tobytes())
+        h.update(np.ascontiguousarray(self.faces, np.int32).tobytes())
+        return h.hexdigest()[:16]
+
     def sample_surface(self, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """``n`` points (n, 3) mm sampled uniformly on the surface (area-weighted, trimesh) with their faces' unit
-        normals (n, 3), object frame, deterministic for ``seed``."""
-        pts, fi, mesh = self._sample_faces(n, seed)
-        return pts, np.asarray(mesh.face_normals[fi], dtype=np.float64)
+        normals (n, 3), object frame, deterministic for ``seed``. Cached on disk (``data/cache.py``) keyed by the
+        geometry, ``n`` and ``seed``: trimesh's sampling of an LM-O mesh takes 30 ms, the file 1 ms."""
+
+        def build():
+            pts, fi, mesh = self._sample_faces(n, seed)
+            return {"points": pts, "normals": np.asarray(mesh.face_normals[fi], dtype=np.float64)}
+
+        z = self._cached(f"surface-{self.content_key}-{int(n)}-{int(seed)}", int(n), ("points", "normals"), build)
+        return z["points"], z["normals"]
 
     def sample_surface_colors(self, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
         """``sample_surface``'s points (n, 3) mm with their face's mean vertex colour (n, 3) float RGB 0..255;
         None when the model has no vertex colours."""
         if self.colors is None:
             return None
-        pts, fi, _ = self._sample_faces(n, seed)
-        return pts, np.asarray(self.colors, np.float64)[:, :3][np.asarray(self.faces)[fi]].mean(axis=1)
+        import hashlib
+
+        def build():
+            pts, fi, _ = self._sample_faces(n, seed)
+            return {"points": pts,
+                    "colours": np.asarray(self.colors, np.float64)[:, :3][np.asarray(self.faces)[fi]].mean(axis=1)}
+
+        h = hashlib.sha1(np.ascontiguousarray(self.colors).tobytes()).hexdigest()[:8]
+        z = self._cached(f"surface-{self.content_key}-{h}-{int(n)}-{int(seed)}.colours", int(n), ("points", "colours"),
+                         build)
+        return z["points"], z["colours"]
+
+    def _cached(self, name: str, n: int, keys: tuple[str, ...], build) -> dict:
+        """``build()`` -> {key: (n, 3) array for each of ``keys``}, cached on disk as ``obj_<id>.<name>.npz``
+        (``data/cache.py``); a cached file without those keys or with other shapes is rebuilt."""
+        from partpose.data.cache import cache_paths, load_npz, save_npz
+
+        paths = cache_paths(self.path, "meshes", f"obj_{int(self.obj_id):06d}.{name}.npz")
+        z = load_npz(paths, keys)
+        if z is not None and all(z[k].shape == (n, 3) for k in keys):
+            return z
+        z = build()
+        save_npz(paths, **z)
+        return z
 
     def _sample_faces(self, n: int, seed: int):
         import trimesh

@@ -112,7 +112,8 @@ class SparseViewpointModel:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
-        np.savez_compressed(tmp, version=FORMAT_VERSION, obj_id=self.obj_id, diameter_mm=self.diameter_mm,
+        # uncompressed (22 MB for 2000 views): it loads in 20 ms where the compressed 16 MB took 120 ms
+        np.savez(tmp, version=FORMAT_VERSION, obj_id=self.obj_id, diameter_mm=self.diameter_mm,
                             centre=self.centre, view_dirs=self.view_dirs, contour_pts=self.contour_pts,
                             contour_normals=self.contour_normals, fg_dist_mm=self.fg_dist_mm,
                             bg_dist_mm=self.bg_dist_mm, surface_pts=self.surface_pts,
@@ -364,6 +365,13 @@ def load_or_build(model, config: ViewpointConfig = ViewpointConfig(), renderer=N
             try:
                 vm = SparseViewpointModel.load(p)
                 check_model(vm, model, config)
+                with zipfile.ZipFile(p) as zf:
+                    packed = any(i.compress_type != zipfile.ZIP_STORED for i in zf.infolist())
+                if packed:  # written compressed by an earlier release: stored again uncompressed, once
+                    try:
+                        vm.save(p)
+                    except OSError:
+                        pass  # a read-only cache still loads, only slower
                 return vm
             except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
                 why = f" (the cache file {p} was unusable: {type(e).__name__}: {e})"  # stale or damaged: rebuild

@@ -56,7 +56,7 @@ _BUILTIN = (
     Preset("rgbd-registration+refine", f.refined(f.rgbd_registration), "rgbd-registration, then region + depth "
            "refinement and verification", needs_depth=True, needs_rgb=False, known_answer="rgbd-registration",
            stages="CAD-to-depth registration (PPF + ICP) -> refine (region + depth) -> verify",
-           status="frame: 7/8 right; 6 returned as confident, all right; 0 wrong returned"),
+           status="frame: 7/8 right; 7 returned as confident, all right; 0 wrong returned"),
     Preset("rgbd-registration", f.rgbd_registration, "RGB-D: CAD-model registration on depth (PPF + ICP), no network",
            needs_depth=True, needs_rgb=False, stages="CAD-to-depth registration (PPF + ICP); no verifier",
            status="frame: 7/8 right; the miss is returned unmarked (no confidence)"),
@@ -152,14 +152,19 @@ def default_preset(has_depth: bool) -> str:
     return "rgbd-registration+refine" if has_depth else "rgb-dense+refine"
 
 
-def set_threads(threads: int | None) -> None:
-    """CPU threads of torch and OpenCV (None or 0: leave the libraries' defaults)."""
+def set_threads(threads: int | None, torch_too: bool = True) -> None:
+    """CPU threads of OpenCV and (``torch_too``, or when it is already imported) torch; None or 0: leave the
+    libraries' defaults. A preset without a network does not import torch for this (1.9 s of a cold start)."""
     if threads:
-        import cv2
-        import torch
+        import sys
 
-        torch.set_num_threads(int(threads))
+        import cv2
+
         cv2.setNumThreads(int(threads))
+        if torch_too or "torch" in sys.modules:
+            import torch
+
+            torch.set_num_threads(int(threads))
 
 
 def make_pipeline(name: str, catalog, weights=None, threads: int | None = None,
@@ -167,7 +172,7 @@ def make_pipeline(name: str, catalog, weights=None, threads: int | None = None,
     """The preset ``name`` built for ``catalog`` (weights load on first use); ``overrides`` go to its factory.
     ``working_range`` replaces the default :class:`WorkingRange` (0.1-3 m), the verifier's range included."""
     p = get_preset(name)
-    set_threads(threads)
+    set_threads(threads, torch_too=bool(p.networks))
     pipe = p.factory(catalog, weights=weights, **overrides)
     pipe.name = name
     if working_range is not None:

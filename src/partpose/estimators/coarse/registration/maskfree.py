@@ -17,8 +17,8 @@ import numpy as np
 
 from partpose.estimators.base import Observation, PoseEstimates
 from partpose.estimators.coarse.registration.models import ModelStore, Pipeline
-from partpose.estimators.coarse.registration.points import cloud, subset
-from partpose.estimators.coarse.registration.ppf import PpfConfig, PpfModel, cluster_poses
+from partpose.estimators.coarse.registration.points import subset
+from partpose.estimators.coarse.registration.ppf import PpfConfig, PpfModel, cached_table, cluster_poses
 from partpose.estimators.coarse.registration.scene import Scene, dominant_plane
 from partpose.estimators.coarse.registration.scoring import (
     ColourScorer,
@@ -233,11 +233,7 @@ class MaskFreePipeline(Pipeline):
         """The PPF table of ``obj_id``: its surface samples at ``ppf.model_voxel_frac_d`` x d."""
         if obj_id not in self._ppf:
             md = self.models.get(obj_id)
-            pcd = cloud(md.surface_points, md.surface_normals)
-            pcd = pcd.voxel_down_sample(self.config.ppf.model_voxel_frac_d * md.model.diameter)
-            pcd.normalize_normals()
-            self._ppf[obj_id] = PpfModel(np.asarray(pcd.points), np.asarray(pcd.normals), md.model.diameter,
-                                         self.config.ppf)
+            self._ppf[obj_id] = cached_table(md.model, md.surface_points, md.surface_normals, self.config.ppf)
         return self._ppf[obj_id]
 
     def score(self, obj_id: int, pose: Pose, observation: Observation, normals: np.ndarray | None = None,

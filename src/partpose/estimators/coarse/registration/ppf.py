@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from partpose.data.cache import cache_paths, load_npz, save_npz
+from partpose.estimators.coarse.registration.points import cloud
 from partpose.geometry.pose import Pose
 
 
@@ -67,9 +69,18 @@ def _alpha(R, t, p2):
 class PpfModel:
     """The hashed pair table of one CAD model (points/normals in the object frame, mm)."""
 
-    def __init__(self, points: np.ndarray, normals: np.ndarray, diameter: float, config: PpfConfig = PpfConfig()):
+    #: the arrays that make a table (``arrays`` / ``from_arrays``: the on-disk cache of ``maskfree.ppf_model``)
+    ARRAYS = ("points", "normals", "R", "t", "keys", "ref", "alpha", "table_start")
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray, diameter: float, config: PpfConfig = PpfConfig(),
+                 _arrays: dict | None = None):
         self.config = config
         self.diameter = float(diameter)
+        self.d_step = config.dist_step_frac_d * self.diameter
+        if _arrays is not None:
+            for k in self.ARRAYS:
+                setattr(self, k, _arrays[k])
+            return
         self.points = np.asarray(points, np.float64)
         self.normals = np.asarray(normals, np.float64)
         n = len(self.points)
@@ -77,7 +88,6 @@ class PpfModel:
         i, j = i.ravel(), j.ravel()
         keep = i != j
         i, j = i[keep], j[keep]
-        self.d_step = config.dist_step_frac_d * self.diameter
         key, dn = _features(self.points[i], self.normals[i], self.points[j], self.normals[j], self.d_step,
                             config.angle_bins)
         ok = dn <= config.max_dist_frac_d * self.diameter
@@ -91,6 +101,23 @@ class PpfModel:
         # dense key -> [start, end) of its pairs: O(1) look-ups in the compiled voting loop
         n_keys = int(self.keys[-1]) + 1 if len(self.keys) else 1
         self.table_start = np.searchsorted(self.keys, np.arange(n_keys + 1)).astype(np.int64)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The table as named arrays (``ARRAYS``)."""
+        return {k: getattr(self, k) for k in self.ARRAYS}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, diameter: float, config: PpfConfig = PpfConfig()) -> PpfModel:
+        """The table ``arrays()`` returned, checked for consistency (a damaged cache raises ``ValueError``)."""
+        a = {k: np.asarray(arrays[k]) for k in cls.ARRAYS}
+        n, m = len(a["points"]), len(a["keys"])
+        ok = (a["points"].shape == (n, 3) and a["normals"].shape == (n, 3) and a["R"].shape == (n, 3, 3)
+              and a["t"].shape == (n, 3) and a["ref"].shape == (m,) and a["alpha"].shape == (m,)
+              and a["table_start"].ndim == 1 and len(a["table_start"]) >= 2 and int(a["table_start"][-1]) == m
+              and (m == 0 or (int(a["ref"].min()) >= 0 and int(a["ref"].max()) < n)))
+        if not ok:
+            raise ValueError("inconsistent PPF table arrays")
+        return cls(None, None, diameter, config, _arrays=a)
 
     def match(self, scene_pts: np.ndarray, scene_nrm: np.ndarray, max_refs: int | None = None,
               rng: np.random.Generator | None = None) -> list[tuple[Pose, int]]:
@@ -181,3 +208,27 @@ def cluster_poses(hyps, diameter: float, t_frac_d: float = 0.1, r_deg: float = 2
     if max_clusters is not None:
         order = order[:max_clusters]
     return [(Pose(Rs[seeds[k]], ts[seeds[k]]), int(weight[k])) for k in order]
+
+
+def cached_table(model, surface_points: np.ndarray, surface_normals: np.ndarray, config: PpfConfig) -> PpfModel:
+    """The ``PpfModel`` of ``model`` (an ``ObjectModel``) from its surface samples (N, 3) mm and unit normals,
+    voxel-downsampled at ``model_voxel_frac_d`` x d; from the on-disk cache (``data/cache.py``, keyed by the
+    geometry, the samples and ``config``: 0.1 s per LM-O part to build, a few ms to load), built and saved when
+    absent or damaged."""
+    import hashlib
+
+
+    h = hashlib.sha1(np.ascontiguousarray(surface_points, np.float64).tobytes())
+    h.update(f"{model.content_key}|{model.diameter!r}|{config!r}|1".encode())
+    paths = cache_paths(getattr(model, "path", None), "ppf", f"obj_{int(model.obj_id):06d}.ppf-{h.hexdigest()[:16]}.npz")
+    z = load_npz(paths, PpfModel.ARRAYS)
+    if z is not None:
+        try:
+            return PpfModel.from_arrays(z, model.diameter, config)
+        except ValueError:
+            pass  # damaged: rebuilt and overwritten below
+    pcd = cloud(surface_points, surface_normals).voxel_down_sample(config.model_voxel_frac_d * model.diameter)
+    pcd.normalize_normals()
+    pm = PpfModel(np.asarray(pcd.points), np.asarray(pcd.normals), model.diameter, config)
+    save_npz(paths, **pm.arrays())
+    return pm
