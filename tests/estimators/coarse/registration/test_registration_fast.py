@@ -89,6 +89,40 @@ def test_projective_icp_recovers_a_known_pose_to_1mm_and_half_a_degree(scene_and
     assert np.linalg.norm(res.poses[0].t - gt.t) < 1.0 and rotation_angle_deg(res.poses[0].R, gt.R) < 0.5
 
 
+def test_batched_projective_icp_equals_one_hypothesis_at_a_time(scene_and_est):
+    """``icp_batch`` (hypotheses in parallel threads, each with its own point subset and windows) returns for each
+    exactly what ``icp`` returns for it alone."""
+    from partpose.estimators.coarse.registration.projective import icp, icp_batch
+
+    part, est, sc = scene_and_est
+    mf = est.maskfree
+    frame = Observation(None, sc.camera, sc.depth)
+    scene = mf.scene(frame, 200.0)
+    md = mf.models.get(1)
+    K = sc.camera.K
+    gt = sc.poses[0]
+    rng = np.random.default_rng(1)
+    poses, subsets = [], []
+    for k in range(5):
+        poses.append(Pose(gt.R, gt.t + rng.normal(size=3) * 6.0))
+        subsets.append(np.sort(rng.choice(len(md.point_set.points), 50 + 40 * k, replace=False)))
+    dists, iters = np.array([8.0, 4.0]), np.array([5, 5])
+    win = np.array([[6, 4]] * 5) - np.arange(5)[:, None] % 2
+    step = np.array([[2, 1]] * 5)
+    P, N = md.point_set.points, md.point_set.normals
+    start = np.concatenate([[0], np.cumsum([len(i) for i in subsets])])
+    allidx = np.concatenate(subsets)
+    R, t, n = icp_batch(P[allidx], N[allidx], start, np.stack([p.R for p in poses]), np.stack([p.t for p in poses]),
+                        scene.organised, scene.normals64, K[0, 0], K[1, 1], K[0, 2], K[1, 2],
+                        np.stack([p.t for p in poses]), 150.0, dists, iters, 1.0, win, step)
+    assert R.shape == (5, 3, 3) and (n >= 6).all()
+    for k, (p, idx) in enumerate(zip(poses, subsets)):
+        Rk, tk, nk = icp(P[idx], N[idx], p.R, p.t, scene.organised, scene.normals64, K[0, 0], K[1, 1], K[0, 2],
+                         K[1, 2], p.t, 150.0, dists, iters, 1.0, win[k], step[k])
+        assert np.array_equal(R[k], Rk) and np.array_equal(t[k], tk) and n[k] == nk
+        assert np.linalg.norm(tk - p.t) > 0.1  # each one moved
+
+
 def test_a_scene_without_the_part_gives_no_confident_pose(scene_and_est):
     part, est, _ = scene_and_est
     other = l_part(2)

@@ -338,36 +338,48 @@ class MaskFreePipeline(Pipeline):
         return s * self.support_plausibility(obj_id, pose, scene.plane) if scene.plane is not None else s
 
     def refine_fast(self, observation: Observation, obj_id: int, scene: Scene, poses) -> list[tuple[Pose, float]]:
-        """Each pose refined by projective ICP (``projective.icp``: ``icp_rounds`` rounds of the ``model.icp`` stages,
-        the seen points found at the start of each round) against the search region's observed points within
-        ``icp_radius_frac_d`` x d of its origin; occlusion-aware with ``icp_occlusion``. Returns (pose,
-        ``point_score``) for every pose (a round with fewer than 6 pairs leaves it as it was)."""
-        from partpose.estimators.coarse.registration.projective import icp
+        """Each pose refined by projective ICP (``projective.icp_batch``, the hypotheses in parallel threads:
+        ``icp_rounds`` rounds of the ``model.icp`` stages, the seen points found at the start of each round) against
+        the search region's observed points within ``icp_radius_frac_d`` x d of its origin; occlusion-aware with
+        ``icp_occlusion``. Returns (pose, ``point_score``) for every pose (a round with fewer than 6 pairs leaves
+        it as it was, and ends its refinement)."""
+        from partpose.estimators.coarse.registration.projective import icp_batch
 
         c, mc = self.config, self.models.config
         md = self.models.get(obj_id)
         m, vox = md.model, md.voxel_mm
         P, Nm = md.point_set.points, md.point_set.normals
-        X, Nx = scene.organised, scene.normals64
         K = observation.camera.K
         tau = c.score.tau(m.diameter)
         dists = np.asarray(mc.icp.distances_factor, np.float64) * vox
         iters = np.asarray(mc.icp.iterations, np.int64)
-        out = []
-        for p in poses:
-            R, t = p.R, p.t
-            win = np.minimum(np.ceil(dists * K[0, 0] / max(p.t[2], 100.0)), c.icp_window_px).astype(np.int64)
+        cur = [(p.R, p.t) for p in poses]
+        live = list(range(len(poses)))
+        for _ in range(c.icp_rounds):
+            sel, idxs = [], []
+            for k in live:
+                idx = self.seen(scene, obj_id, Pose(*cur[k]), tau if c.icp_occlusion else 0.0)
+                if len(idx) >= 6:
+                    sel.append(k)
+                    idxs.append(idx[:: -(-len(idx) // c.icp_points)])  # evenly thinned to at most icp_points
+            if not sel:
+                break
+            start = np.concatenate([[0], np.cumsum([len(i) for i in idxs])]).astype(np.int64)
+            allidx = np.concatenate(idxs)
+            zs = np.array([max(poses[k].t[2], 100.0) for k in sel])
+            win = np.minimum(np.ceil(dists[None] * K[0, 0] / zs[:, None]), c.icp_window_px).astype(np.int64)
             step = np.maximum(win // max(c.icp_window_samples, 1), 1).astype(np.int64)
-            for _ in range(c.icp_rounds):
-                idx = self.seen(scene, obj_id, Pose(R, t), tau if c.icp_occlusion else 0.0)
-                if len(idx) < 6:
-                    break
-                idx = idx[:: -(-len(idx) // c.icp_points)]  # evenly thinned to at most icp_points
-                R2, t2, n = icp(P[idx], Nm[idx], R, t, X, Nx, K[0, 0], K[1, 1], K[0, 2], K[1, 2], p.t,
+            R, t, n = icp_batch(P[allidx], Nm[allidx], start, np.stack([cur[k][0] for k in sel]),
+                                np.stack([cur[k][1] for k in sel]), scene.organised, scene.normals64, K[0, 0],
+                                K[1, 1], K[0, 2], K[1, 2], np.stack([poses[k].t for k in sel]),
                                 c.icp_radius_frac_d * m.diameter, dists, iters, mc.icp.tukey_factor, win, step)
-                if n < 6:  # too few pairs: the pose as it was before this round
-                    break
-                R, t = R2, t2
+            live = []
+            for j, k in enumerate(sel):
+                if n[j] >= 6:  # too few pairs: the pose as it was before this round, and no further round
+                    cur[k] = (R[j], t[j])
+                    live.append(k)
+        out = []
+        for R, t in cur:
             q = Pose(R, t).orthonormalized()
             out.append((q, self.point_score(scene, obj_id, q)))
         return out

@@ -12,7 +12,7 @@ a visibility render per round. All mm, camera frame; poses are ``cam_from_obj``.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 @njit(cache=True, nogil=True)
@@ -162,6 +162,27 @@ def point_score(P, Nm, R, t, depth, Nx, fx, fy, cx, cy, tau_mm, cos_normal):
 
 
 
+@njit(cache=True, nogil=True, parallel=True)
+def icp_batch(P, Nm, start, R0, t0, X, Nx, fx, fy, cx, cy, centres_mm, radius_mm, dists_mm, iters, tukey_factor,
+              window_px, stride_px):
+    """``icp`` of K hypotheses in parallel threads: hypothesis ``k`` with the model points ``P[start[k]:start[k +
+    1]]`` (and ``Nm``), its start pose ``R0[k]`` (K, 3, 3), ``t0[k]`` (K, 3), its ``centres_mm[k]`` and windows
+    ``window_px[k]`` / ``stride_px[k]`` (K, S). Returns R (K, 3, 3), t (K, 3), pairs (K,) -- each what ``icp`` returns
+    for that hypothesis alone."""
+    K = R0.shape[0]
+    R = np.empty((K, 3, 3))
+    t = np.empty((K, 3))
+    pairs = np.zeros(K, np.int64)
+    for k in prange(K):
+        a, b = start[k], start[k + 1]
+        Rk, tk, nk = icp(P[a:b], Nm[a:b], R0[k], t0[k], X, Nx, fx, fy, cx, cy, centres_mm[k], radius_mm, dists_mm,
+                         iters, tukey_factor, window_px[k], stride_px[k])
+        R[k] = Rk
+        t[k] = tk
+        pairs[k] = nk
+    return R, t, pairs
+
+
 @njit(cache=True, nogil=True)
 def visible(P, Nm, R, t, depth, fx, fy, cx, cy, cell_px, self_tol_mm, occl_tau_mm):
     """(n,) bool: the model points ``P`` (n, 3) with normals ``Nm`` that the camera sees at (R, t) -- facing it and
@@ -239,5 +260,7 @@ def compile_kernels() -> None:
     R, t = np.eye(3), np.array([0.0, 0.0, 500.0])
     icp(P, N, R, t, X, X, 10.0, 10.0, 4.0, 4.0, t, 100.0, np.array([5.0]), np.array([2]), 1.0, np.array([2]),
         np.array([1]))
+    icp_batch(P, N, np.array([0, 20, 40]), np.stack([R, R]), np.stack([t, t]), X, X, 10.0, 10.0, 4.0, 4.0,
+              np.stack([t, t]), 100.0, np.array([5.0]), np.array([2]), 1.0, np.array([[2], [2]]), np.array([[1], [1]]))
     point_score(P, N, R, t, depth, X, 10.0, 10.0, 4.0, 4.0, 5.0, 0.5)
     visible(P, N, R, t, depth, 10.0, 10.0, 4.0, 4.0, 2.0, 5.0, 5.0)
