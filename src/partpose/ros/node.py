@@ -7,12 +7,20 @@ dropped and counted), ``drop`` drops every frame that arrives meanwhile: nothing
 and published as raw CDR and (de)serialised by ``partpose.ros.messages`` (rosbags), the same CDR as rclpy's.
 A bad message (encoding, size, NaN intrinsics, empty data) is logged once per reason and skipped. A frame whose
 stamp is not newer than the last one taken (a re-sent frame, or one up to 1 s older) is ignored, so a camera
-may re-send a frame over a lossy best-effort link without it being estimated twice.
+may re-send a frame over a lossy best-effort link without it being estimated twice. ``/partpose/status`` (JSON,
+reliable, transient-local, depth 1) carries the counters after every bad message and every estimate, so a
+program can confirm each message it sent was taken (the tests do) without relying on DDS timing.
+
+Shutdown (``run``): rclpy's own signal handling is not used (see ``run``); SIGINT/SIGTERM set an event, the main
+thread stops the executor thread, the worker and the node in that order, each step bounded, and exits 0.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, fields, replace
@@ -52,7 +60,7 @@ class PartposeNode:
         import rclpy
         from geometry_msgs.msg import PoseArray
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-        from rclpy.qos import QoSProfile, qos_profile_sensor_data
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
         from sensor_msgs.msg import CameraInfo, Image
         from std_msgs.msg import String
         from std_srvs.srv import Trigger
@@ -88,11 +96,16 @@ class PartposeNode:
         msg_cls = {m.POSE_ARRAY: PoseArray, m.MARKER_ARRAY: MarkerArray, m.STRING: String}
         self._pubs = {k: self.node.create_publisher(msg_cls[TYPES[k]], topic, 10) for k, topic in self.topics.items()
                       if k not in ("grasps", "grasp_markers") or self.cell is not None}
+        self.topics["status"] = t.status  # the latest counters stay readable by a late subscriber
+        self._pubs["status"] = self.node.create_publisher(
+            String, t.status, QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                         durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self._srv = self.node.create_service(Trigger, "~/estimate_once", self._on_trigger,
                                              callback_group=MutuallyExclusiveCallbackGroup())
         self._warm_outputs()
         self._worker = threading.Thread(target=self._work, name="partpose-estimate", daemon=True)
         self._worker.start()
+        self._publish_status()
         self.log.info(f"ready: {self.p.method} on {[s.topic_name for s in self._subs]} -> "
                       f"{sorted(self.topics[k] for k in self._pubs)}; service {self._srv.srv_name}")
 
@@ -141,6 +154,13 @@ class PartposeNode:
             self._bad_seen[kind] = self._bad_seen.get(kind, 0) + 1
         if first:
             self.log.warning(f"skipping a bad {what} message: {e} (later '{kind}' problems are counted, not logged)")
+        self._publish_status()
+
+    def _publish_status(self) -> None:
+        """The counters on ``/partpose/status``: {"stats": {...}, "bad_by_reason": {reason: count}}."""
+        with self._lock:
+            doc = {"stats": dict(self.stats), "bad_by_reason": dict(self._bad_seen)}
+        self._pubs["status"].publish(m.serialize(m.string_msg(json.dumps(doc))))
 
     def _on_raw(self, add, typename: str, what: str):
         def cb(raw: bytes) -> None:
@@ -256,6 +276,7 @@ class PartposeNode:
         doc["timing_ms"] = {k: round(float(v), 3) for k, v in timing.items()}
         doc["stats"] = stats
         self._pubs["detections"].publish(m.serialize(m.string_msg(json.dumps(doc))))  # last: the full record
+        self._publish_status()
         confident = [p["obj_id"] for p in doc["poses"] if p["confident"]]
         self.log.info(f"frame {frame.stamp_ns}: {len(confident)} confident poses {confident} in "
                       f"{timing['estimate']:.0f} ms")
@@ -268,33 +289,101 @@ class PartposeNode:
             self._stop = True
             self._lock.notify_all()
 
-    def close(self, wait_s: float = 2.0) -> None:
+    def close(self, wait_s: float = 2.0) -> bool:
+        """Stop the worker (waiting ``wait_s`` for an estimate in flight) and destroy the node. False: the
+        estimate was still running and is abandoned (its thread is a daemon; see ``run``)."""
         self.stop()
-        self._worker.join(wait_s)  # an estimate in flight is abandoned (daemon thread) after wait_s
+        self._worker.join(wait_s)
         self.node.destroy_node()
+        return not self._worker.is_alive()
+
+
+class _Interrupted(BaseException):
+    """A signal while the node is still being set up (rclpy init, model loading): setup is abandoned."""
+
+
+def _spin(ex, stop: threading.Event, log) -> None:
+    """The executor's loop in its own thread: in 0.1 s steps, so it sees ``stop`` without any wake-up; a
+    callback's exception (re-raised here by rclpy) is logged and the node goes on."""
+    while not stop.is_set():
+        try:
+            ex.spin_once(timeout_sec=0.1)
+        except Exception as e:
+            if not stop.is_set():
+                log.error(f"callback failed: {type(e).__name__}: {e}")
+
+
+def _step(what: str, fn, *args):
+    """One clean-up step: an error is printed and the next step still runs."""
+    try:
+        return fn(*args)
+    except Exception as e:
+        print(f"partpose ros2: shutdown step '{what}' failed: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
+        return None
 
 
 def run(params: NodeParams, node_name: str = "partpose", ros_args: tuple[str, ...] = ()) -> int:
-    """Initialise rclpy, run the node until SIGINT/SIGTERM, shut down cleanly. Returns the exit code."""
-    import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    """Initialise rclpy, run the node until SIGINT/SIGTERM, shut down in order. Returns 0 after a signal.
 
-    rclpy.init(args=["partpose", *ros_args])
-    node, ex = None, None
+    rclpy's signal handlers are not installed (``SignalHandlerOptions.NO``): on SIGTERM they shut the context
+    down from a C++ thread and wake the executor with a guard condition, and an executor spinning in the main
+    thread missed that wake-up and blocked in ``rcl_wait`` for ever in 1 of 35 plain-rclpy runs here (4 of 12 with
+    the node: issue 25's 60 s hang); a context shut down under executor threads that still take messages makes
+    ``spin()`` raise (an exit code 1). Here a Python handler only sets an event; the executor spins in a thread in
+    0.1 s steps; the main thread waits for the event, then: the executor thread (joined, 2 s at most), the
+    executor, the worker (2 s for an estimate in flight), the node, rclpy. An estimate still running then cannot be
+    interrupted (it is in C++ libraries) and the interpreter's exit must not run under it: the process then ends
+    with ``os._exit(0)`` once the ROS entities are gone and the logs flushed.
+    """
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    stop = threading.Event()
+    setting_up = [True]
+
+    def on_signal(signum: int, _frame) -> None:
+        stop.set()
+        if setting_up[0]:  # once: the clean-up below must never be interrupted
+            setting_up[0] = False
+            raise _Interrupted(signum)
+
+    old: dict = {}
+    node, ex, spinner = None, None, None
     try:
+        for s in (signal.SIGINT, signal.SIGTERM):
+            old[s] = signal.signal(s, on_signal)
+        rclpy.init(args=["partpose", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
         node = PartposeNode(params, node_name)
         ex = MultiThreadedExecutor(num_threads=3)
         ex.add_node(node.node)
-        ex.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass  # SIGINT / SIGTERM: the normal way to stop; the clean-up below runs either way
+        spinner = threading.Thread(target=_spin, args=(ex, stop, node.log), name="partpose-spin", daemon=True)
+        spinner.start()
+        setting_up[0] = False
+        while not stop.wait(0.1):  # a bounded wait: the handler runs between two waits at the latest
+            if not spinner.is_alive():
+                break
+    except _Interrupted:
+        print("partpose ros2: interrupted while starting", file=sys.stderr, flush=True)
     finally:
+        setting_up[0] = False
+        stop.set()
+        finished = True
         if node is not None:
-            node.log.info(f"shutting down ({node.stats})")
-            node.stop()
+            _step("log", node.log.info, f"shutting down ({node.stats})")
+            _step("stop the worker", node.stop)
+        if spinner is not None:
+            _step("join the executor thread", spinner.join, 2.0)
         if ex is not None:
-            ex.shutdown(timeout_sec=2.0)  # its threads must not outlive the node (they would hold the exit)
+            _step("executor shutdown", ex.shutdown, 1.0)
         if node is not None:
-            node.close()
-        rclpy.try_shutdown()
+            finished = _step("close the node", node.close) is not False
+        _step("rclpy shutdown", rclpy.try_shutdown)
+        for s, h in old.items():
+            _step("restore the signal handlers", signal.signal, s, h)
+        if not finished:
+            print("partpose ros2: an estimate in flight is abandoned; exiting without waiting for it", file=sys.stderr,
+                  flush=True)
+            sys.stdout.flush()
+            os._exit(0)
     return 0

@@ -42,6 +42,7 @@ class Topics:
     detections: str = "/partpose/detections"
     grasps: str = "/partpose/grasps"
     grasp_markers: str = "/partpose/grasp_markers"
+    status: str = "/partpose/status"  # the node's counters (std_msgs/String JSON); not a per-frame output, not in bags
 
 
 TYPES = {"poses": m.POSE_ARRAY, "markers": m.MARKER_ARRAY, "detections": m.STRING, "grasps": m.POSE_ARRAY,
