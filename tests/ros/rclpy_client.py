@@ -2,7 +2,9 @@
 what comes back. Used by the tests and the latency benchmark as the "second process".
 
 It waits until the node's subscriptions and publishers are matched, optionally publishes ``--bad`` malformed
-messages (wrong encodings, sizes, empty data, NaN intrinsics), then publishes the RGB-D frame ``--frames`` times
+messages (wrong encodings, sizes, empty data, NaN intrinsics) one at a time, each confirmed by the node's
+``/partpose/status`` counter before the next (a burst would overflow the reliable readers' history on a busy
+machine and DDS would drop some), then publishes the RGB-D frame ``--frames`` times
 (new stamp each, camera_info + aligned depth + colour on the driver's default topics) and waits for the
 ``/partpose/markers``, ``/partpose/poses`` and ``/partpose/detections`` answers of each stamp. ``--trigger``
 then calls ``/partpose/estimate_once``. Everything received is written to ``--out`` (JSON).
@@ -19,7 +21,7 @@ import cv2
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseArray
-from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -73,6 +75,8 @@ def main() -> int:
                     "node ignores a stamp it already took; best-effort links lose large images)")
     ap.add_argument("--qos", default="sensor_data", choices=["sensor_data", "reliable"])
     ap.add_argument("--no-depth-node", action="store_true", help="the node takes no depth: do not wait for it")
+    ap.add_argument("--confirm-timeout", type=float, default=10.0, help="seconds to wait for the node to count "
+                    "each malformed message")
     a = ap.parse_args()
 
     bgr = cv2.imread(a.rgb, cv2.IMREAD_COLOR)
@@ -89,7 +93,10 @@ def main() -> int:
     pub_c = node.create_publisher(Image, "/camera/color/image_raw", qos)
     pub_d = node.create_publisher(Image, "/camera/aligned_depth_to_color/image_raw", qos)
     pub_i = node.create_publisher(CameraInfo, "/camera/color/camera_info", qos)
-    got: dict = {"markers": {}, "poses": {}, "detections": {}, "t_markers": {}}
+    got: dict = {"markers": {}, "poses": {}, "detections": {}, "t_markers": {}, "status": None}
+
+    def on_status(msg):
+        got["status"] = json.loads(msg.data)
 
     def keep(kind):
         def cb(msg):
@@ -114,19 +121,22 @@ def main() -> int:
 
     node._partpose_subs = [node.create_subscription(MarkerArray, "/partpose/markers", keep("markers"), 10),
             node.create_subscription(PoseArray, "/partpose/poses", keep("poses"), 10),
-            node.create_subscription(String, "/partpose/detections", keep("detections"), 10)]
+            node.create_subscription(String, "/partpose/detections", keep("detections"), 10),
+            node.create_subscription(String, "/partpose/status", on_status, QoSProfile(
+                depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))]
     waited = (pub_c, pub_i) if a.no_depth_node else (pub_c, pub_d, pub_i)
     t0 = time.time()
     while time.time() - t0 < a.timeout:  # discovery: every topic matched both ways
         rclpy.spin_once(node, timeout_sec=0.1)
         if min(p.get_subscription_count() for p in waited) > 0 and min(
-                node.count_publishers(t) for t in ("/partpose/markers", "/partpose/poses", "/partpose/detections")) > 0:
+                node.count_publishers(t) for t in ("/partpose/markers", "/partpose/poses", "/partpose/detections",
+                                                   "/partpose/status")) > 0:
             break
     else:
         print("no partpose node found", file=sys.stderr)
         return 3
     time.sleep(1.0)
-    result = {"discovery_s": time.time() - t0, "frames": [], "bad_sent": 0}
+    result = {"discovery_s": time.time() - t0, "frames": [], "bad_sent": 0, "bad_confirmed": 0, "confirm_s": []}
 
     def stamp_now():
         return node.get_clock().now().to_msg()
@@ -154,9 +164,19 @@ def main() -> int:
                 break
         return frame
 
+    def bad_count() -> int:
+        return -1 if got["status"] is None else int(got["status"]["stats"]["bad_messages"])
+
     if a.bad:  # a first good frame proves both sides have matched, so that no malformed message is lost
         result["handshake"] = send_frame()
+        t = time.time()
+        while bad_count() < 0 and time.time() - t < a.confirm_timeout:
+            spin(0.05)
+        result["bad_before"] = bad_count()
+    t_bad = 0.0
     for k in range(a.bad):  # malformed messages, each completing a frame that the node must refuse
+        spin(max(0.0, t_bad + 0.1 - time.time()))  # stamps 0.1 s apart: beyond the node's pairing slop (20 ms), so
+        t_bad = time.time()  # a good half of one bad message never pairs with the good half of the next
         st = stamp_now()
         kind = k % 10
         good_c, good_d, good_i = image(st, color, a.color_encoding), image(st, depth, a.depth_encoding), info(st, K, w, h)
@@ -186,7 +206,11 @@ def main() -> int:
             pub_d.publish(d)
             pub_c.publish(c)
         result["bad_sent"] += 1
-        spin(0.15)
+        t = time.time()  # one at a time: the node's counter confirms this one before the next goes out
+        while bad_count() < result["bad_before"] + result["bad_sent"] and time.time() - t < a.confirm_timeout:
+            spin(0.01)
+        result["confirm_s"].append(round(time.time() - t, 3))
+        result["bad_confirmed"] = bad_count() - result["bad_before"]
 
     for _ in range(a.frames):
         frame = send_frame()

@@ -37,10 +37,30 @@ def start_node(env: dict, log: Path, *args: str) -> subprocess.Popen:
                             stdout=log.open("w"), stderr=subprocess.STDOUT)
 
 
+def _client_cmd(out: Path, *args: str, im_id: int = 3) -> list[str]:
+    return [sys.executable, str(CLIENT), "--rgb", str(SCENE / "rgb" / f"{im_id:06d}.png"),
+            "--depth", str(SCENE / "depth" / f"{im_id:06d}.png"), "--camera", str(MINI / "camera.json"),
+            "--out", str(out), *args]
+
+
+def start_client(env: dict, out: Path, *args: str) -> subprocess.Popen:
+    """The camera in the background (the test ends it)."""
+    return subprocess.Popen(_client_cmd(out, *args), cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+
+
+def wait_for_line(log: Path, text: str, timeout: float = 60.0) -> float:
+    """Seconds until ``text`` appears in ``log``; AssertionError after ``timeout``."""
+    t = time.time()
+    while time.time() - t < timeout:
+        if log.exists() and text in log.read_text():
+            return time.time() - t
+        time.sleep(0.05)
+    raise AssertionError(f"{text!r} not in {log} within {timeout:g} s:\n{log.read_text() if log.exists() else ''}")
+
+
 def run_client(env: dict, out: Path, *args: str, im_id: int = 3, timeout: float = 400.0) -> tuple[int, dict]:
-    cmd = [sys.executable, str(CLIENT), "--rgb", str(SCENE / "rgb" / f"{im_id:06d}.png"),
-           "--depth", str(SCENE / "depth" / f"{im_id:06d}.png"), "--camera", str(MINI / "camera.json"),
-           "--out", str(out), *args]
+    cmd = _client_cmd(out, *args, im_id=im_id)
     p = subprocess.run(cmd, cwd=REPO, env=env, timeout=timeout, capture_output=True, text=True)
     doc = json.loads(out.read_text()) if out.exists() else {}
     return p.returncode, doc | {"_stderr": p.stderr[-3000:]}

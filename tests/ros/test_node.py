@@ -2,7 +2,9 @@
 code) as two processes, localhost discovery, a random ROS_DOMAIN_ID.
 
 The node mechanics run with a cheap real estimator (``tests/serve/blob_estimator.py``: a colour blob's centroid
-at its median depth); the accuracy test runs the README's preset on the bundled real LM-O frame.
+at its median depth), the shutdown tests with ``slow_estimator.py`` (60 s of numpy work); the accuracy test runs
+the README's preset on the bundled real LM-O frame. All in the default (CI) selection: ~1.5 min together on the
+2-core box (the real frame ~50 s of it); every subprocess has a timeout.
 """
 
 from __future__ import annotations
@@ -19,15 +21,11 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 pytest.importorskip("rclpy")
 
-from ros_helpers import MINI, REPO, ros_env, run_client, start_node, stop_node  # noqa: E402
-
-# Out of the default (CI) selection until the node's shutdown and the DDS delivery are made deterministic: in one of
-# three full runs on the dev box (session 8) 3 of these 4 tests failed -- exit code 1 after SIGTERM, a node that did
-# not exit within 60 s, 18 of 20 malformed messages counted -- and one failed again in a rerun of the file alone;
-# the next run passed them all. Run them with `pytest -m slow tests/ros/test_node.py`.
-pytestmark = pytest.mark.slow
+from ros_helpers import MINI, REPO, ros_env, run_client, start_client, start_node, stop_node, wait_for_line  # noqa: E402
 
 BLOB = str(REPO / "tests" / "serve" / "blob_estimator.py") + ":BlobEstimator"
+SLOW = str(Path(__file__).resolve().parent / "slow_estimator.py")
+EXIT_S = 5.0  # a signal ends the node within this, whatever it is doing (measured: 0.3-2.5 s)
 
 
 def _mesh_markers(frame: dict) -> list[dict]:
@@ -50,6 +48,7 @@ def test_node_survives_malformed_messages_answers_good_frames_and_the_trigger(tm
     text = log.read_text()
     assert rc == 0, doc.get("_stderr", "") + text
     assert doc["bad_sent"] == 20 and len(doc["frames"]) == 2 and all(f["answered"] for f in doc["frames"])
+    assert doc["bad_before"] == 0 and doc["bad_confirmed"] == 20, doc["confirm_s"]  # each one counted, in turn
     last = doc["frames"][-1]["detections"]
     assert last["stats"]["bad_messages"] == 20 and last["stats"]["estimates"] == 3  # + the client's handshake frame
     assert sorted(last["stats"]["bad_by_reason"].values()) == [2] * 10
@@ -70,7 +69,8 @@ def test_node_survives_malformed_messages_answers_good_frames_and_the_trigger(tm
         assert "grasps" in det and det["base_frame"] == "base_link"
     trig = doc["trigger"]
     assert trig["success"] and json.loads(trig["message"])["confident_obj_ids"] == [1]
-    assert code == 0 and dt < 10 and "shutting down" in text and "Traceback" not in text
+    assert code == 0 and dt < EXIT_S and "shutting down" in text and "Traceback" not in text
+    assert "abandoned" not in text and "shutdown step" not in text  # orderly: no step failed, nothing cut
 
 
 def _blob_t_mm(depth: bool) -> np.ndarray:
@@ -102,12 +102,39 @@ def test_node_decodes_bgr8_and_32fc1_on_remapped_topics_and_runs_without_depth(t
                              "--color-encoding", "bgr8", "--timeout", "60",
                              *([] if depth else ["--no-depth-node"]), timeout=120)
     finally:
-        code, _ = stop_node(node, signal.SIGTERM, timeout=60)  # a loaded 2-core box: 20 s was not always enough
+        code, dt = stop_node(node, signal.SIGTERM)
     assert rc == 0, doc.get("_stderr", "") + log.read_text()
     mk = _mesh_markers(doc["frames"][0])
     assert len(mk) == 1 and doc["frames"][0]["detections"]["min_score"] == 0.0
     assert 1000 * np.array(mk[0]["position"]) == pytest.approx(_blob_t_mm(depth), abs=0.01)
-    assert code == 0 and "shutting down" in log.read_text()
+    assert code == 0 and dt < EXIT_S and "shutting down" in log.read_text(), log.read_text()
+
+
+@pytest.mark.parametrize("phase,sig", [("estimate", signal.SIGTERM), ("estimate", signal.SIGINT),
+                                       ("loading", signal.SIGTERM)])
+def test_a_signal_mid_estimate_or_mid_loading_ends_the_node_with_0_within_seconds(tmp_path, phase, sig):
+    """SIGTERM / SIGINT while the estimator is 60 s into numpy work (an estimate in flight, or still loading):
+    exit code 0 within EXIT_S, the estimate abandoned and said so, no traceback."""
+    env = ros_env(tmp_path)
+    log = tmp_path / "node.log"
+    node = start_node(env, log, "--method", f"{SLOW}:{'SlowEstimate' if phase == 'estimate' else 'SlowLoad'}",
+                      "--min-score", "0")
+    client = start_client(env, tmp_path / "r.json", "--frames", "1", "--timeout", "60") if phase == "estimate" else None
+    try:
+        wait_for_line(log, f"slow_estimator: {phase} started", timeout=90)
+        code, dt = stop_node(node, sig)
+    finally:
+        node.kill()
+        if client is not None:
+            client.kill()
+            client.wait()
+    text = log.read_text()
+    assert code == 0 and dt < EXIT_S, (code, dt, text)
+    assert "Traceback" not in text and "shutdown step" not in text and "callback failed" not in text, text
+    if phase == "estimate":
+        assert "shutting down ({'frames': 1, 'estimates': 0" in text and "an estimate in flight is abandoned" in text
+    else:
+        assert "interrupted while starting" in text and "shutting down" not in text
 
 
 def test_node_on_the_bundled_real_frame_finds_the_parts_in_metres_in_the_image_frame(tmp_path):
@@ -127,7 +154,7 @@ def test_node_on_the_bundled_real_frame_finds_the_parts_in_metres_in_the_image_f
     try:
         rc, doc = run_client(env, tmp_path / "r.json", "--frames", "1", "--timeout", "300", timeout=400)
     finally:
-        code, _ = stop_node(node, signal.SIGTERM, timeout=60)
+        code, dt = stop_node(node, signal.SIGTERM)
     assert rc == 0, doc.get("_stderr", "") + log.read_text()
     f = doc["frames"][0]
     mk, poses = _mesh_markers(f), f["poses"]["poses"]
@@ -155,4 +182,4 @@ def test_node_on_the_bundled_real_frame_finds_the_parts_in_metres_in_the_image_f
     assert wrong == [] and len(right) >= 6, (right, wrong)
     grasps = det["grasps"]
     assert len(grasps) >= 4 and {g["obj_id"] for g in grasps} <= {p["obj_id"] for p in confident}
-    assert code == 0
+    assert code == 0 and dt < EXIT_S
