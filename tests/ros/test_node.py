@@ -32,7 +32,7 @@ def _mesh_markers(frame: dict) -> list[dict]:
     return [m for m in frame["markers"] if m["type"] == 10]
 
 
-def test_node_survives_malformed_messages_answers_good_frames_and_the_trigger(tmp_path):
+def test_node_survives_malformed_messages_answers_good_frames_and_the_trigger(tmp_path, record_property):
     """20 malformed messages (10 kinds: encodings, truncated/empty data, sizes differing from camera_info, NaN
     intrinsics, all-zero depth), then two good frames: both answered, every bad message counted and each reason
     logged once; ``~/estimate_once`` re-estimates the latest frame; SIGINT stops the node cleanly."""
@@ -46,6 +46,8 @@ def test_node_survives_malformed_messages_answers_good_frames_and_the_trigger(tm
     finally:
         code, dt = stop_node(node, signal.SIGINT)
     text = log.read_text()
+    record_property("exit_s", round(dt, 3))
+    record_property("confirm_s", doc.get("confirm_s"))
     assert rc == 0, doc.get("_stderr", "") + text
     assert doc["bad_sent"] == 20 and len(doc["frames"]) == 2 and all(f["answered"] for f in doc["frames"])
     assert doc["bad_before"] == 0 and doc["bad_confirmed"] == 20, doc["confirm_s"]  # each one counted, in turn
@@ -88,7 +90,7 @@ def _blob_t_mm(depth: bool) -> np.ndarray:
 
 
 @pytest.mark.parametrize("depth", [True, False])
-def test_node_decodes_bgr8_and_32fc1_on_remapped_topics_and_runs_without_depth(tmp_path, depth):
+def test_node_decodes_bgr8_and_32fc1_on_remapped_topics_and_runs_without_depth(tmp_path, depth, record_property):
     """bgr8 colour and 32FC1 depth in metres (or ``--no-depth``: colour + camera_info only) on a topic remapped
     with ``--ros-args -r``, a ROS parameter set with ``-p``: the published pose is the one the estimator finds
     on the image files (to 0.01 mm); SIGTERM exits 0."""
@@ -103,6 +105,7 @@ def test_node_decodes_bgr8_and_32fc1_on_remapped_topics_and_runs_without_depth(t
                              *([] if depth else ["--no-depth-node"]), timeout=120)
     finally:
         code, dt = stop_node(node, signal.SIGTERM)
+    record_property("exit_s", round(dt, 3))
     assert rc == 0, doc.get("_stderr", "") + log.read_text()
     mk = _mesh_markers(doc["frames"][0])
     assert len(mk) == 1 and doc["frames"][0]["detections"]["min_score"] == 0.0
@@ -112,7 +115,8 @@ def test_node_decodes_bgr8_and_32fc1_on_remapped_topics_and_runs_without_depth(t
 
 @pytest.mark.parametrize("phase,sig", [("estimate", signal.SIGTERM), ("estimate", signal.SIGINT),
                                        ("loading", signal.SIGTERM)])
-def test_a_signal_mid_estimate_or_mid_loading_ends_the_node_with_0_within_seconds(tmp_path, phase, sig):
+def test_a_signal_mid_estimate_or_mid_loading_ends_the_node_with_0_within_seconds(tmp_path, phase, sig,
+                                                                                   record_property):
     """SIGTERM / SIGINT while the estimator is 60 s into numpy work (an estimate in flight, or still loading):
     exit code 0 within EXIT_S, the estimate abandoned and said so, no traceback."""
     env = ros_env(tmp_path)
@@ -129,6 +133,7 @@ def test_a_signal_mid_estimate_or_mid_loading_ends_the_node_with_0_within_second
             client.kill()
             client.wait()
     text = log.read_text()
+    record_property("exit_s", round(dt, 3))
     assert code == 0 and dt < EXIT_S, (code, dt, text)
     assert "Traceback" not in text and "shutdown step" not in text and "callback failed" not in text, text
     if phase == "estimate":
@@ -137,7 +142,7 @@ def test_a_signal_mid_estimate_or_mid_loading_ends_the_node_with_0_within_second
         assert "interrupted while starting" in text and "shutting down" not in text
 
 
-def test_node_on_the_bundled_real_frame_finds_the_parts_in_metres_in_the_image_frame(tmp_path):
+def test_node_on_the_bundled_real_frame_finds_the_parts_in_metres_in_the_image_frame(tmp_path, record_property):
     """The Done-when test: the README preset on the real LM-O frame over the default topics and QoS. Every
     MESH_RESOURCE marker is a right part (ADD(-S) < 0.1 d against the ground truth), in metres, in the image's
     frame and stamp, the PoseArray holds the same poses, the side channel names them with their confidences."""
@@ -155,6 +160,7 @@ def test_node_on_the_bundled_real_frame_finds_the_parts_in_metres_in_the_image_f
         rc, doc = run_client(env, tmp_path / "r.json", "--frames", "1", "--timeout", "300", timeout=400)
     finally:
         code, dt = stop_node(node, signal.SIGTERM)
+    record_property("exit_s", round(dt, 3))
     assert rc == 0, doc.get("_stderr", "") + log.read_text()
     f = doc["frames"][0]
     mk, poses = _mesh_markers(f), f["poses"]["poses"]

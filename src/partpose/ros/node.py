@@ -326,14 +326,15 @@ def run(params: NodeParams, node_name: str = "partpose", ros_args: tuple[str, ..
     """Initialise rclpy, run the node until SIGINT/SIGTERM, shut down in order. Returns 0 after a signal.
 
     rclpy's signal handlers are not installed (``SignalHandlerOptions.NO``): on SIGTERM they shut the context
-    down from a C++ thread and wake the executor with a guard condition, and an executor spinning in the main
-    thread missed that wake-up and blocked in ``rcl_wait`` for ever in 1 of 35 plain-rclpy runs here (4 of 12 with
-    the node: issue 25's 60 s hang); a context shut down under executor threads that still take messages makes
-    ``spin()`` raise (an exit code 1). Here a Python handler only sets an event; the executor spins in a thread in
-    0.1 s steps; the main thread waits for the event, then: the executor thread (joined, 2 s at most), the
-    executor, the worker (2 s for an estimate in flight), the node, rclpy. An estimate still running then cannot be
-    interrupted (it is in C++ libraries) and the interpreter's exit must not run under it: the process then ends
-    with ``os._exit(0)`` once the ROS entities are gone and the logs flushed.
+    down from rclpy's signal thread and wake the executor through a guard condition; an executor spinning in the
+    main thread missed that wake-up and blocked in ``rcl_wait`` for ever (the signal thread idle again) in 1 of 35
+    plain-rclpy runs here and 5 of 12 node runs (issue 25's 60 s hang). A context shut down under executor threads
+    that still take messages can also make ``spin()`` re-raise a callback's error (a likely source of issue 25's
+    exit code 1; not reproduced here). Here a Python handler only sets an event; the executor spins in its own
+    thread in 0.1 s steps; the main thread waits for the event, then stops, in order: the executor thread (joined,
+    2 s at most), the executor, the worker (2 s for an estimate in flight), the node, rclpy. An estimate still
+    running then cannot be interrupted (it is in C++ libraries) and the interpreter's exit must not run under it:
+    the process then ends with ``os._exit(0)`` once the ROS entities are gone and the logs flushed.
     """
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
