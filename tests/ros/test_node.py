@@ -129,9 +129,8 @@ def test_a_signal_mid_estimate_or_mid_loading_ends_the_node_with_0_within_second
         code, dt = stop_node(node, sig)
     finally:
         node.kill()
-        if client is not None:
-            client.kill()
-            client.wait()
+        if client is not None:  # SIGINT: rclpy ends it cleanly (a kill would leave its segment in /dev/shm)
+            stop_node(client, signal.SIGINT, timeout=10)
     text = log.read_text()
     record_property("exit_s", round(dt, 3))
     assert code == 0 and dt < EXIT_S, (code, dt, text)

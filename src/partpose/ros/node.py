@@ -385,6 +385,9 @@ def run(params: NodeParams, node_name: str = "partpose", ros_args: tuple[str, ..
         if not finished:
             print("partpose ros2: an estimate in flight is abandoned; exiting without waiting for it", file=sys.stderr,
                   flush=True)
+            # the DDS participant is deleted with the context, not at rclpy shutdown: without this os._exit would
+            # leave its Fast DDS shared-memory segment in /dev/shm
+            _step("destroy the context", rclpy.get_default_context().destroy)
             sys.stdout.flush()
             os._exit(0)
     return 0
