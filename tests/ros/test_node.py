@@ -187,4 +187,4 @@ def test_node_on_the_bundled_real_frame_finds_the_parts_in_metres_in_the_image_f
     assert wrong == [] and len(right) >= 6, (right, wrong)
     grasps = det["grasps"]
     assert len(grasps) >= 4 and {g["obj_id"] for g in grasps} <= {p["obj_id"] for p in confident}
-    assert code == 0 and dt < EXIT_S
+    assert code == 0 and dt < EXIT_S and "abandoned" not in log.read_text()

@@ -342,8 +342,11 @@ def run(params: NodeParams, node_name: str = "partpose", ros_args: tuple[str, ..
 
     stop = threading.Event()
     setting_up = [True]
+    t_signal = [0.0]
 
     def on_signal(signum: int, _frame) -> None:
+        if not stop.is_set():
+            t_signal[0] = time.monotonic()
         stop.set()
         if setting_up[0]:  # once: the clean-up below must never be interrupted
             setting_up[0] = False
@@ -382,6 +385,9 @@ def run(params: NodeParams, node_name: str = "partpose", ros_args: tuple[str, ..
         _step("rclpy shutdown", rclpy.try_shutdown)
         for s, h in old.items():
             _step("restore the signal handlers", signal.signal, s, h)
+        if t_signal[0]:
+            print(f"partpose ros2: stopped {time.monotonic() - t_signal[0]:.2f} s after the signal", file=sys.stderr,
+                  flush=True)
         if not finished:
             print("partpose ros2: an estimate in flight is abandoned; exiting without waiting for it", file=sys.stderr,
                   flush=True)
