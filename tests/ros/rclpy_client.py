@@ -71,8 +71,10 @@ def main() -> int:
     ap.add_argument("--depth-encoding", default="16UC1", choices=["16UC1", "32FC1"])
     ap.add_argument("--color-encoding", default="rgb8", choices=["rgb8", "bgr8"])
     ap.add_argument("--timeout", type=float, default=240.0, help="seconds to wait for each answer")
-    ap.add_argument("--retry", type=float, default=0.5, help="re-send a frame not answered after this many s (the "
-                    "node ignores a stamp it already took; best-effort links lose large images)")
+    ap.add_argument("--retry", type=float, default=0.5, help="with sensor_data QoS, re-send a frame not answered "
+                    "after this many s (the node ignores a stamp it already took; best-effort links lose large "
+                    "images). Reliable QoS never re-sends: DDS repairs a lost fragment itself, up to 3 s later, and "
+                    "a re-sent copy delivered after a newer frame would be estimated again")
     ap.add_argument("--qos", default="sensor_data", choices=["sensor_data", "reliable"])
     ap.add_argument("--no-depth-node", action="store_true", help="the node takes no depth: do not wait for it")
     ap.add_argument("--confirm-timeout", type=float, default=10.0, help="seconds to wait for the node to count "
@@ -151,8 +153,9 @@ def main() -> int:
         key = f"{st.sec}.{st.nanosec:09d}"
         frame = {"stamp": key, "t_publish": [], "answered": False}
         t_start = time.time()
+        retry = a.retry if a.qos == "sensor_data" else float("inf")
         while time.time() - t_start < a.timeout:
-            if not frame["t_publish"] or time.time() - frame["t_publish"][-1] > a.retry:
+            if not frame["t_publish"] or time.time() - frame["t_publish"][-1] > retry:
                 frame["t_publish"].append(time.time())
                 pub_i.publish(info(st, K, w, h))
                 pub_d.publish(image(st, depth, a.depth_encoding))
@@ -212,6 +215,7 @@ def main() -> int:
         result["confirm_s"].append(round(time.time() - t, 3))
         result["bad_confirmed"] = bad_count() - result["bad_before"]
 
+    spin(max(0.0, t_bad + 0.1 - time.time()))  # the first good frame, too, must not pair with the last bad one
     for _ in range(a.frames):
         frame = send_frame()
         result["frames"].append(frame)
