@@ -3,8 +3,8 @@ code) as two processes, localhost discovery, a random ROS_DOMAIN_ID.
 
 The node mechanics run with a cheap real estimator (``tests/serve/blob_estimator.py``: a colour blob's centroid
 at its median depth), the shutdown tests with ``slow_estimator.py`` (60 s of numpy work); the accuracy test runs
-the README's preset on the bundled real LM-O frame. All in the default (CI) selection: ~1.5 min together on the
-2-core box (the real frame ~50 s of it); every subprocess has a timeout.
+the README's preset on the bundled real LM-O frame. All in the default (CI) selection: 45-66 s for the file on the
+2-core box (79-97 s with both cores busy; the real frame 15-38 s of it); every subprocess has a timeout.
 """
 
 from __future__ import annotations

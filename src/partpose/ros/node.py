@@ -333,7 +333,7 @@ def run(params: NodeParams, node_name: str = "partpose", ros_args: tuple[str, ..
     exit code 1; not reproduced here). Here a Python handler only sets an event; the executor spins in its own
     thread in 0.1 s steps; the main thread waits for the event, then stops, in order: the executor thread (joined,
     2 s at most), the executor, the worker (2 s for an estimate in flight), the node, rclpy. An estimate still
-    running then cannot be interrupted (it is in C++ libraries) and the interpreter's exit must not run under it:
+    running then cannot be interrupted (a Python thread cannot be cancelled) and the interpreter's exit must not run under it:
     the process then ends with ``os._exit(0)`` once the ROS entities are gone and the logs flushed.
     """
     import rclpy
