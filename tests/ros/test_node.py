@@ -182,9 +182,8 @@ def test_node_on_the_bundled_real_frame_finds_the_parts_in_metres_in_the_image_f
     confident = [p for p in det["poses"] if p["confident"]]
     assert [int(p["marker"]["ns"][4:]) for p in confident] == [int(m["ns"][4:]) for m in mk]
     assert all(p["score"] >= det["min_score"] for p in confident)
-    # Done-when asks >= 7 of 8: the estimator returns 6 of its 7 right poses as confident on this frame (egg box 10
-    # is right but scores 0.21); see docs/ros2.md. Nothing wrong is ever published as confident.
-    assert wrong == [] and len(right) >= 6, (right, wrong)
+    # 7 of the 8 parts right and published as confident (the ape, wrong, is held back); nothing wrong is published
+    assert wrong == [] and len(right) >= 7, (right, wrong)
     grasps = det["grasps"]
     assert len(grasps) >= 4 and {g["obj_id"] for g in grasps} <= {p["obj_id"] for p in confident}
     assert code == 0 and dt < EXIT_S and "abandoned" not in log.read_text()
