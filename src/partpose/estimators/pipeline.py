@@ -110,6 +110,15 @@ class Pipeline:
         parts = [type(s).__name__ for s in (self.detector, self.coarse, *self.refiners, self.verifier) if s is not None]
         return f"Pipeline({self.name}: {' -> '.join(parts)})"
 
+    def prepare(self, catalog=None) -> float:
+        """The model-side work of every stage that has it (an optional ``prepare(catalog)``: tables, viewpoint
+        models, compiled loops), done now -- at a service's start -- instead of in the first estimate. Seconds."""
+        t0 = time.perf_counter()
+        for stage in (self.detector, self.coarse, *self.refiners, self.verifier):
+            if stage is not None and hasattr(stage, "prepare"):
+                stage.prepare(catalog)
+        return time.perf_counter() - t0
+
     def estimate(self, observation: Observation, catalog=None,
                  detections: list[Detection2D] | None = None) -> PoseEstimates:
         t = {k: 0.0 for k in STAGES}

@@ -41,6 +41,12 @@ class ByModality:
     def pick(self, observation: Observation) -> PoseEstimator:
         return self.with_depth if observation.has_depth else self.rgb_only
 
+    def prepare(self, catalog=None) -> None:
+        """Both estimators' model-side work (``Pipeline.prepare``), where they have it."""
+        for est in (self.with_depth, self.rgb_only):
+            if hasattr(est, "prepare"):
+                est.prepare(catalog)
+
     def estimate(self, observation: Observation, catalog=None,
                  detections: list[Detection2D] | None = None) -> PoseEstimates:
         return self.pick(observation).estimate(observation, catalog, detections)

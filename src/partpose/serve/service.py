@@ -201,9 +201,12 @@ class PoseService:
             raise TypeError(f"{type(self.estimator).__name__} is not a base.PoseEstimator (no estimate method)")
 
     def warmup(self) -> float:
-        """Run the estimator once on a blank RGB frame so the first request pays no lazy-load cost (weights)."""
+        """The estimator's model-side work (``prepare``: tables, viewpoint models, compiled loops) and one run on a
+        blank RGB frame (weights), so that the first request pays no lazy-load cost."""
         with self._warm_lock:
             t0 = time.perf_counter()
+            if hasattr(self.estimator, "prepare"):
+                self.estimator.prepare(self.catalog)
             cam = Camera(np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]]), 640, 480)
             try:
                 self.estimator.estimate(Observation(np.full((480, 640, 3), 127, np.uint8), cam), self.catalog)

@@ -132,6 +132,10 @@ class RegistrationStage(_Lazy):
 
         return RegistrationEstimator(self.catalog, self.config.registration or RegistrationConfig())
 
+    def prepare(self, catalog=None) -> None:
+        """``RegistrationEstimator.prepare``: every part's tables and the compiled loops, before the first frame."""
+        self.get().prepare(catalog)
+
     def estimate(self, observation: Observation, catalog=None,
                  detections: list[Detection2D] | None = None) -> PoseEstimates:
         observation.require_depth("the registration estimator")

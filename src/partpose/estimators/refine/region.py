@@ -141,6 +141,12 @@ class RegionRefiner:
         self._grads: ImageGradients | None = None
         self._interior_views: ViewpointCache | None = None
 
+    def prepare(self, catalog) -> None:
+        """The viewpoint model of every part of ``catalog`` loaded (or built) now, not in the first refinement."""
+        if catalog is not None:
+            for oid in catalog.obj_ids:
+                self.viewpoint_model(catalog, int(oid))
+
     def viewpoint_model(self, catalog, obj_id: int) -> SparseViewpointModel:
         return self.views.get(catalog[obj_id])
 

@@ -352,6 +352,14 @@ class PoseVerifier:
             self._rival_pts[key] = model.sample_surface(200, seed=0)[0].astype(np.float64)
         return self._rival_pts[key]
 
+    def prepare(self, catalog) -> None:
+        """Each part's viewpoint model, colour lookup and rival points made now, not in the first verification."""
+        if catalog is not None:
+            for oid in catalog.obj_ids:
+                m = catalog[int(oid)]
+                self.view_colours(m, self.views.get(m))
+                self._rival_points(m)
+
     def verify(self, observation: Observation, catalog, estimates: PoseEstimates) -> PoseEstimates:
         import cv2
 

@@ -79,6 +79,18 @@ class RegistrationEstimator:
         out.timings["total"] = time.perf_counter() - t0
         return out
 
+    def prepare(self, catalog=None) -> None:
+        """Everything the mask-free search of ``catalog`` (as in ``estimate``) needs per part -- surface samples,
+        point sets, the ray caster's meshes, PPF tables, colour samples -- and the compiled loops loaded, so that the
+        first frame pays none of it."""
+        from partpose.estimators.coarse.registration.projective import compile_kernels
+
+        compile_kernels()
+        for oid in self._searched(catalog):
+            self.models.get(oid)
+            self.maskfree.ppf_model(oid)
+            self.maskfree.colour.samples(self.models.catalog[oid])
+
     def _searched(self, catalog) -> list[int]:
         """The obj_ids searched with ``catalog`` (see ``estimate``), rebinding to it unless it is a subset."""
         if catalog is not None and catalog is not self.catalog:

@@ -166,6 +166,14 @@ class ColourScorer:
         self.n_points = n_points
         self._samples: dict = {}
 
+    def samples(self, model, key=None):
+        """The ``n_points`` coloured surface samples of ``model`` ((n, 3) mm, (n, 3) RGB; ``sample_surface_colors``),
+        kept by ``key`` (default: its obj_id); None without vertex colours."""
+        key = int(model.obj_id) if key is None else key
+        if key not in self._samples:
+            self._samples[key] = model.sample_surface_colors(self.n_points, seed=1)
+        return self._samples[key]
+
     def score(self, key, model, pose: Pose, image: np.ndarray | None, depth: np.ndarray, camera: Camera) -> float | None:
         """``image`` (H, W, 3) uint8 RGB, ``depth`` (H, W) mm of the same frame; ``model`` an ObjectModel."""
         if image is None or model.colors is None:
@@ -174,9 +182,7 @@ class ColourScorer:
         rd, roi = self.renderer.render_depth_roi(key, pose, camera, stride=st)
         if rd is None:
             return None
-        if key not in self._samples:
-            self._samples[key] = model.sample_surface_colors(self.n_points, seed=1)
-        V, C = self._samples[key]
+        V, C = self.samples(model, key)
         pc = pose.apply(V)
         ok = pc[:, 2] > 1e-3
         uv = project(np.where(ok[:, None], pc, (0.0, 0.0, 1.0)), camera.K)
