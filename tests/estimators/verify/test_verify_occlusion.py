@@ -1,56 +1,35 @@
 """The verifier on a rendered part half hidden behind a nearer block: occlusion-aware terms and explaining away."""
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
+from test_refine_verify import CAM, GT, OBJ, VIEWS, K, scene  # noqa: F401  (the refiner tests' part, camera, pose, render)
 
-from partpose.data.catalog import Catalog
 from partpose.estimators.base import Observation, PoseEstimates
 from partpose.estimators.verify.explained import claim, explained_fraction, footprint
 from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig
-from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
-from partpose.geometry.rotations import axis_angle_to_rotmat
-from partpose.render.viewpoints import ViewpointConfig
 
-MODELS = Path(__file__).resolve().parents[3] / "examples" / "lmo_mini" / "models"
-K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]])
-CAM = Camera(K, 640, 480)
-OBJ = 6
-GT = Pose(axis_angle_to_rotmat([1.9, 0.4, -0.3]), np.array([20.0, -10.0, 700.0]))
-CONFIG = VerifyConfig(viewpoints=ViewpointConfig(n_views=300))
+CONFIG = VerifyConfig(viewpoints=VIEWS)
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    """(catalog, rgb, depth, part mask, hidden mask): the cat on a wall at 900 mm, its left half behind a grey
-    block at 500 mm."""
-    import os
-
-    os.environ["PARTPOSE_CACHE"] = str(tmp_path_factory.mktemp("cache"))
-    from partpose.render import Renderer
-
-    cat = Catalog.from_dir(MODELS)
-    r = Renderer(640, 480)
-    r.add_model(cat[OBJ])
-    rng = np.random.default_rng(0)
-    bg = np.clip(rng.normal(110, 25, (480, 640, 3)), 0, 255).astype(np.uint8)
-    out = r.render([(OBJ, GT)], CAM, background=bg)
-    r.release()
-    part = out.depth > 0
+def occluded(scene):  # noqa: F811  (the imported fixture)
+    """(catalog, rgb, depth, part mask, hidden mask): the refiner tests' cat in front of a wall at 900 mm, its left
+    half behind a blue-grey block at 500 mm."""
+    cat, rgb0, depth0 = scene
+    part = depth0 < 900.0
     cols = np.flatnonzero(part.any(axis=0))
     cut = int(np.round(cols[0] + 0.45 * (cols[-1] - cols[0])))
     block = np.zeros_like(part)
-    block[:, : cut] = True
+    block[:, :cut] = True
     block[: int(np.flatnonzero(part.any(axis=1))[0]) - 5] = False  # the block stands below the part's top
-    rgb = out.rgb.copy()
+    rgb = rgb0.copy()
     rgb[block] = (90, 160, 200)
-    depth = np.where(part, out.depth, 900.0).astype(np.float32)
+    depth = depth0.copy()
     depth[block] = 500.0
-    yield cat, rgb, depth, part, part & block
-    os.environ.pop("PARTPOSE_CACHE", None)
+    return cat, rgb, depth, part, part & block
 
 
 def _one(pose: Pose, cfg: VerifyConfig, obs: Observation, cat, score: float = 0.5) -> tuple[float, dict]:
@@ -61,8 +40,8 @@ def _one(pose: Pose, cfg: VerifyConfig, obs: Observation, cat, score: float = 0.
     return out.scores[0], out.extras[0]
 
 
-def test_an_occluded_part_is_judged_on_what_the_camera_sees(scene):
-    cat, rgb, depth, part, hidden = scene
+def test_an_occluded_part_is_judged_on_what_the_camera_sees(occluded):
+    cat, rgb, depth, part, hidden = occluded
     obs = Observation(rgb, CAM, depth)
     plain, ex_plain = _one(GT, dataclasses.replace(CONFIG, occlusion_aware=False), obs, cat)
     aware, ex = _one(GT, CONFIG, obs, cat)
@@ -78,9 +57,9 @@ def test_an_occluded_part_is_judged_on_what_the_camera_sees(scene):
     assert aware > plain and aware >= 0.5 and ex["confident"]
 
 
-def test_a_pose_without_a_visible_point_of_its_own_is_not_confident_through_occlusion(scene):
+def test_a_pose_without_a_visible_point_of_its_own_is_not_confident_through_occlusion(occluded):
     """The cat put entirely behind the block: every point and contour line hidden -> no evidence, dropped."""
-    cat, rgb, depth, part, hidden = scene
+    cat, rgb, depth, part, hidden = occluded
     obs = Observation(rgb, CAM, depth)
     ys, xs = np.nonzero(depth == 500.0)
     u, v = np.median(xs), np.median(ys)
@@ -95,10 +74,10 @@ def test_a_pose_without_a_visible_point_of_its_own_is_not_confident_through_occl
         assert "hidden" in out.dropped[0].extras["reason"]
 
 
-def test_pixels_a_confident_pose_explains_are_no_evidence_for_another(scene):
+def test_pixels_a_confident_pose_explains_are_no_evidence_for_another(occluded):
     """The same pose twice (two separate estimates): the first keeps its confidence, the second's every
     depth-agreeing point lies in pixels the first claims -> confidence 0."""
-    cat, rgb, depth, _, _ = scene
+    cat, rgb, depth, _, _ = occluded
     obs = Observation(rgb, CAM, depth)
     est = PoseEstimates()
     est.append(OBJ, GT, 0.5)
