@@ -124,6 +124,8 @@ class PartposeNode:
 
         self.catalog = Catalog.from_dir(Path(self.p.models))
         self.estimator = load_estimator(self.p.method, self.catalog, threads=max(int(self.p.threads), 1))
+        if hasattr(self.estimator, "prepare"):  # tables, viewpoint models, compiled loops: not in the first frame
+            self.estimator.prepare(self.catalog)
         self.cell = None
         if self.p.cell:
             from partpose.robot.cell import Cell
