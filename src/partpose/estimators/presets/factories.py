@@ -84,12 +84,20 @@ def rgbd_registration(catalog, weights=None, registration=None) -> Pipeline:
 
 
 
-def refined(base: Callable[..., Pipeline], edges: bool = False) -> Callable[..., Pipeline]:
+#: The RGB-D preset's verifier options (``VerifyConfig``): the near-symmetric half-turns of each best pose are its
+#: rivals, under the exclusive rule (``verify/rivals.py``) -- with depth the confidences saturate, and the product
+#: rule would refuse a right pose whose flip scores 0.97 beside its 0.99.
+RGBD_VERIFY = {"flip_rivals": True, "rival_rule": "exclusive"}
+
+
+def refined(base: Callable[..., Pipeline], edges: bool = False,
+            verify_options: dict | None = None) -> Callable[..., Pipeline]:
     """``base``'s pipeline followed by the region/depth refiner and the verifier. Extra overrides: ``refine``
     (RefineConfig), ``verify`` (VerifyConfig); the rest go to ``base``. ``edges``: the default refiner adds the
     edge term (``refine.EDGE_OPTION``) -- for the RGB-only presets, whose network poses start far off: on the LM-O
     basin it converges from farther (ADD(-S) 0.1 d at 20 deg 0.082 -> 0.157) and the verifier's confident poses
-    are right more often (precision 0.87 -> 0.96), at a small loss near the GT (docs/refine.md)."""
+    are right more often (precision 0.87 -> 0.96), at a small loss near the GT (docs/refine.md). ``verify_options``:
+    the default ``VerifyConfig``'s fields that differ (``RGBD_VERIFY``)."""
 
     def factory(catalog, weights=None, refine=None, verify=None, **overrides) -> Pipeline:
         import sys
@@ -99,7 +107,7 @@ def refined(base: Callable[..., Pipeline], edges: bool = False) -> Callable[...,
         from partpose.render.viewpoints import ViewpointCache
 
         refine = refine or (RefineConfig(**EDGE_OPTION) if edges else RefineConfig())
-        verify = verify or VerifyConfig()
+        verify = verify or VerifyConfig(**(verify_options or {}))
 
         def log(msg: str) -> None:  # a first use builds a part's viewpoint model (seconds): say so
             print(f"[partpose] {msg} (cached; `partpose info MODELS --views` builds them ahead)", file=sys.stderr)

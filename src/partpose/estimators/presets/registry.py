@@ -53,8 +53,8 @@ _WHERE = "its CPU-trained net learns where, not how a part is turned"
 #: The method names of earlier releases: using one is an error that names its preset.
 RETIRED = {"keypoint": "rgb-keypoint", "dense": "rgb-dense", "registration": "rgbd-registration"}
 _BUILTIN = (
-    Preset("rgbd-registration+refine", f.refined(f.rgbd_registration), "rgbd-registration, then region + depth "
-           "refinement and verification", needs_depth=True, needs_rgb=False, known_answer="rgbd-registration",
+    Preset("rgbd-registration+refine", f.refined(f.rgbd_registration, verify_options=f.RGBD_VERIFY),
+           "rgbd-registration, then region + depth refinement and verification", needs_depth=True, needs_rgb=False, known_answer="rgbd-registration",
            stages="CAD-to-depth registration (PPF + ICP) -> refine (region + depth) -> verify",
            status="frame: 7/8 right; 7 returned as confident, all right; 0 wrong returned"),
     Preset("rgbd-registration", f.rgbd_registration, "RGB-D: CAD-model registration on depth (PPF + ICP), no network",

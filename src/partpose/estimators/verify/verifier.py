@@ -36,8 +36,9 @@ or too near/far from the camera (``min_depth_mm`` .. ``max_depth_mm``), or whose
 dropped (``PoseEstimates.dropped``, ``extras['reason']``), and so are poses, with depth, whose visible points
 mostly disagree with the measured depth (``min_depth_fit``). Hypotheses of one ``extras['group']`` (the refiner's
 multi-hypothesis) are reduced to the best one (by confidence + ``pick_shading_weight`` x the ``shading`` term),
-whose confidence is then multiplied by (1 - the confidence of the group's best *distinct* hypothesis,
-``rival_frac_d``): a pose with an equally plausible rival is not confident.
+whose confidence is then lowered by the confidence of the group's best *distinct* hypothesis (``rival_frac_d``,
+``rival_rule``, ``rivals.py``): a pose with an equally plausible rival is not confident. With ``flip_rivals`` the
+best pose's half-turns about the model axes (its near-symmetric flips, verified unrefined) are rivals too.
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ import numpy as np
 
 from partpose.estimators.base import Observation, PoseEstimates, PoseHypothesis
 from partpose.estimators.common.contour import LineConfig, measure_lines, pixels_of, projected_contour
+from partpose.estimators.verify.rivals import best_distinct, half_turn_rivals, pose_distance_mm, rivalled
 from partpose.estimators.verify.shading import blurred_grey, shading_fit
 from partpose.render.viewpoints import ViewpointCache, ViewpointConfig
 
@@ -61,6 +63,7 @@ COLOUR_TERMS = ("colour",)
 DEPTH_TERMS = ("depth_fit", "depth_close", "depth_violation")
 SHADING_TERMS = ("shading",)
 TERM_ORDER = RGB_TERMS + SHADING_TERMS + COLOUR_TERMS + DEPTH_TERMS
+__all__ = ["PoseVerifier", "VerifyConfig", "pose_distance_mm"]  # pose_distance_mm: from rivals.py, kept here
 
 
 @dataclass(frozen=True)
@@ -87,6 +90,11 @@ class VerifyConfig:
     # distinct poses that both look right (contour-alike twins: the part seen from the other side) cannot both be
     # right; None switches it off
     rival_frac_d: float | None = 0.3
+    rival_rule: str = "product"  # how a rival lowers the best: "product" p (1 - r) or "exclusive" p (1 - r) /
+    # (1 - p r), P(right) given that both cannot be right (``rivals.py``; the RGB-D preset's)
+    flip_rivals: bool = False  # the best pose's 3 half-turns about the model axes through its centre, verified
+    # unrefined, join its rivals (never picked): a near-symmetric flip that fits as well lowers the confidence.
+    # The RGB-D preset's (with "exclusive"): 20 synthetic RGB-D scenes, confident-wrong 10 -> 8 (docs/registration.md)
     # within a group the pose kept is the one with the highest conf + pick_shading_weight x shading R^2
     # (``estimators/verify/shading.py``): contour terms cannot tell a part from its contour-alike twin, its shading can
     # (LM-O dev, GT boxes, template hypotheses: picked within 0.1 d 0.18 -> 0.26, docs/refine.md); 0 switches it off.
@@ -142,17 +150,6 @@ def edge_agreement(gray_grad: tuple[np.ndarray, np.ndarray], uv: np.ndarray, n2:
         score = np.where(ok & (mag > min_grad), np.abs(ex * n2[:, 0] + ey * n2[:, 1]) / np.maximum(mag, 1e-9), 0.0)
         best = np.maximum(best, score)
     return float(best.mean()) if len(best) else 0.0
-
-
-def pose_distance_mm(a, b, pts: np.ndarray, syms) -> float:
-    """Symmetry-aware maximum surface distance between two poses of one part (BOP's MSSD with ``b`` as the
-    reference), mm. ``pts`` (N, 3) mm object points, ``syms``: symmetry transforms (``ObjectModel.symmetries``)."""
-    pa = pts @ a.R.T + a.t
-    best = np.inf
-    for S in syms:
-        pb = pts @ (b.R @ S.R).T + (b.R @ S.t + b.t)
-        best = min(best, float(np.sqrt(((pa - pb) ** 2).sum(1)).max()))
-    return best
 
 
 class PoseVerifier:
@@ -318,31 +315,45 @@ class PoseVerifier:
             p = min(p, self._mapped(self._probability(terms, rgb), "rgb_in_rgbd"))
         return p
 
-    def _rivalled(self, model, pose, conf: float, extras: dict, group: list) -> tuple[float, dict]:
-        """``conf`` x (1 - the best confidence among the group's poses farther than ``rival_frac_d`` x d)."""
-        pts = self._rival_points(model)
-        tol = self.config.rival_frac_d * model.diameter
-        rival = max((c for p, c in group if pose_distance_mm(p, pose, pts, model.symmetries) > tol), default=0.0)
-        return conf * (1.0 - rival), {**extras, "unrivalled_confidence": conf, "rival_confidence": rival}
+    def _rivalled(self, model, pose, conf: float, extras: dict, group: list, flips: list = ()) -> tuple[float, dict]:
+        """``conf`` lowered (``rival_rule``) by the best confidence among the group's poses and the half-turns
+        ``flips`` [(pose, conf)] farther than ``rival_frac_d`` x d. ``extras["located_confidence"]``: ``conf``
+        lowered by the group's rivals alone -- a half-turn covers the same pixels, so it does not make it less
+        likely that the part is there (what explaining away asks)."""
+        c = self.config
+        pts, tol = self._rival_points(model), c.rival_frac_d * model.diameter
+        r_group = best_distinct(pose, group, pts, model.symmetries, tol)
+        r_flip = best_distinct(pose, flips, pts, model.symmetries, tol) if flips else 0.0
+        ex = {**extras, "unrivalled_confidence": conf, "rival_confidence": max(r_group, r_flip),
+              "located_confidence": rivalled(conf, r_group, c.rival_rule)}
+        if flips:
+            ex["flip_rival_confidence"] = r_flip
+        return rivalled(conf, max(r_group, r_flip), c.rival_rule), ex
 
     def _explained_away(self, observation: Observation, catalog, kept: list) -> list:
         """``kept`` [(obj_id, pose, conf, extras)] most confident first, each conf x (1 - the fraction of its
-        depth-agreeing visible points in pixels that a more confident, still confident pose covers);
+        depth-agreeing visible points in pixels that a more confident, still confident pose covers); "confident"
+        here: that the part is there (``located_confidence``: a pose rivalled only by its own half-turns still
+        explains its pixels);
         ``extras["explained"]`` that fraction."""
         from partpose.estimators.verify.explained import claim, explained_fraction, footprint
 
         K, depth = observation.camera.K, observation.depth
         claimed = np.zeros(depth.shape, bool)
         out = {}
-        for i in sorted(range(len(kept)), key=lambda i: -kept[i][2]):
+        def located(i):  # how sure it is that the part is there (its half-turns not counted as rivals)
+            return max(kept[i][2], kept[i][3].get("located_confidence", kept[i][2]))
+
+        for i in sorted(range(len(kept)), key=lambda i: -located(i)):
             oid, pose, conf, extras = kept[i]
             vm = self.views.get(catalog[oid])
             fp = footprint(depth, K, vm.surface_pts[vm.closest_view(pose)], pose,
                            self.config.depth_tau_frac_d * vm.diameter_mm)
             frac = explained_fraction(claimed, fp)
+            here = located(i) * (1.0 - frac)
             conf = conf * (1.0 - frac)
             out[i] = (oid, pose, conf, {**extras, "explained": frac})
-            if conf >= self.threshold:
+            if here >= self.threshold:  # the part is there, whichever of its half-turns it is
                 claim(claimed, fp)
         return [out[i] for i in range(len(kept))]  # in the order given
 
@@ -388,8 +399,18 @@ class PoseVerifier:
                 out.dropped.append(PoseHypothesis(oid, pose, conf, self.name, {**extras, "reason": "a better hypothesis"}))
         kept = []
         for key, (oid, pose, conf, extras, _) in best.items():
-            if self.config.rival_frac_d is not None and len(scored[key]) > 1:
-                conf, extras = self._rivalled(catalog[oid], pose, conf, extras, scored[key])
+            flips = []
+            if self.config.flip_rivals and self.config.rival_frac_d is not None:
+                m = catalog[oid]
+                vm, col = self.views.get(m), self.view_colours(m, self.views.get(m))
+
+                def score(q, vm=vm, col=col):
+                    t, why = self.terms(observation, vm, q, grad, col, grey)
+                    return 0.0 if why is not None else self.confidence(t)
+
+                flips = half_turn_rivals(score, vm, pose)
+            if self.config.rival_frac_d is not None and (len(scored[key]) > 1 or flips):
+                conf, extras = self._rivalled(catalog[oid], pose, conf, extras, scored[key], flips)
             kept.append((oid, pose, conf, extras))
         if self.config.explain_away and observation.has_depth:
             kept = self._explained_away(observation, catalog, kept)
