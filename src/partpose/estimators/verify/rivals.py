@@ -43,10 +43,20 @@ def rivalled(conf: float, rival: float, rule: str = "product") -> float:
     raise ValueError(f"rival rule must be one of {RIVAL_RULES}, got {rule!r}")
 
 
-def best_distinct(pose, group, pts: np.ndarray, syms, tol_mm: float) -> float:
+def add_s_mm(a, b, pts: np.ndarray) -> float:
+    """ADD-S between two poses of one part: mean distance from each point of ``b`` to the nearest of ``a``, mm
+    (``pts`` (N, 3) mm object points): the error measure of symmetric parts."""
+    from scipy.spatial import cKDTree
+
+    return float(cKDTree(a.apply(pts)).query(b.apply(pts))[0].mean())
+
+
+def best_distinct(pose, group, pts: np.ndarray, syms, tol_mm: float, same_add_s_mm: float | None = None) -> float:
     """The highest confidence among ``group`` [(pose, conf)] farther than ``tol_mm`` (``pose_distance_mm``) from
-    ``pose``; 0 without one."""
-    return max((c for p, c in group if pose_distance_mm(p, pose, pts, syms) > tol_mm), default=0.0)
+    ``pose`` -- and, with ``same_add_s_mm`` (symmetric parts), farther than that by ADD-S (``add_s_mm``): a turn
+    that ADD-S counts as the same answer (the egg box's half-turns, 0.03 d) is no rival; 0 without one."""
+    return max((c for p, c in group if pose_distance_mm(p, pose, pts, syms) > tol_mm
+                and (same_add_s_mm is None or add_s_mm(p, pose, pts) > same_add_s_mm)), default=0.0)
 
 
 def half_turn_rivals(score, vm, pose) -> list:

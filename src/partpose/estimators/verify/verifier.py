@@ -94,7 +94,9 @@ class VerifyConfig:
     # (1 - p r), P(right) given that both cannot be right (``rivals.py``; the RGB-D preset's)
     flip_rivals: bool = False  # the best pose's 3 half-turns about the model axes through its centre, verified
     # unrefined, join its rivals (never picked): a near-symmetric flip that fits as well lowers the confidence.
-    # The RGB-D preset's (with "exclusive"): 20 synthetic RGB-D scenes, confident-wrong 10 -> 8 (docs/registration.md)
+    # The RGB-D preset's (with "exclusive"): 20 synthetic RGB-D scenes, confident-wrong 10 -> 8 (docs/registration.md).
+    # Only for poses confident without them (rivals can only lower a confidence)
+    flip_same_add_s_frac_d: float = 0.1  # a symmetric part's half-turn within this ADD-S x d is the same answer
     # within a group the pose kept is the one with the highest conf + pick_shading_weight x shading R^2
     # (``estimators/verify/shading.py``): contour terms cannot tell a part from its contour-alike twin, its shading can
     # (LM-O dev, GT boxes, template hypotheses: picked within 0.1 d 0.18 -> 0.26, docs/refine.md); 0 switches it off.
@@ -323,7 +325,8 @@ class PoseVerifier:
         c = self.config
         pts, tol = self._rival_points(model), c.rival_frac_d * model.diameter
         r_group = best_distinct(pose, group, pts, model.symmetries, tol)
-        r_flip = best_distinct(pose, flips, pts, model.symmetries, tol) if flips else 0.0
+        same = c.flip_same_add_s_frac_d * model.diameter if model.symmetric else None
+        r_flip = best_distinct(pose, flips, pts, model.symmetries, tol, same) if flips else 0.0
         ex = {**extras, "unrivalled_confidence": conf, "rival_confidence": max(r_group, r_flip),
               "located_confidence": rivalled(conf, r_group, c.rival_rule)}
         if flips:
@@ -400,7 +403,7 @@ class PoseVerifier:
         kept = []
         for key, (oid, pose, conf, extras, _) in best.items():
             flips = []
-            if self.config.flip_rivals and self.config.rival_frac_d is not None:
+            if self.config.flip_rivals and self.config.rival_frac_d is not None and conf >= self.threshold:
                 m = catalog[oid]
                 vm, col = self.views.get(m), self.view_colours(m, self.views.get(m))
 
