@@ -9,7 +9,7 @@ import pytest
 
 from partpose.data.catalog import Catalog
 from partpose.estimators.base import Observation, PoseEstimates
-from partpose.estimators.verify.rivals import half_turn_rivals, rivalled
+from partpose.estimators.verify.rivals import add_s_mm, best_distinct, half_turn_rivals, pose_distance_mm, rivalled
 from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig
 from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
@@ -45,6 +45,21 @@ def test_half_turns_keep_the_centre_and_turn_by_180_degrees():
     for q, _ in out:
         assert np.allclose(q.apply(VM.centre[None]), pose.apply(VM.centre[None]))
         assert np.trace(pose.R.T @ q.R) == pytest.approx(-1.0)  # a rotation by 180 degrees
+
+
+def test_a_half_turn_that_add_s_counts_as_the_same_answer_is_no_rival():
+    """Corners of a 40 x 20 mm rectangle: the half-turn about z maps them onto each other (ADD-S 0) while every
+    corner moves to the opposite one (MSSD 44.7 mm)."""
+    pts = np.array([[20.0, 10, 0], [-20, 10, 0], [-20, -10, 0], [20, -10, 0]])
+    pose = Pose(np.eye(3), np.array([0.0, 0, 500]))
+    turned = Pose(np.diag([-1.0, -1.0, 1.0]), pose.t)
+    ident = [Pose.identity()]
+    assert pose_distance_mm(turned, pose, pts, ident) == pytest.approx(np.hypot(40, 20))
+    assert add_s_mm(turned, pose, pts) == pytest.approx(0.0)
+    group = [(turned, 0.9)]
+    assert best_distinct(pose, group, pts, ident, 10.0) == 0.9  # distinct by MSSD: a rival
+    assert best_distinct(pose, group, pts, ident, 10.0, same_add_s_mm=5.0) == 0.0  # the same answer by ADD-S
+    assert best_distinct(pose, group, pts, ident, 50.0) == 0.0  # nearer than the tolerance
 
 
 def _render(cat, oid, pose, floor_mm):
