@@ -64,3 +64,27 @@ def explained_fraction(mask: np.ndarray, fp: Footprint) -> float:
     """Fraction of ``fp``'s depth-agreeing points that lie in pixels ``mask`` already claims (0 without any)."""
     n = int(fp.agree.sum())
     return float(mask[fp.v[fp.agree], fp.u[fp.agree]].sum() / n) if n else 0.0
+
+
+def explain_away(observation, catalog, kept: list, views, depth_tau_frac_d: float, threshold: float) -> list:
+    """``kept`` [(obj_id, pose, conf, extras)], each conf x (1 - the fraction of its depth-agreeing visible points
+    in pixels that a more confident, still confident pose covers), in the order given; "confident" here: that the
+    part is there (``extras["located_confidence"]``: a pose rivalled only by its own half-turns still explains its
+    pixels). ``views``: the viewpoint models (``render.viewpoints.ViewpointCache``); ``extras["explained"]`` that
+    fraction."""
+    K, depth = observation.camera.K, observation.depth
+    claimed = np.zeros(depth.shape, bool)
+
+    def located(i):  # how sure it is that the part is there (its half-turns not counted as rivals)
+        return max(kept[i][2], kept[i][3].get("located_confidence", kept[i][2]))
+
+    out = {}
+    for i in sorted(range(len(kept)), key=lambda i: -located(i)):
+        oid, pose, conf, extras = kept[i]
+        vm = views.get(catalog[oid])
+        fp = footprint(depth, K, vm.surface_pts[vm.closest_view(pose)], pose, depth_tau_frac_d * vm.diameter_mm)
+        frac = explained_fraction(claimed, fp)
+        out[i] = (oid, pose, conf * (1.0 - frac), {**extras, "explained": frac})
+        if located(i) * (1.0 - frac) >= threshold:  # the part is there, whichever of its half-turns it is
+            claim(claimed, fp)
+    return [out[i] for i in range(len(kept))]

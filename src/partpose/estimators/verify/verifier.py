@@ -52,6 +52,7 @@ import numpy as np
 
 from partpose.estimators.base import Observation, PoseEstimates, PoseHypothesis
 from partpose.estimators.common.contour import LineConfig, measure_lines, pixels_of, projected_contour
+from partpose.estimators.verify.explained import explain_away
 from partpose.estimators.verify.rivals import best_distinct, half_turn_rivals, pose_distance_mm, rivalled
 from partpose.estimators.verify.shading import blurred_grey, shading_fit
 from partpose.render.viewpoints import ViewpointCache, ViewpointConfig
@@ -333,33 +334,6 @@ class PoseVerifier:
             ex["flip_rival_confidence"] = r_flip
         return rivalled(conf, max(r_group, r_flip), c.rival_rule), ex
 
-    def _explained_away(self, observation: Observation, catalog, kept: list) -> list:
-        """``kept`` [(obj_id, pose, conf, extras)] most confident first, each conf x (1 - the fraction of its
-        depth-agreeing visible points in pixels that a more confident, still confident pose covers); "confident"
-        here: that the part is there (``located_confidence``: a pose rivalled only by its own half-turns still
-        explains its pixels);
-        ``extras["explained"]`` that fraction."""
-        from partpose.estimators.verify.explained import claim, explained_fraction, footprint
-
-        K, depth = observation.camera.K, observation.depth
-        claimed = np.zeros(depth.shape, bool)
-        out = {}
-        def located(i):  # how sure it is that the part is there (its half-turns not counted as rivals)
-            return max(kept[i][2], kept[i][3].get("located_confidence", kept[i][2]))
-
-        for i in sorted(range(len(kept)), key=lambda i: -located(i)):
-            oid, pose, conf, extras = kept[i]
-            vm = self.views.get(catalog[oid])
-            fp = footprint(depth, K, vm.surface_pts[vm.closest_view(pose)], pose,
-                           self.config.depth_tau_frac_d * vm.diameter_mm)
-            frac = explained_fraction(claimed, fp)
-            here = located(i) * (1.0 - frac)
-            conf = conf * (1.0 - frac)
-            out[i] = (oid, pose, conf, {**extras, "explained": frac})
-            if here >= self.threshold:  # the part is there, whichever of its half-turns it is
-                claim(claimed, fp)
-        return [out[i] for i in range(len(kept))]  # in the order given
-
     def _rival_points(self, model) -> np.ndarray:
         key = (model.obj_id, len(model.vertices), model.diameter)  # one verifier may see several catalogs
         if key not in self._rival_pts:  # 200 surface points are plenty for a max distance at 0.3 d
@@ -424,7 +398,8 @@ class PoseVerifier:
                 conf, extras = self._rivalled(catalog[oid], pose, conf, extras, scored[key], flips)
             kept.append((oid, pose, conf, extras))
         if self.config.explain_away and observation.has_depth:
-            kept = self._explained_away(observation, catalog, kept)
+            kept = explain_away(observation, catalog, kept, self.views, self.config.depth_tau_frac_d,
+                                self.threshold)
         for oid, pose, conf, extras in kept:
             out.append(oid, pose, conf, {**extras, "confident": bool(conf >= self.threshold)})
         out.timings["verify"] = out.timings.get("verify", 0.0) + time.perf_counter() - t0
