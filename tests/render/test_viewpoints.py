@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from partpose.data.catalog import ObjectModel, compute_model_info
+from partpose.render.view_kernels import march
 from partpose.render.viewpoints import (
     FORMAT_VERSION,
     SparseViewpointModel,
     ViewpointConfig,
-    _march,
     build_viewpoint_model,
     load_or_build,
     model_digest,
@@ -80,8 +80,9 @@ def test_sphere_surface_points_are_visible(sphere_model):
 
 
 def test_march_gives_the_first_step_of_testing_them_all():
-    """``_march`` (jumps by a distance transform, inside the silhouettes' box) against testing every step of every
-    line, on random blobs with holes and lines from random starts in random directions, both signs."""
+    """``march`` (a compiled loop that stops lines leaving the wanted pixels' box) against testing every step of
+    every line, on random blobs with holes and lines from random starts (inside and outside the image) in random
+    directions, both signs."""
     import cv2
 
     rng = np.random.default_rng(3)
@@ -92,14 +93,15 @@ def test_march_gives_the_first_step_of_testing_them_all():
             c = tuple(int(x) for x in rng.integers(8, S - 8, 2))
             cv2.circle(mask[b], c, int(rng.integers(2, 12)), int(rng.integers(0, 2)), -1)
     mask[0, :, :3] = 1  # a silhouette touching the image edge
-    pix = rng.uniform(-0.5, S - 0.5, (B, N, 2))
+    mask[B - 1] = 0  # a view with no silhouette
+    pix = rng.uniform(-8.0, S + 8.0, (B, N, 2))
     a = rng.uniform(0, 2 * np.pi, (B, N))
     nrm2 = np.stack([np.cos(a), np.sin(a)], axis=-1)
     nrm2[:, :10] = [[1.0, 0.0]]  # axis-aligned lines
     nrm2[:, 10:20] = [[np.sqrt(0.5), -np.sqrt(0.5)]]
     k = np.arange(1, S)[None, :, None]
     for sign, want in ((-1.0, 0), (1.0, 1), (1.0, 0), (-1.0, 1)):
-        got = _march(mask, pix, nrm2, sign, want)
+        got = march(mask, pix, nrm2, sign, want)
         for b in range(B):
             q = np.round(pix[b][:, None, :] + sign * k * nrm2[b][:, None, :]).astype(int)
             off = (q[..., 0] < 0) | (q[..., 0] >= S) | (q[..., 1] < 0) | (q[..., 1] >= S)

@@ -1,6 +1,7 @@
 """The GL side of a viewpoint-model build (``viewpoints.build_viewpoint_model``): many views rendered per
 read-back in the build's own EGL context (``_DepthBatch``), the render mesh (decimated, back-face culling when
-closed), the view poses on the sphere, and the SRT3D line lengths (``_march``). Split from ``viewpoints.py``.
+closed), the view poses on the sphere and the interior edges of a view. Split from ``viewpoints.py``; the compiled
+per-view loops are in ``view_kernels.py``.
 """
 
 from __future__ import annotations
@@ -185,87 +186,6 @@ def view_poses(dirs: np.ndarray, centre: np.ndarray, dist: float) -> tuple[np.nd
         eyes[i] = eye
         T[i] = Pose(R_oc[i], eye).inverse().matrix
     return R_oc, eyes, T
-
-
-def _march(mask: np.ndarray, pix: np.ndarray, nrm2: np.ndarray, sign: float, want: int) -> np.ndarray:
-    """SRT3D's line lengths in pixels: for each line (its view ``b`` of ``mask`` (B, S, S) uint8, start ``pix``
-    (B, N, 2) px and unit direction ``sign`` x ``nrm2`` (B, N, 2)), the first step k = 1..S-1 whose rounded
-    position ``round(pix + sign k nrm2)`` is in the image and has ``mask == want`` -> (B, N) int, S where there is
-    none.
-
-    The same answers as testing all S - 1 steps of every line, for a few per cent of the look-ups. The first steps
-    are tested together; from then on a step's pixel q rules out every later step j whose pixel is nearer than
-    the chessboard distance D(q) to the nearest wanted pixel (a distance transform), i.e. j |nrm2|_inf + 1 < D(q)
-    (a rounding moves a pixel by at most 1/2 per coordinate); lines still open after a few such jumps (along an
-    edge) test all their remaining steps. Everything happens inside the box around the batch's silhouettes grown
-    by one pixel: a line that leaves it has left its silhouette's box (for want = 1 it can never come back) or
-    stepped on its ring of background (for want = 0 a hit on the way), or left the image."""
-    import cv2
-
-    B, S = mask.shape[0], mask.shape[1]
-    N = pix.shape[1]
-    ys, xs = np.nonzero(mask.any(axis=0))
-    if len(ys) == 0:
-        return np.full((B, N), S, np.int64)
-    y0, y1, x0, x1 = max(ys.min() - 1, 0), min(ys.max() + 2, S), max(xs.min() - 1, 0), min(xs.max() + 2, S)
-    h, w = y1 - y0, x1 - x0
-    box = np.ascontiguousarray(mask[:, y0:y1, x0:x1])
-    # distance to the nearest wanted pixel of the same view (views stacked: near a view's top or bottom it may be
-    # one of the next view, shorter, so still a safe bound; outside the box counts as far, which it is for
-    # want = 1 and behind the ring of background for want = 0)
-    dt = cv2.distanceTransform((box != want).astype(np.uint8).reshape(B * h, w), cv2.DIST_C, 3).reshape(-1)
-    flat = box.reshape(-1)
-    p, n = pix.reshape(-1, 2) - (x0, y0), nrm2.reshape(-1, 2)
-    base = np.repeat(np.arange(B) * h * w, N)
-    first = np.full(B * N, S, np.int64)
-
-    def look(lines, k):  # (L,), (L, J) steps -> in the box (L, J), flat index (L, J)
-        q = np.round(p[lines, None, :] + (sign * k)[..., None] * n[lines, None, :]).astype(np.int64)
-        qx, qy = q[..., 0], q[..., 1]
-        inb = (qx >= 0) & (qx < w) & (qy >= 0) & (qy < h)
-        return inb, base[lines, None] + np.clip(qy, 0, h - 1) * w + np.clip(qx, 0, w - 1)
-
-    def brute(lines, k0):  # every remaining step of these lines, from step k0 (L,)
-        J = int(S - k0.min())
-        for c0 in range(0, J, 64):
-            if not len(lines):
-                break
-            k = k0[:, None] + np.arange(c0, min(c0 + 64, J))[None, :]
-            inb, at = look(lines, k)
-            hit = (flat[at] == want) & inb & (k < S)
-            got = hit.any(axis=1)
-            first[lines[got]] = k[got, hit[got].argmax(axis=1)]
-            keep = ~got & inb.all(axis=1) & (k[:, -1] < S - 1)
-            lines, k0 = lines[keep], k0[keep]
-
-    ninf = np.maximum(np.abs(n).max(axis=1), 1e-12)
-    lines = np.arange(B * N)
-    k = np.full(B * N, 1.0)
-    for it in range(14):
-        if it == 0:  # the first 6 steps of every line at once (next to the silhouette D(q) is 1 or 2 anyway)
-            ks = np.arange(1.0, 7.0)[None, :].repeat(len(lines), 0)
-            inb, at = look(lines, ks)
-            hit = (flat[at] == want) & inb
-            got = hit.any(axis=1)
-            first[lines[got]] = ks[got, hit[got].argmax(axis=1)]
-            keep = ~got & inb.all(axis=1)
-            lines, k = lines[keep], np.full(int(keep.sum()), 6.0)
-            D = dt[at[keep, -1]]
-        else:
-            inb, at = look(lines, k[:, None])
-            inb, at = inb[:, 0], at[:, 0]
-            lines, k, at = lines[inb], k[inb], at[inb]
-            D = dt[at]
-            hit = D == 0
-            first[lines[hit]] = k[hit]
-            lines, k, D = lines[~hit], k[~hit], D[~hit]
-        k = k + np.maximum(1.0, np.ceil((D - 1.0) / ninf[lines] - 1e-6))
-        lines, k = lines[k < S], k[k < S]
-        if not len(lines):
-            break
-    if len(lines):
-        brute(lines, k.astype(np.int64))
-    return first.reshape(B, N)
 
 
 def interior_edges(depth: np.ndarray, rgb: np.ndarray, f: float, diameter: float, n: int, config,

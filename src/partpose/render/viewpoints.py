@@ -9,7 +9,7 @@ depth term.
 
 The build (2000 views; issue 24) renders 16 views per read-back in its own GL context, from a copy of the mesh
 decimated to ``ViewpointConfig.render_faces`` triangles (software GL's cost is per triangle), and does the per-view
-work in arrays over the batch; ``benchmarks/bench_viewpoints.py`` times it against the build of FORMAT 2 and
+work in arrays over the batch or compiled loops (``view_kernels.py``); ``benchmarks/bench_viewpoints.py`` times it against the build of FORMAT 2 and
 measures how far the arrays moved.
 """
 
@@ -31,7 +31,6 @@ from partpose.render.view_batch import (  # noqa: F401  (re-exported: tests and 
     _egl_current,
     _egl_restore,
     _gl_mat,
-    _march,
     front_winding,
     interior_edges,
     render_mesh,
@@ -162,6 +161,8 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     (``config.n_interior`` > 0); the depth images come from a tiled renderer of this module."""
     import cv2
 
+    from partpose.render.view_kernels import march, visible_samples  # numba: imported only to build
+
     t0 = time.perf_counter()
     v = np.asarray(model.vertices, np.float64)
     centre = (v.min(axis=0) + v.max(axis=0)) / 2
@@ -183,7 +184,9 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     s_pts = np.zeros((V, M, 3), np.float32)
     s_nrm = np.zeros((V, M, 3), np.float32)
     i_pts, i_nrm, i_cnt = np.zeros((V, E, 3), np.float32), np.zeros((V, E, 3), np.float32), np.zeros(V, np.int32)
-    nrm_t, n_dot_p = np.ascontiguousarray(nrm_s.T), (nrm_s * pts_s).sum(axis=1)  # (3, P), (P,)
+    pts_s, nrm_s = np.ascontiguousarray(pts_s, np.float64), np.ascontiguousarray(nrm_s, np.float64)
+    n_dot_p = (nrm_s * pts_s).sum(axis=1)  # (P,)
+    vis_idx, vis_cnt = np.zeros((_BATCH, len(pts_s)), np.int64), np.zeros(_BATCH, np.int64)
     tol_mm = 0.01 * diameter + 0.5  # a sample is visible within this of the rendered depth
     caller_gl = _egl_current()
     try:
@@ -267,27 +270,17 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
                 n3 = np.concatenate([nrm2, np.zeros((len(h), N, 1))], axis=-1)
                 c_nrm[b0 + h] = (n3 @ Rt).astype(np.float32)
                 # continuous distances: first pixel along -n that leaves the mask, along +n that enters it
-                fg_d[b0 + h] = _march(mk, pix, nrm2, -1.0, 0) * z / f
-                bg_d[b0 + h] = _march(mk, pix, nrm2, 1.0, 1) * z / f
-            # visible surface samples: facing the camera and in front of the rendered depth, M drawn at random.
-            # Facing: n . (p - eye) < 0, the camera-frame n_c . p_c < 0 written in the object frame (rotations keep
-            # dot products), for the batch at once (element-wise: a BLAS product this thin is slower, threaded, on
-            # a busy machine). The same draw as before from the same visible set.
-            facing = (eye[:, 0:1] * nrm_t[0] + eye[:, 1:2] * nrm_t[1] + eye[:, 2:3] * nrm_t[2]) > n_dot_p  # (B, P)
-            dflat = depth.reshape(B, -1)
+                fg_d[b0 + h] = march(mk, pix, nrm2, -1.0, 0) * z / f
+                bg_d[b0 + h] = march(mk, pix, nrm2, 1.0, 1) * z / f
+            # visible surface samples: facing the camera and in front of the rendered depth (a compiled loop over
+            # the samples per view), M drawn at random from them
+            visible_samples(pts_s, nrm_s, n_dot_p, eye, R_oc.transpose(0, 2, 1), depth, f, K[0, 2], tol_mm,
+                            vis_idx, vis_cnt)
             for j in range(B):
-                i = b0 + j
-                cand = np.flatnonzero(facing[j])
-                Rc = R_oc[j].T  # cam_from_obj
-                pc = pts_s[cand] @ Rc.T + (-Rc @ eye[j])
-                ui = np.round(pc[:, :2] / pc[:, 2:3] * f + K[0, 2]).astype(np.int64)
-                ok = (ui[:, 0] >= 0) & (ui[:, 0] < S) & (ui[:, 1] >= 0) & (ui[:, 1] < S)
-                zr = np.where(ok, dflat[j][np.where(ok, ui[:, 1] * S + ui[:, 0], 0)], 0.0)
-                idx = cand[ok & (zr > 0) & (np.abs(pc[:, 2] - zr) < tol_mm)]
-                if len(idx):
-                    pick = rng.choice(idx, M, replace=len(idx) < M)
-                    s_pts[i] = pts_s[pick]
-                    s_nrm[i] = nrm_s[pick]
+                if vis_cnt[j]:
+                    pick = rng.choice(vis_idx[j, : vis_cnt[j]], M, replace=vis_cnt[j] < M)
+                    s_pts[b0 + j] = pts_s[pick]
+                    s_nrm[b0 + j] = nrm_s[pick]
             if progress is not None:
                 for done in range((b0 // 100 + 1) * 100, b0 + B + 1, 100):
                     progress(done, V)

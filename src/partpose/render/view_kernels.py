@@ -1,0 +1,87 @@
+"""Compiled (numba) per-view loops of a viewpoint-model build (``viewpoints.build_viewpoint_model``): the SRT3D
+line lengths (``march``) and the visible surface samples (``visible_samples``). They give the answers of the numpy
+they replace (``view_batch._march``, the per-view projection of before) without building (views x samples) or
+(lines x steps) arrays: 1.6-2.0 s and 2.3-2.5 s of a 2000-view LM-O build became ~0.2 s each (issue 24).
+``cache=True``: compiled once per machine, then loaded.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def _march_kernel(mask, pix, nrm2, sign, want, lo, hi, out):
+    B, S = mask.shape[0], mask.shape[1]
+    N = pix.shape[1]
+    for b in range(B):
+        for i in range(N):
+            px, py = pix[b, i, 0], pix[b, i, 1]
+            dx, dy = sign * nrm2[b, i, 0], sign * nrm2[b, i, 1]
+            first = S
+            for k in range(1, S):
+                t = sign * k
+                qx = np.rint(px + t * nrm2[b, i, 0])
+                qy = np.rint(py + t * nrm2[b, i, 1])
+                # the rounded position moves monotonically along each axis: once outside the box the wanted
+                # pixels are in and moving away, it never comes back
+                if ((qx < lo[b, 0] and dx <= 0) or (qx > hi[b, 0] and dx >= 0)
+                        or (qy < lo[b, 1] and dy <= 0) or (qy > hi[b, 1] and dy >= 0)):
+                    break
+                if 0 <= qx < S and 0 <= qy < S and mask[b, int(qy), int(qx)] == want:
+                    first = k
+                    break
+            out[b, i] = first
+
+
+def march(mask: np.ndarray, pix: np.ndarray, nrm2: np.ndarray, sign: float, want: int) -> np.ndarray:
+    """SRT3D's line lengths in pixels: for each line (its view ``b`` of ``mask`` (B, S, S) uint8, start ``pix``
+    (B, N, 2) px and unit direction ``sign`` x ``nrm2`` (B, N, 2)), the first step k = 1..S-1 whose rounded
+    position ``round(pix + sign k nrm2)`` (half to even) is in the image and has ``mask == want`` -> (B, N) int64,
+    S where there is none. Each line stops once it has left, moving away, the box of its view's wanted pixels
+    (want = 1) or the image (want = 0)."""
+    mask = np.ascontiguousarray(mask, np.uint8)
+    B, S = mask.shape[0], mask.shape[1]
+    lo, hi = np.zeros((B, 2)), np.full((B, 2), S - 1.0)
+    if want:
+        lo[:], hi[:] = S, -1.0  # no wanted pixel: an empty box, every line stops at once
+        for b in range(B):
+            ys, xs = np.nonzero(mask[b])
+            if len(ys):
+                lo[b], hi[b] = (xs.min(), ys.min()), (xs.max(), ys.max())
+    out = np.empty(pix.shape[:2], np.int64)
+    _march_kernel(mask, np.ascontiguousarray(pix, np.float64), np.ascontiguousarray(nrm2, np.float64),
+                  float(sign), np.uint8(want), lo, hi, out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def visible_samples(pts, nrm, n_dot_p, eye, R_co, depth, f, c, tol, idx, count):
+    """Per view ``b``: the samples ``pts`` (P, 3) mm (unit normals ``nrm`` (P, 3), ``n_dot_p`` (P,) = n . p) that
+    face the camera at ``eye[b]`` (n . eye > n . p), project into ``depth[b]`` (S, S) mm (pinhole ``f`` px, centre
+    ``c`` px both axes; camera point ``R_co[b] @ (p - eye[b])``, rounded half to even) on a rendered pixel and lie
+    within ``tol`` mm of its depth -> their indices, ascending, in ``idx[b, :count[b]]`` (``idx`` (B, P) int64)."""
+    B, S = depth.shape[0], depth.shape[1]
+    P = pts.shape[0]
+    for b in range(B):
+        ex, ey, ez = eye[b, 0], eye[b, 1], eye[b, 2]
+        R = R_co[b]
+        tx = -(R[0, 0] * ex + R[0, 1] * ey + R[0, 2] * ez)
+        ty = -(R[1, 0] * ex + R[1, 1] * ey + R[1, 2] * ez)
+        tz = -(R[2, 0] * ex + R[2, 1] * ey + R[2, 2] * ez)
+        n = 0
+        for p in range(P):
+            if not (ex * nrm[p, 0] + ey * nrm[p, 1] + ez * nrm[p, 2] > n_dot_p[p]):
+                continue
+            x, y, z = pts[p, 0], pts[p, 1], pts[p, 2]
+            zc = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + tz
+            u = np.rint((R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + tx) / zc * f + c)
+            v = np.rint((R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + ty) / zc * f + c)
+            if not (0 <= u < S and 0 <= v < S):
+                continue
+            zr = depth[b, int(v), int(u)]
+            if zr > 0 and abs(zc - zr) < tol:
+                idx[b, n] = p
+                n += 1
+        count[b] = n
