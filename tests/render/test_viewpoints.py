@@ -207,3 +207,22 @@ def test_culling_the_far_side_of_a_closed_mesh_changes_no_pixel():
     assert (out[0] > 0).sum() > 3 * 0.5 * np.pi * (0.4 * S) ** 2  # three discs of ~0.4 S radius
     for o in out[1:]:
         assert np.array_equal(o > 0, out[0] > 0) and np.abs(o - out[0]).max() < 1e-3
+
+
+@pytest.mark.parametrize("n", [1000, 2000])
+def test_view_spacing_is_that_of_a_hexagonal_cover(n):
+    """The consumers take the view closest to the pose's viewing direction, so the sphere's covering radius bounds
+    how far that view is. ``n`` views tile 4 pi / n sr each; regular hexagons of that area have circumradius
+    sqrt(8 pi / (3 sqrt 3 n)) (1000 views: 3.98 deg, 2000: 2.82 deg); the Fibonacci sphere's is within 1.25x of it
+    (measured 1.23x, 1.20x over 200k random directions), and no two views are closer than 1.35x the hexagon's."""
+    from partpose.render.viewpoints import fibonacci_sphere
+
+    d = fibonacci_sphere(n)
+    q = np.random.default_rng(0).normal(size=(50000, 3))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    far = np.degrees(np.arccos(np.clip((q @ d.T).max(axis=1), -1, 1))).max()
+    hex_r = np.degrees(np.sqrt(8 * np.pi / (3 * np.sqrt(3) * n)))
+    assert hex_r * 1.1 < far < hex_r * 1.25
+    g = d @ d.T
+    np.fill_diagonal(g, -1)
+    assert np.degrees(np.arccos(g.max())) > 1.35 * hex_r

@@ -37,7 +37,7 @@ class _DepthBatch:
     draw and the rasterisation."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, px: int, batch: int = _BATCH,
-                 front: str | None = None):
+                 front: str | None = None, slots: int = 2):
         import moderngl
 
         from partpose.errors import InputError
@@ -61,13 +61,17 @@ class _DepthBatch:
         self.ibo = ctx.buffer(f.tobytes())
         self.vao = ctx.vertex_array(self.prog, [(self.vbo, "3f", "in_pos")], self.ibo, 4)
         size = (self.px, self.px)
+        # ``slots`` sets of framebuffers: a batch is drawn into one while the previous one is read and worked on
         self.rbs = [(ctx.renderbuffer(size, components=1, dtype="f4"), ctx.depth_renderbuffer(size))
-                    for _ in range(self.batch)]
+                    for _ in range(self.batch * slots)]
         self.fbos = [ctx.framebuffer([z], d) for z, d in self.rbs]
+        self._spare_rb = ctx.renderbuffer((1, 1), components=1, dtype="f4")
+        self._spare = ctx.framebuffer([self._spare_rb])
+        self._drawn = [0] * slots
 
-    def render(self, cam_from_obj: np.ndarray, K: np.ndarray) -> np.ndarray:
-        """``cam_from_obj`` (B, 4, 4) mm, B <= ``batch``; ``K`` (3, 3) of a ``px`` x ``px`` camera -> (B, px, px)
-        float32 camera z in mm, 0 = background, image rows top first (the projection flips v)."""
+    def draw(self, cam_from_obj: np.ndarray, K: np.ndarray, slot: int = 0) -> None:
+        """Queue the renders of ``cam_from_obj`` (B, 4, 4) mm, B <= ``batch``, into framebuffer set ``slot`` and
+        return: llvmpipe rasterises them on its threads meanwhile (``read`` waits for them)."""
         from partpose.render import projection_from_K
 
         ctx, S = self.ctx, self.px
@@ -81,7 +85,7 @@ class _DepthBatch:
             ctx.enable(ctx.CULL_FACE)
             ctx.front_face, ctx.cull_face = self.front, "back"
         u_mv, u_proj = self.prog["u_mv"], self.prog["u_proj"]
-        for T, fbo in zip(cam_from_obj, self.fbos):
+        for T, fbo in zip(cam_from_obj, self.fbos[slot * self.batch:]):
             zc = float((T[:3, :3] @ self.center + T[:3, 3])[2])
             far = max((zc + self.radius) * 1.01 + 1.0, 2.0)
             near = max((zc - self.radius) * 0.99, 1.0)
@@ -92,13 +96,27 @@ class _DepthBatch:
             u_proj.write(_gl_mat(projection_from_K(K, S, S, near, far)))
             u_mv.write(_gl_mat(T))
             self.vao.render()
-        out = np.empty((len(cam_from_obj), S, S), np.float32)
+        self._spare.use()  # binding another framebuffer hands the last view's triangles to the rasteriser too
+        self._drawn[slot] = len(cam_from_obj)
+
+    def read(self, slot: int = 0) -> np.ndarray:
+        """The views last drawn into ``slot`` -> (B, px, px) float32 camera z in mm, 0 = background, image rows top
+        first (the projection flips v)."""
+        S = self.px
+        out = np.empty((self._drawn[slot], S, S), np.float32)
         for j in range(len(out)):
-            self.fbos[j].read_into(out[j], components=1, attachment=0, alignment=1, dtype="f4")
+            self.fbos[slot * self.batch + j].read_into(out[j], components=1, attachment=0, alignment=1, dtype="f4")
         return out
 
+    def render(self, cam_from_obj: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """``cam_from_obj`` (B, 4, 4) mm, B <= ``batch``; ``K`` (3, 3) of a ``px`` x ``px`` camera -> ``read``'s
+        (B, px, px) depth: ``draw`` and ``read`` in one."""
+        self.draw(cam_from_obj, K, 0)
+        return self.read(0)
+
     def release(self) -> None:
-        for o in (self.vao, self.vbo, self.ibo, self.prog, *self.fbos, *(r for zd in self.rbs for r in zd)):
+        for o in (self.vao, self.vbo, self.ibo, self.prog, *self.fbos, *(r for zd in self.rbs for r in zd),
+                  self._spare, self._spare_rb):
             o.release()
         self.ctx.release()
 

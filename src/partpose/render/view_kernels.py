@@ -17,17 +17,17 @@ def _march_kernel(mask, pix, nrm2, sign, want, lo, hi, out):
     N = pix.shape[1]
     for b in range(B):
         for i in range(N):
-            px, py = pix[b, i, 0], pix[b, i, 1]
-            dx, dy = sign * nrm2[b, i, 0], sign * nrm2[b, i, 1]
+            px, py, nx, ny = pix[b, i, 0], pix[b, i, 1], nrm2[b, i, 0], nrm2[b, i, 1]
+            dx, dy = sign * nx, sign * ny
+            x0, y0, x1, y1 = lo[b, 0], lo[b, 1], hi[b, 0], hi[b, 1]
             first = S
             for k in range(1, S):
                 t = sign * k
-                qx = np.rint(px + t * nrm2[b, i, 0])
-                qy = np.rint(py + t * nrm2[b, i, 1])
+                qx = np.rint(px + t * nx)
+                qy = np.rint(py + t * ny)
                 # the rounded position moves monotonically along each axis: once outside the box the wanted
                 # pixels are in and moving away, it never comes back
-                if ((qx < lo[b, 0] and dx <= 0) or (qx > hi[b, 0] and dx >= 0)
-                        or (qy < lo[b, 1] and dy <= 0) or (qy > hi[b, 1] and dy >= 0)):
+                if (qx < x0 and dx <= 0) or (qx > x1 and dx >= 0) or (qy < y0 and dy <= 0) or (qy > y1 and dy >= 0):
                     break
                 if 0 <= qx < S and 0 <= qy < S and mask[b, int(qy), int(qx)] == want:
                     first = k
@@ -66,18 +66,21 @@ def visible_samples(pts, nrm, n_dot_p, eye, R_co, depth, f, c, tol, idx, count):
     P = pts.shape[0]
     for b in range(B):
         ex, ey, ez = eye[b, 0], eye[b, 1], eye[b, 2]
-        R = R_co[b]
-        tx = -(R[0, 0] * ex + R[0, 1] * ey + R[0, 2] * ez)
-        ty = -(R[1, 0] * ex + R[1, 1] * ey + R[1, 2] * ez)
-        tz = -(R[2, 0] * ex + R[2, 1] * ey + R[2, 2] * ez)
+        # the rotation in scalars: the stores into idx could alias it, so read from the array it would be reloaded
+        r00, r01, r02 = R_co[b, 0, 0], R_co[b, 0, 1], R_co[b, 0, 2]
+        r10, r11, r12 = R_co[b, 1, 0], R_co[b, 1, 1], R_co[b, 1, 2]
+        r20, r21, r22 = R_co[b, 2, 0], R_co[b, 2, 1], R_co[b, 2, 2]
+        tx = -(r00 * ex + r01 * ey + r02 * ez)
+        ty = -(r10 * ex + r11 * ey + r12 * ez)
+        tz = -(r20 * ex + r21 * ey + r22 * ez)
         n = 0
         for p in range(P):
             if not (ex * nrm[p, 0] + ey * nrm[p, 1] + ez * nrm[p, 2] > n_dot_p[p]):
                 continue
             x, y, z = pts[p, 0], pts[p, 1], pts[p, 2]
-            zc = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + tz
-            u = np.rint((R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + tx) / zc * f + c)
-            v = np.rint((R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + ty) / zc * f + c)
+            zc = r20 * x + r21 * y + r22 * z + tz
+            u = np.rint((r00 * x + r01 * y + r02 * z + tx) / zc * f + c)
+            v = np.rint((r10 * x + r11 * y + r12 * z + ty) / zc * f + c)
             if not (0 <= u < S and 0 <= v < S):
                 continue
             zr = depth[b, int(v), int(u)]

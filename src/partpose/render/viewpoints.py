@@ -211,10 +211,15 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
         flat = Lighting(ambient=1.0, lights=[])  # the vertex colours as they are
         rng_e = np.random.default_rng(config.seed + 1)  # its own draws: the contour and surface points stay the same
     try:
+        if gl is not None:
+            gl.draw(T_all[:_BATCH], K, 0)
         for b0 in range(0, V, _BATCH):
             sl = slice(b0, min(b0 + _BATCH, V))
-            if gl is not None:
-                depth = gl.render(T_all[sl], K)
+            if gl is not None:  # read this batch, queue the next one: it rasterises while this one is worked on
+                slot = (b0 // _BATCH) % 2
+                depth = gl.read(slot)
+                if b0 + _BATCH < V:
+                    gl.draw(T_all[b0 + _BATCH : b0 + 2 * _BATCH], K, 1 - slot)
             else:
                 outs = [r.render([(key, Pose.from_matrix(T))], cam, masks=False, lights=flat) for T in T_all[sl]]
                 depth = np.stack([o.depth for o in outs])
