@@ -5,6 +5,9 @@ the new model's arrays are from the old ones.
     .venv/bin/python benchmarks/bench_viewpoints.py [--models examples/lmo_mini/models] [--obj-ids 1,5,10]
         [--views 2000] [--render-faces N] [--no-old] [--save-old DIR]
 
+Set ``PARTPOSE_CACHE`` to an empty folder on a new machine: the first build compiles the numba loops
+(``render/view_kernels.py``, ~1.1 s, once per machine) in the warm-up build, not in the timed ones.
+
 Differences are per view, in pixels of the build's renders (image_px, the part spans 80 % of them) unless said:
 contour points as the distance from each new point to the old view's closed contour polyline; normals as the
 angle to the old normal of the nearest old point; line lengths against the same old point; surface points as the
@@ -184,10 +187,11 @@ def main() -> int:
     rows = []
     for oid in (int(x) for x in a.obj_ids.split(",")):
         m = cat[oid]
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         new = build_viewpoint_model(m, cfg)
-        t_new = time.perf_counter() - t
-        line = f"obj {oid:2d} ({len(m.faces)} faces): new {t_new:5.2f} s"
+        t_new, c_new = time.perf_counter() - t, time.process_time() - c
+        # CPU seconds of all the process's threads (llvmpipe's included): less sensitive to a shared machine's load
+        line = f"obj {oid:2d} ({len(m.faces)} faces): new {t_new:5.2f} s (CPU {c_new:5.2f} s)"
         if not a.no_old:
             t = time.perf_counter()
             old = build_reference(m, cfg)

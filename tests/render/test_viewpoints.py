@@ -94,6 +94,8 @@ def test_march_gives_the_first_step_of_testing_them_all():
             cv2.circle(mask[b], c, int(rng.integers(2, 12)), int(rng.integers(0, 2)), -1)
     mask[0, :, :3] = 1  # a silhouette touching the image edge
     mask[B - 1] = 0  # a view with no silhouette
+    mask[1] = 0
+    mask[1, 28:36, 28:36] = 1  # a small one in the middle: starts far outside the silhouettes' box
     pix = rng.uniform(-8.0, S + 8.0, (B, N, 2))
     a = rng.uniform(0, 2 * np.pi, (B, N))
     nrm2 = np.stack([np.cos(a), np.sin(a)], axis=-1)
@@ -102,6 +104,7 @@ def test_march_gives_the_first_step_of_testing_them_all():
     k = np.arange(1, S)[None, :, None]
     for sign, want in ((-1.0, 0), (1.0, 1), (1.0, 0), (-1.0, 1)):
         got = march(mask, pix, nrm2, sign, want)
+        alone = march(mask[1:2], pix[1:2], nrm2[1:2], sign, want)[0]  # its batch's box: the small square's
         for b in range(B):
             q = np.round(pix[b][:, None, :] + sign * k * nrm2[b][:, None, :]).astype(int)
             off = (q[..., 0] < 0) | (q[..., 0] >= S) | (q[..., 1] < 0) | (q[..., 1] >= S)
@@ -109,6 +112,9 @@ def test_march_gives_the_first_step_of_testing_them_all():
             hit = (val == want) & ~off
             ref = np.where(hit.any(axis=1), hit.argmax(axis=1) + 1, S)
             assert np.array_equal(got[b], ref), (sign, want, b)
+            if b == 1:
+                assert np.array_equal(alone, ref), (sign, want)
+                assert (ref < S).sum() > 10  # some lines do meet it
 
 
 def test_cache_key_follows_the_content():
