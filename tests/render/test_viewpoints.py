@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from partpose.data.catalog import ObjectModel, compute_model_info
+from partpose.render.view_kernels import march
 from partpose.render.viewpoints import (
     FORMAT_VERSION,
     SparseViewpointModel,
     ViewpointConfig,
-    _march,
     build_viewpoint_model,
     load_or_build,
     model_digest,
@@ -80,8 +80,9 @@ def test_sphere_surface_points_are_visible(sphere_model):
 
 
 def test_march_gives_the_first_step_of_testing_them_all():
-    """``_march`` (jumps by a distance transform, inside the silhouettes' box) against testing every step of every
-    line, on random blobs with holes and lines from random starts in random directions, both signs."""
+    """``march`` (a compiled loop that stops lines leaving the wanted pixels' box) against testing every step of
+    every line, on random blobs with holes and lines from random starts (inside and outside the image) in random
+    directions, both signs."""
     import cv2
 
     rng = np.random.default_rng(3)
@@ -92,14 +93,18 @@ def test_march_gives_the_first_step_of_testing_them_all():
             c = tuple(int(x) for x in rng.integers(8, S - 8, 2))
             cv2.circle(mask[b], c, int(rng.integers(2, 12)), int(rng.integers(0, 2)), -1)
     mask[0, :, :3] = 1  # a silhouette touching the image edge
-    pix = rng.uniform(-0.5, S - 0.5, (B, N, 2))
+    mask[B - 1] = 0  # a view with no silhouette
+    mask[1] = 0
+    mask[1, 28:36, 28:36] = 1  # a small one in the middle: starts far outside the silhouettes' box
+    pix = rng.uniform(-8.0, S + 8.0, (B, N, 2))
     a = rng.uniform(0, 2 * np.pi, (B, N))
     nrm2 = np.stack([np.cos(a), np.sin(a)], axis=-1)
     nrm2[:, :10] = [[1.0, 0.0]]  # axis-aligned lines
     nrm2[:, 10:20] = [[np.sqrt(0.5), -np.sqrt(0.5)]]
     k = np.arange(1, S)[None, :, None]
     for sign, want in ((-1.0, 0), (1.0, 1), (1.0, 0), (-1.0, 1)):
-        got = _march(mask, pix, nrm2, sign, want)
+        got = march(mask, pix, nrm2, sign, want)
+        alone = march(mask[1:2], pix[1:2], nrm2[1:2], sign, want)[0]  # its batch's box: the small square's
         for b in range(B):
             q = np.round(pix[b][:, None, :] + sign * k * nrm2[b][:, None, :]).astype(int)
             off = (q[..., 0] < 0) | (q[..., 0] >= S) | (q[..., 1] < 0) | (q[..., 1] >= S)
@@ -107,6 +112,9 @@ def test_march_gives_the_first_step_of_testing_them_all():
             hit = (val == want) & ~off
             ref = np.where(hit.any(axis=1), hit.argmax(axis=1) + 1, S)
             assert np.array_equal(got[b], ref), (sign, want, b)
+            if b == 1:
+                assert np.array_equal(alone, ref), (sign, want)
+                assert (ref < S).sum() > 10  # some lines do meet it
 
 
 def test_cache_key_follows_the_content():
@@ -205,3 +213,22 @@ def test_culling_the_far_side_of_a_closed_mesh_changes_no_pixel():
     assert (out[0] > 0).sum() > 3 * 0.5 * np.pi * (0.4 * S) ** 2  # three discs of ~0.4 S radius
     for o in out[1:]:
         assert np.array_equal(o > 0, out[0] > 0) and np.abs(o - out[0]).max() < 1e-3
+
+
+@pytest.mark.parametrize("n", [1000, 2000])
+def test_view_spacing_is_that_of_a_hexagonal_cover(n):
+    """The consumers take the view closest to the pose's viewing direction, so the sphere's covering radius bounds
+    how far that view is. ``n`` views tile 4 pi / n sr each; regular hexagons of that area have circumradius
+    sqrt(8 pi / (3 sqrt 3 n)) (1000 views: 3.98 deg, 2000: 2.82 deg); the Fibonacci sphere's is within 1.25x of it
+    (measured 1.23x, 1.20x over 200k random directions), and no two views are closer than 1.35x the hexagon's."""
+    from partpose.render.viewpoints import fibonacci_sphere
+
+    d = fibonacci_sphere(n)
+    q = np.random.default_rng(0).normal(size=(50000, 3))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    far = np.degrees(np.arccos(np.clip((q @ d.T).max(axis=1), -1, 1))).max()
+    hex_r = np.degrees(np.sqrt(8 * np.pi / (3 * np.sqrt(3) * n)))
+    assert hex_r * 1.1 < far < hex_r * 1.25
+    g = d @ d.T
+    np.fill_diagonal(g, -1)
+    assert np.degrees(np.arccos(g.max())) > 1.35 * hex_r
