@@ -119,7 +119,7 @@ def test_preset_without_weights_names_the_missing_file(tmp_path):
             make_pipeline(name, cat)
     with pytest.raises(InputError, match="weights file .*nope.pt not found"):
         make_pipeline("rgb-keypoint-zoom", cat, weights=tmp_path / "nope.pt")
-    with pytest.raises(InputError, match="boxes must be 'detector' or 'keypoint-net'"):
+    with pytest.raises(InputError, match="rgb-keypoint-zoom: boxes must be 'keypoint-net' or 'detector'"):
         make_pipeline("rgb-keypoint-zoom", cat, weights=tmp_path / "nope.pt", boxes="blobs")
 
 

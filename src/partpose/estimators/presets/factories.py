@@ -37,23 +37,28 @@ def rgb_keypoint(catalog, weights=None, network=None, keypoints=None, voting=Non
     return Pipeline(stage, name="rgb-keypoint")
 
 
+def _boxes(preset: str, boxes: str, detector=None, detector_weights=None):
+    """The box stage of an RGB preset: ``detector`` (any ``base.Detector``) when given, else ``boxes`` =
+    ``keypoint-net`` (the keypoint network's class-map blobs) or ``detector`` (the part detector)."""
+    if detector is not None:
+        return detector
+    if boxes == "detector":
+        from partpose.estimators.detect.detector import DetectorStageConfig, KeypointDetectorStage
+
+        return KeypointDetectorStage(DetectorStageConfig(_path(detector_weights)))
+    if boxes == "keypoint-net":
+        return KeypointStage(KeypointStageConfig(_path(detector_weights)))
+    from partpose.errors import InputError
+
+    raise InputError(f"{preset}: boxes must be 'keypoint-net' or 'detector', got {boxes!r}")
+
+
 def rgb_dense(catalog, weights=None, detector_weights=None, network=None, detector=None, dense=None,
               boxes: str = "keypoint-net") -> Pipeline:
     """Boxes -> dense correspondences -> Patch-PnP (or PnP-RANSAC with ``dense.pose='pnp'``). ``boxes``:
     ``keypoint-net`` (the keypoint network's class-map blobs) or ``detector`` (the part detector,
     ``estimators/detect/detector.py``); ``detector``: any ``base.Detector`` instead; ``network``: a ready dense model."""
-    if detector is not None:
-        det = detector
-    elif boxes == "detector":
-        from partpose.estimators.detect.detector import DetectorStageConfig, KeypointDetectorStage
-
-        det = KeypointDetectorStage(DetectorStageConfig(_path(detector_weights)))
-    elif boxes == "keypoint-net":
-        det = KeypointStage(KeypointStageConfig(_path(detector_weights)))
-    else:
-        from partpose.errors import InputError
-
-        raise InputError(f"rgb-dense: boxes must be 'keypoint-net' or 'detector', got {boxes!r}")
+    det = _boxes("rgb-dense", boxes, detector, detector_weights)
     return Pipeline(DenseStage(DenseStageConfig(_path(weights), dense), network), detector=det, name="rgb-dense")
 
 
@@ -210,18 +215,7 @@ def rgb_keypoint_zoom(catalog, weights=None, detector_weights=None, network=None
     """Boxes -> zoom-in crops -> keypoint voting + PnP. ``boxes``: ``detector`` (the part detector,
     ``estimators/detect/detector.py``) or ``keypoint-net`` (the shipped keypoint network's class-map blobs);
     ``detector``: any ``base.Detector`` instead; ``network``/``keypoints``: a ready zoom network (tests)."""
-    from partpose.errors import InputError
-
-    if detector is not None:
-        det = detector
-    elif boxes == "detector":
-        from partpose.estimators.detect.detector import DetectorStageConfig, KeypointDetectorStage
-
-        det = KeypointDetectorStage(DetectorStageConfig(_path(detector_weights)))
-    elif boxes == "keypoint-net":
-        det = KeypointStage(KeypointStageConfig(_path(detector_weights)))
-    else:
-        raise InputError(f"rgb-keypoint-zoom: boxes must be 'detector' or 'keypoint-net', got {boxes!r}")
+    det = _boxes("rgb-keypoint-zoom", boxes, detector, detector_weights)
     path = None if network is not None else zoom_weights(weights)
     stage = ZoomKeypointStage(ZoomStageConfig(path, voting), network, keypoints)
     return Pipeline(stage, detector=det, name="rgb-keypoint-zoom")
