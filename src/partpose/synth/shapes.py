@@ -2,7 +2,8 @@
 bracket, a tall bottle with a small label bump (near-symmetric), a small hex nut (discrete symmetries) and a
 colourless housing. Each function returns an :class:`ObjectModel` (vertices centred on the bounding box,
 outward-facing triangles, BOP ``models_info`` with the symmetries the shape has); :func:`write_models` writes a BOP
-``models/`` folder (``obj_XXXXXX.ply`` + ``models_info.json``) that :meth:`Catalog.from_dir` loads.
+``models/`` folder (one ``obj_<id, 6 digits>.ply`` per part, e.g. ``obj_000101.ply``, and ``models_info.json``)
+that :meth:`Catalog.from_dir` loads.
 
 Closed-form diameters (the largest vertex-to-vertex distance) are given by :data:`CLOSED_FORM_DIAMETER_MM`.
 """
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from partpose.data.catalog import ObjectModel, compute_model_info
+from partpose.data.io import atomic_path, write_json_atomic
 
 
 @dataclass(frozen=True)
@@ -269,7 +271,8 @@ CLOSED_FORM_DIAMETER_MM: dict[int, float] = {101: _diam_bracket(), 102: _diam_bo
 
 
 def write_model(model: ObjectModel, out_dir) -> Path:
-    """``model`` as ``out_dir/obj_XXXXXX.ply`` (mm, vertex colours when it has them); returns the path."""
+    """``model`` as ``out_dir/obj_<id, 6 digits>.ply`` (BOP naming; mm, vertex colours when it has them), written
+    atomically; returns the path."""
     import trimesh
 
     out = Path(out_dir)
@@ -279,7 +282,8 @@ def write_model(model: ObjectModel, out_dir) -> Path:
         mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.c_[model.colors, np.full(len(model.colors),
                                                                                                     255, np.uint8)])
     p = out / f"obj_{model.obj_id:06d}.ply"
-    p.write_bytes(mesh.export(file_type="ply", encoding="binary"))
+    with atomic_path(p) as tmp:
+        tmp.write_bytes(mesh.export(file_type="ply", encoding="binary"))
     return p
 
 
@@ -304,5 +308,5 @@ def write_models(out_dir, models=None, link_from=None) -> Path:
             raise ValueError(f"obj_id {m.obj_id} is in {link_from} too")
         write_model(m, out)
         info[str(m.obj_id)] = m.info
-    (out / "models_info.json").write_text(json.dumps(dict(sorted(info.items(), key=lambda kv: int(kv[0]))), indent=1))
+    write_json_atomic(out / "models_info.json", dict(sorted(info.items(), key=lambda kv: int(kv[0]))))
     return out
