@@ -22,22 +22,28 @@ GT = Pose(axis_angle_to_rotmat([1.9, 0.4, -0.3]), np.array([20.0, -10.0, 700.0])
 VIEWS = ViewpointConfig(n_views=300)
 
 
+def render_part(cat, obj_id: int, pose: Pose, background_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """``cat[obj_id]`` rendered at ``pose`` on seeded grey noise: (rgb (480, 640, 3) uint8, depth (480, 640)
+    float32 mm, ``background_mm`` where the part is not)."""
+    from partpose.render import Renderer
+
+    r = Renderer(640, 480)
+    r.add_model(cat[obj_id])
+    rng = np.random.default_rng(0)
+    bg = np.clip(rng.normal(110, 25, (480, 640, 3)), 0, 255).astype(np.uint8)
+    out = r.render([(obj_id, pose)], CAM, background=bg)
+    r.release()
+    return out.rgb, np.where(out.depth > 0, out.depth, background_mm).astype(np.float32)
+
+
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     import os
 
     os.environ["PARTPOSE_CACHE"] = str(tmp_path_factory.mktemp("cache"))
-    from partpose.render import Renderer
-
     cat = Catalog.from_dir(MODELS)
-    r = Renderer(640, 480)
-    r.add_model(cat[OBJ])
-    rng = np.random.default_rng(0)
-    bg = np.clip(rng.normal(110, 25, (480, 640, 3)), 0, 255).astype(np.uint8)
-    out = r.render([(OBJ, GT)], CAM, background=bg)
-    r.release()
-    depth = np.where(out.depth > 0, out.depth, 900.0).astype(np.float32)  # a wall behind the part
-    yield cat, out.rgb, depth
+    rgb, depth = render_part(cat, OBJ, GT, 900.0)  # a wall behind the part
+    yield cat, rgb, depth
     os.environ.pop("PARTPOSE_CACHE", None)
 
 

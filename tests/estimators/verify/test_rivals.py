@@ -2,24 +2,18 @@
 pose as its rivals on rendered RGB-D scenes -- a housing seen from above (its half-turn about the view axis has the
 same outline and moves only the small boss) loses its confidence, the asymmetric LM-O cat keeps it."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
+from test_refine_verify import CAM, MODELS, VIEWS, render_part
 
 from partpose.data.catalog import Catalog
 from partpose.estimators.base import Observation, PoseEstimates
 from partpose.estimators.verify.rivals import add_s_mm, best_distinct, half_turn_rivals, pose_distance_mm, rivalled
 from partpose.estimators.verify.verifier import PoseVerifier, VerifyConfig
-from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
 from partpose.geometry.rotations import axis_angle_to_rotmat
-from partpose.render.viewpoints import ViewpointConfig
 
-MODELS = Path(__file__).resolve().parents[3] / "examples" / "lmo_mini" / "models"
-K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]])
-CAM = Camera(K, 640, 480)
-VIEWS = ViewpointConfig(n_views=300)
 FLIPS = VerifyConfig(viewpoints=VIEWS, flip_rivals=True, rival_rule="exclusive")
 
 
@@ -63,15 +57,8 @@ def test_a_half_turn_that_add_s_counts_as_the_same_answer_is_no_rival():
 
 
 def _render(cat, oid, pose, floor_mm):
-    from partpose.render import Renderer
-
-    r = Renderer(640, 480)
-    r.add_model(cat[oid])
-    rng = np.random.default_rng(0)
-    bg = np.clip(rng.normal(110, 25, (480, 640, 3)), 0, 255).astype(np.uint8)
-    out = r.render([(oid, pose)], CAM, background=bg)
-    r.release()
-    return Observation(out.rgb, CAM, np.where(out.depth > 0, out.depth, floor_mm).astype(np.float32))
+    rgb, depth = render_part(cat, oid, pose, floor_mm)
+    return Observation(rgb, CAM, depth)
 
 
 @pytest.fixture(scope="module")
