@@ -166,16 +166,13 @@ class ObjectModel:
         """A copy with at most ``target_faces`` triangles (quadric decimation, Open3D), for collision/registration."""
         if len(self.faces) <= target_faces:
             return self
-        import hashlib
-
         import open3d as o3d
 
         from partpose.data.cache import cache_paths, load_npz, save_npz
 
         # cached (quadric decimation of an LM-O mesh takes 0.2 s), keyed by the mesh itself and the target
-        h = hashlib.sha1(np.ascontiguousarray(self.vertices, np.float32).tobytes())
-        h.update(np.ascontiguousarray(self.faces, np.int32).tobytes() + f"|{int(target_faces)}".encode())
-        paths = cache_paths(self.path, "meshes", f"obj_{int(self.obj_id):06d}.decimated-{h.hexdigest()[:16]}.npz")
+        paths = cache_paths(self.path, "meshes",
+                            f"obj_{int(self.obj_id):06d}.decimated-{self.content_key}-{int(target_faces)}.npz")
         z = load_npz(paths, ("vertices", "faces", "normals"))
         if z is not None:
             return ObjectModel(self.obj_id, z["vertices"], z["faces"], z["normals"], None, info=dict(self.info),
