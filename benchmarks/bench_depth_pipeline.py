@@ -3,9 +3,12 @@
 Builds ``make_pipeline(METHOD, catalog)`` for the bundled LM-O RGB-D frame, estimates ``--runs`` times (the first
 is the cold one: model caches, viewpoint models, compiled loops), and prints per run the stage timings and per part
 the confidence and ADD(-S) / d. Run it with ``PYTHONPATH=<other checkout>/src`` to time another version in the same
-session.
+session. ``--seeds N``: the run-to-run spread -- the frame estimated with ``MaskFreeConfig.seed`` 0 .. N-1 (the
+PPF reference subset and the table plane's RANSAC start), per seed the confident right / wrong count, then their
+means and how many seeds meet the issue's bar (>= 7 of 8 confident and right, 0 confident wrong).
 
     .venv/bin/python benchmarks/bench_depth_pipeline.py [--runs 3] [--method rgbd-registration+refine]
+    .venv/bin/python benchmarks/bench_depth_pipeline.py --seeds 8 --runs 2
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--method", default="rgbd-registration+refine")
+    ap.add_argument("--seeds", type=int, default=0, help="the spread over MaskFreeConfig.seed 0 .. N-1")
     a = ap.parse_args()
     import partpose
 
@@ -42,8 +46,10 @@ def main() -> int:
     cat = Catalog.from_dir(MINI / "models")
     obs = Observation(ds.rgb(2, 3), ds.camera(2, 3), ds.depth(2, 3))
     gt = {g.obj_id: g.cam_from_obj for g in ds.gt(2, 3)}
-    pipe = make_pipeline(a.method, cat)
     print(f"{a.method} from {Path(partpose.__file__).parent}; load {os.getloadavg()[0]:.1f}")
+    if a.seeds:
+        return spread(a, cat, obs, gt)
+    pipe = make_pipeline(a.method, cat)
     for k in range(a.runs):
         t0 = time.perf_counter()
         est = pipe.estimate(obs, cat)
@@ -57,6 +63,44 @@ def main() -> int:
                                                 np.asarray(m.vertices[:: max(1, len(m.vertices) // 3000)], np.float64))
             rows.append(f"{oid}:{score:.2f}/{err / m.diameter:.3f}d{'*' if score >= pipe.min_score else ''}")
         print("   obj:confidence/ADD(-S) (* confident):", " ".join(rows))
+    return 0
+
+
+def counts(pipe, est, cat, gt) -> tuple[int, int, list[str]]:
+    """(confident right, confident wrong, per-part 'obj:confidence/ADD(-S)/d') of ``est``; right: < 0.1 d."""
+    right = wrong = 0
+    rows = []
+    for oid, pose, score, _ in est:
+        m = cat[oid]
+        err = (adi if m.symmetric else add)(pose.R, pose.t, gt[oid].R, gt[oid].t,
+                                            np.asarray(m.vertices[:: max(1, len(m.vertices) // 3000)], np.float64))
+        ok, confident = err < 0.1 * m.diameter, score >= pipe.min_score
+        right += confident and ok
+        wrong += confident and not ok
+        rows.append(f"{oid}:{score:.2f}/{err / m.diameter:.2f}d")
+    return right, wrong, rows
+
+
+def spread(a, cat, obs, gt) -> int:
+    from dataclasses import replace
+
+    from partpose.estimators.coarse.registration import MaskFreeConfig, RegistrationConfig
+
+    got = []
+    for seed in range(a.seeds):
+        reg = RegistrationConfig(maskfree=replace(MaskFreeConfig(), seed=seed))
+        pipe = make_pipeline(a.method, cat, registration=reg)
+        for _ in range(max(a.runs, 1)):  # the last run is timed warm
+            t0 = time.perf_counter()
+            est = pipe.estimate(obs, cat)
+            wall = time.perf_counter() - t0
+        right, wrong, rows = counts(pipe, est, cat, gt)
+        got.append((right, wrong))
+        print(f"seed {seed}: {wall:.2f} s, confident right {right}, wrong {wrong} | {' '.join(rows)} "
+              f"load {os.getloadavg()[0]:.1f}", flush=True)
+    r, w = np.array(got).T
+    print(f"{len(got)} seeds: confident right {r.mean():.2f} (min {r.min()}), confident wrong {w.mean():.2f} "
+          f"(max {w.max()}); >= 7 right and 0 wrong in {int(((r >= 7) & (w == 0)).sum())} of {len(got)}")
     return 0
 
 

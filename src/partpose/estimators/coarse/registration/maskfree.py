@@ -1,7 +1,7 @@
 """Mask-free registration: no instance masks, one instance of each object searched in the scene.
 
-The dominant plane (the table, seeded RANSAC) is removed and the search region is the points above it and over its
-footprint. Per object: point-pair-feature voting (``ppf.PpfModel``, Drost et al., "Model Globally, Match Locally:
+The dominant plane (the table: a RANSAC start refined by annealed Tukey IRLS, ``scene.dominant_plane``) is removed
+and the search region is the points above it and over its footprint. Per object: point-pair-feature voting (``ppf.PpfModel``, Drost et al., "Model Globally, Match Locally:
 Efficient and Robust 3D Object Recognition") -> symmetry-aware pose clustering -> the heaviest clusters plus the
 best pre-scored ones refined by occlusion-aware point-to-plane ICP -> a discriminative score: depth and normal
 agreement x (1 - outline continuation) x colour agreement (with RGB) x table-support plausibility. All mm, camera
@@ -58,7 +58,7 @@ class MaskFreeConfig:
     ppf: PpfConfig = PpfConfig(dist_step_frac_d=0.07, model_voxel_frac_d=0.07)  # point-pair-feature voting
     scene_normal_radius_mm: float = 10.0  # scene normals for PPF from this neighbourhood
     refs: int = 1500  # scene reference points (random subset) voted with per object
-    seed: int = 0  # seed of that random subset (with the obj_id)
+    seed: int = 0  # seed of that random subset (with the obj_id) and of the table plane's RANSAC start
     clusters: int = 16  # heaviest pose clusters refined by ICP and scored ...
     prescore: int = 64  # ... plus, among this many heaviest, the ``prescore_top`` best by the (pre-ICP)
     prescore_top: int = 8  # score that are not already among them (thin / occluded parts get few votes)
@@ -210,7 +210,7 @@ class MaskFreePipeline(Pipeline):
         depth = observation.require_depth("mask-free registration")
         pcd = depth_to_cloud(depth, observation.camera, None, self.cloud, normals=False).voxel_down_sample(2.0)
         pts = np.asarray(pcd.points)
-        plane, inl = dominant_plane(pts, c.plane_distance_mm)
+        plane, inl = dominant_plane(pts, c.plane_distance_mm, seed=c.seed)
         found = None
         if len(inl) >= c.plane_min_fraction * len(pts):
             n, d = plane

@@ -249,6 +249,7 @@ def compile_kernels() -> None:
     """Run every compiled loop of the mask-free path once on tiny inputs, so that numba compiles them into its
     on-disk cache now (``scripts/setup.sh``) rather than in a user's first estimate (~10 s)."""
     from partpose.estimators.coarse.registration.ppf import PpfConfig, PpfModel, cluster_poses
+    from partpose.estimators.coarse.registration.scene_kernels import tukey_plane_moments
 
     rng = np.random.default_rng(0)
     P = rng.normal(size=(40, 3)) * 20.0
@@ -264,3 +265,4 @@ def compile_kernels() -> None:
               np.stack([t, t]), 100.0, np.array([5.0]), np.array([2]), 1.0, np.array([[2], [2]]), np.array([[1], [1]]))
     point_score(P, N, R, t, depth, X, 10.0, 10.0, 4.0, 4.0, 5.0, 0.5)
     visible(P, N, R, t, depth, 10.0, 10.0, 4.0, 4.0, 2.0, 5.0, 5.0)
+    tukey_plane_moments(P, np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.0, 10.0)

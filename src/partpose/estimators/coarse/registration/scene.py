@@ -82,19 +82,50 @@ class Scene:
         return self._voxels[key]
 
 
-def dominant_plane(pts: np.ndarray, dist_mm: float) -> tuple[tuple[np.ndarray, float], np.ndarray]:
-    """The dominant plane of ``pts`` (N, 3) mm: Open3D's seeded RANSAC over every point, at most 500 iterations,
-    stopping once a better plane is 99.99 % unlikely given the best inlier ratio so far (the standard RANSAC rule;
-    on the LM-O frame the same plane as all 500, in half the time). Returns ((n, d) with n . p + d = 0, the inlier
-    indices). Kept on the whole cloud: planes from a sample (numpy RANSAC, 0.07-0.7 s) moved the search region by a
-    few mm and lost or mis-posed the LM-O glue (a thin part whose base the 8 mm plane margin cuts), measured over
-    3 seeds."""
-    import open3d as o3d
+def dominant_plane(pts: np.ndarray, dist_mm: float, tukey_mm=(18.0, 12.0, 9.0, 6.0), sample: int = 4000,
+                   trials: int = 300, seed: int = 0) -> tuple[tuple[np.ndarray, float], np.ndarray]:
+    """The dominant plane of ``pts`` (N, 3) mm, well defined: a RANSAC start (``trials`` random point triples of a
+    ``sample``-point subset, the one with most points within ``dist_mm``) refined on every point by
+    iteratively reweighted least squares with a Tukey biweight whose width anneals through ``tukey_mm`` (an
+    M-estimator: its fixed point is a property of the cloud, not of the start). Returns ((n, d) with
+    n . p + d = 0, the indices of the points within ``dist_mm`` of it).
 
-    from partpose.estimators.coarse.registration.points import cloud
+    Why not RANSAC alone (Open3D's ``segment_plane``, the plane before): on the LM-O frame its plane moved by up to
+    1.2 deg and 5 mm from one seed to the next (the table is not flat to the 8 mm band, a sensor's depth bias),
+    and the search region with it: over 8 seeds the frame gave 4-7 parts right and 0-1 confident wrong. From every
+    one of those starts the annealed refinement reaches the same plane (to 0.02 deg, 0.02 mm), in ~0.1 s instead
+    of ~0.45 s. The last width sets which plane: 6 mm locks onto the table's densest part; ending at 18 mm (a
+    least-squares fit of the whole band, 0.5 deg away) made the glue confidently wrong on 4 of 8 seeds."""
+    from partpose.estimators.coarse.registration.scene_kernels import tukey_plane_moments
 
+    pts = np.ascontiguousarray(pts, np.float64)
     if len(pts) < 3:
         return (np.array([0.0, 0.0, 1.0]), 0.0), np.zeros(0, np.int64)
-    o3d.utility.random.seed(0)  # deterministic plane
-    plane, inl = cloud(pts).segment_plane(dist_mm, 3, 500, probability=0.9999)
-    return (np.asarray(plane[:3], np.float64), float(plane[3])), np.asarray(inl, np.int64)
+    rng = np.random.default_rng(seed)
+    sub = pts[rng.choice(len(pts), min(sample, len(pts)), replace=False)]
+    tri = sub[rng.integers(0, len(sub), (trials, 3))]
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(nrm, axis=1)
+    ok = norm > 1e-9
+    if not ok.any():
+        return (np.array([0.0, 0.0, 1.0]), 0.0), np.zeros(0, np.int64)
+    nrm = nrm[ok] / norm[ok, None]
+    dd = -np.einsum("ij,ij->i", nrm, tri[ok, 0])
+    counts = (np.abs(nrm @ sub.T + dd[:, None]) < dist_mm).sum(axis=1)
+    k = int(np.argmax(counts))
+    n, d = nrm[k], float(dd[k])
+    origin = pts.mean(axis=0)
+    for c_mm in tukey_mm:
+        for _ in range(10):
+            sw, s, S = tukey_plane_moments(pts, origin, n, d, float(c_mm))
+            if sw < 3:
+                break
+            mean = s / sw
+            w, v = np.linalg.eigh(S / sw - np.outer(mean, mean))
+            n2 = v[:, 0] * (1.0 if v[:, 0] @ n >= 0 else -1.0)
+            d2 = float(-n2 @ (mean + origin))
+            moved = abs(d2 - d) + float(np.linalg.norm(n2 - n)) * 1000.0
+            n, d = n2, d2
+            if moved < 0.005:  # mm at 1 m
+                break
+    return (n, d), np.flatnonzero(np.abs(pts @ n + d) < dist_mm)
