@@ -282,10 +282,11 @@ class PoseVerifier:
         d[ok] = observation.depth[p[ok, 1], p[ok, 0]]
         return (d > 0) & (d < X[:, 2] - tau_mm)
 
-    def _probability(self, terms: dict, names: tuple[str, ...]) -> float:
-        model = self.calibration["models"].get("+".join(names))
+    def _probability(self, terms: dict, names: tuple[str, ...], models: dict | None = None) -> float:
+        models = self.calibration["models"] if models is None else models
+        model = models.get("+".join(names))
         if model is None:  # e.g. a CAD model without colours: the largest calibrated subset of the terms present
-            fits = [m for m in self.calibration["models"].values() if set(m["terms"]) <= set(names)]
+            fits = [m for m in models.values() if set(m["terms"]) <= set(names)]
             if not fits:
                 from partpose.errors import InputError
 
@@ -309,13 +310,20 @@ class PoseVerifier:
         """The calibrated confidence: the logistic model fitted for the terms present, its kind's threshold (the
         precision target on renders) mapped to the common threshold; with RGB and depth, the smaller of that and
         the image-only confidence: a pose must also look right in the image by the image-only standard (depth
-        alone cannot tell the part from another surface where it would fit: measured on the real LM-O frame)."""
+        alone cannot tell the part from another surface where it would fit: measured on the real LM-O frame). The
+        image check is the calibration's ``rgbd_image_models`` when it has them (fitted on the RGB-D pipeline's own
+        hypotheses in cluttered scenes, ``benchmarks/calibrate_rgbd_check.py``), else the RGB-only model at the
+        ``rgb_in_rgbd`` threshold."""
         names = term_names(terms)
         kind = observation_kind(terms)
         p = self._mapped(self._probability(terms, names), kind)
         rgb = tuple(k for k in names if k not in DEPTH_TERMS)
         if kind == "rgbd":  # the image check at its own (looser) threshold: depth already vouches for the geometry
-            p = min(p, self._mapped(self._probability(terms, rgb), "rgb_in_rgbd"))
+            image = self.calibration.get("rgbd_image_models")
+            if image:
+                p = min(p, self._mapped(self._probability(terms, rgb, image), "rgbd_image"))
+            else:
+                p = min(p, self._mapped(self._probability(terms, rgb), "rgb_in_rgbd"))
         return p
 
     def _rivalled(self, model, pose, conf: float, extras: dict, group: list, flips: list = ()) -> tuple[float, dict]:
