@@ -171,13 +171,18 @@ def main(argv=None) -> int:
               f"acc@0.5={models['+'.join(names)]['accuracy_at_0.5']:.3f}")
     # per observation kind, the lowest confidence at which --precision of the accepted calibration poses are right;
     # PoseVerifier maps each kind's threshold to the common threshold 0.5
-    scorer = PoseVerifier(VerifyConfig(), calibration={"models": models, "threshold": 0.5})
+    # the RGB-D image check (calibrate_rgbd_check.py) is fitted on other samples: kept as it is, and used when the
+    # rgbd threshold below is chosen, so the file stays one consistent calibration
+    prev = json.loads(a.out.read_text()) if a.out.is_file() else {}
+    kept = {k: v for k, v in prev.items() if k.startswith("rgbd_image")}
+    kept_thr = {k: v for k, v in prev.get("kind_thresholds", {}).items() if k == "rgbd_image"}
+    scorer = PoseVerifier(VerifyConfig(), calibration={"models": models, "threshold": 0.5, **kept})
     kinds = np.array([observation_kind(r[0]) for r in rows])
     kind_thr = {}
     # rgb first (strict, for RGB-only poses), then the same model at the RGB-D precision target (the image check
     # inside an RGB-D confidence), then rgbd and depth
     for kind in ["rgb", "rgb_in_rgbd"] + sorted(set(kinds) - {"rgb"}):
-        scorer.calibration["kind_thresholds"] = {**kind_thr, kind: 0.5}
+        scorer.calibration["kind_thresholds"] = {**kept_thr, **kind_thr, kind: 0.5}
         src = "rgb" if kind == "rgb_in_rgbd" else kind
         if kind == "rgb_in_rgbd":  # the raw image-only probability (its threshold is applied before mapping)
             p = np.array([scorer._probability(r[0], term_names(r[0])) if k == src else 0.0 for r, k in zip(rows, kinds)])
@@ -195,7 +200,10 @@ def main(argv=None) -> int:
         print(f"  {kind}: threshold {kind_thr[kind]:.2f}, precision {y[acc].mean() if acc.any() else float('nan'):.3f}, "
               f"recall {acc[sel & (y > 0.5)].mean():.3f} (n={int(sel.sum())}, calibration set)")
     thr = 0.5
-    write_json_atomic(a.out, {"models": models, "threshold": thr, "kind_thresholds": kind_thr,
+    if kept:
+        print("kept the RGB-D image check (rgbd_image_models) from the old file; rerun calibrate_rgbd_check.py "
+              "if the verifier's terms changed")
+    write_json_atomic(a.out, {"models": models, "threshold": thr, "kind_thresholds": {**kind_thr, **kept_thr}, **kept,
                               "precision_target": {"rgb": a.precision_rgb, "rgbd": a.precision, "depth": a.precision},
                               "command": "OMP_NUM_THREADS=1 .venv/bin/python benchmarks/calibrate_verifier.py "
                                          + " ".join(argv if argv is not None else sys.argv[1:]),
