@@ -201,3 +201,63 @@ def test_a_catalog_subset_restricts_the_search_and_keeps_the_caches(part_est):
     res3 = two.estimate(obs, catalog=other)
     assert res3.obj_ids == [3] and two.catalog is other and two.models is not store
     assert add_error(res3.poses[0], sc.poses[0], part.vertices) < 0.1 * part.diameter
+
+
+def _vote_and_numpy_peaks(pm: PpfModel, S, N, refs):
+    """(compiled ``vote`` output, per reference the numpy accumulator (model ref x alpha bin) of the same pairs)."""
+    from partpose.estimators.coarse.registration.ppf import _align_to_x, _alpha, _features, _grid
+    from partpose.estimators.coarse.registration.ppf_kernels import vote
+
+    c = pm.config
+    radius = c.max_dist_frac_d * pm.diameter
+    cell_of, order, cell_start, dims, lo, cell = _grid(S, radius)
+    Rs, ts = _align_to_x(S[refs], N[refs])
+    got = vote(S, N, refs, Rs, ts, cell_of, order, cell_start, dims, lo, cell, radius, pm.d_step, c.angle_bins,
+               pm.table_start, *pm.vote_arrays(), len(pm.points), c.alpha_bins, 3)
+    n_keys, accs = len(pm.table_start) - 1, []
+    for k, s in enumerate(refs):
+        j = np.flatnonzero(np.sum((S - S[s]) ** 2, axis=1) <= radius**2)
+        j = j[j != s]
+        key, _ = _features(np.repeat(S[s][None], len(j), 0), np.repeat(N[s][None], len(j), 0), S[j], N[j],
+                           pm.d_step, c.angle_bins)
+        a_s = _alpha(np.repeat(Rs[k][None], len(j), 0), np.repeat(ts[k][None], len(j), 0), S[j])
+        cells = [np.zeros(0, np.int64)]
+        for kk, aa in zip(key, a_s):
+            if kk >= n_keys:
+                continue
+            b = np.arange(pm.table_start[kk], pm.table_start[kk + 1])
+            a = pm.alpha[b] - aa
+            a = np.where(a < 0, a + 2 * np.pi, a)
+            ab = (a / (2 * np.pi) * c.alpha_bins).astype(np.int64)
+            ab = np.where(ab >= c.alpha_bins, ab - c.alpha_bins, ab)
+            cells.append(pm.ref[b].astype(np.int64) * c.alpha_bins + ab)
+        accs.append(np.bincount(np.concatenate(cells), minlength=len(pm.points) * c.alpha_bins))
+    return got, accs
+
+
+def test_compiled_vote_peaks_equal_a_numpy_accumulator(part_est):
+    """The compiled voting loop's per-reference peak (model ref, alpha bin, votes) equals the argmax of the full
+    accumulator built with numpy from the same quantised features (Drost et al.), ties to the first bin: on a
+    noisy transformed model and on three-point scenes (a handful of votes each, so tied peaks)."""
+    part, est = part_est
+    ps = est.models.get(1).point_set
+    pm = PpfModel(ps.points, ps.normals, part.diameter, PpfConfig(dist_step_frac_d=0.07))
+    rng = np.random.default_rng(3)
+    gt = Pose(random_rotation(rng), np.array([5.0, 8.0, 500.0]))
+    S = gt.apply(ps.points) + rng.normal(0, 0.3, ps.points.shape)
+    N = ps.normals @ gt.R.T
+    scenes = [(S, N, np.sort(rng.choice(len(S), 40, replace=False)))]
+    for _ in range(10):
+        pick = rng.choice(len(S), 3, replace=False)
+        scenes.append((S[pick], N[pick], np.arange(3)))
+    checked = ties = 0
+    for S_, N_, refs in scenes:
+        (m_idx, a_bin, votes), accs = _vote_and_numpy_peaks(pm, np.ascontiguousarray(S_), np.ascontiguousarray(N_),
+                                                            refs.astype(np.int64))
+        for k, acc in enumerate(accs):
+            assert votes[k] == acc.max()
+            if acc.max() > 0:
+                assert (m_idx[k], a_bin[k]) == divmod(int(np.argmax(acc)), pm.config.alpha_bins)
+                ties += int((acc == acc.max()).sum() > 1)
+            checked += 1
+    assert checked == 40 + 30 and ties >= 5

@@ -102,6 +102,14 @@ class PpfModel:
         n_keys = int(self.keys[-1]) + 1 if len(self.keys) else 1
         self.table_start = np.searchsorted(self.keys, np.arange(n_keys + 1)).astype(np.int64)
 
+    def vote_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The table as the voting loop reads it (``ppf_kernels.vote``), made once: per pair its reference's first
+        accumulator cell (``ref`` x ``alpha_bins``, int64) and its angle in alpha bins (float64)."""
+        if getattr(self, "_vote", None) is None:
+            ab = self.config.alpha_bins
+            self._vote = (self.ref.astype(np.int64) * ab, np.asarray(self.alpha, np.float64) * (ab / (2 * np.pi)))
+        return self._vote
+
     def arrays(self) -> dict[str, np.ndarray]:
         """The table as named arrays (``ARRAYS``)."""
         return {k: getattr(self, k) for k in self.ARRAYS}
@@ -144,9 +152,10 @@ class PpfModel:
         radius = c.max_dist_frac_d * self.diameter
         cell_of, order, cell_start, dims, lo, cell = _grid(S, radius)
         Rs, ts = _align_to_x(S[refs], N[refs])
+        m_cell, m_alpha = self.vote_arrays()
         m_idx, a_bin, votes = vote(S, N, refs.astype(np.int64), Rs, ts, cell_of, order, cell_start, dims, lo, cell,
-                                   radius, self.d_step, c.angle_bins, self.table_start, self.ref.astype(np.int64),
-                                   self.alpha, len(self.points), c.alpha_bins, min(len(refs), 8))
+                                   radius, self.d_step, c.angle_bins, self.table_start, m_cell, m_alpha,
+                                   len(self.points), c.alpha_bins, min(len(refs), 8))
         ok = np.flatnonzero(votes >= 3)
         if len(ok) == 0:
             return empty

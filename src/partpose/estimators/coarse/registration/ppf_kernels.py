@@ -37,7 +37,9 @@ def vote(S, N, refs, Rs, ts, cell_of, order, cell_start, dims, lo, cell_mm, radi
     each reference to the origin with its normal along +x; the scene points bucketed in a dense grid (``cell_of``
     (P,) linear cell, ``order`` points sorted by cell, ``cell_start`` (C + 1,), ``dims`` (3,), ``lo`` (3,) mm,
     ``cell_mm`` >= ``radius_mm``); the model table: pairs with feature key ``k`` at ``table_start[k] ..
-    table_start[k + 1]`` with their reference ``m_ref`` and angle ``m_alpha``. Returns (K,) int64 model ref,
+    table_start[k + 1]`` with their reference's first accumulator cell ``m_ref`` (model ref x ``alpha_bins``) and
+    their angle ``m_alpha`` in alpha bins (radians x ``alpha_bins`` / 2 pi; ``PpfModel.vote_arrays``: a multiply
+    per table entry saved in the innermost loop). Returns (K,) int64 model ref,
     (K,) int64 alpha bin, (K,) int64 votes. The references are split into ``n_chunks`` chunks voted in parallel
     threads, each with its own accumulator (the result does not depend on the split)."""
     K = refs.shape[0]
@@ -58,7 +60,7 @@ def _vote_range(S, N, refs, Rs, ts, order, cell_start, dims, lo, cell_mm, radius
     """``vote`` for the references ``k0 .. k1``, written into ``best_*``."""
     acc = np.zeros(n_model * alpha_bins, np.int32)
     n_keys = table_start.shape[0] - 1
-    two_pi = 2.0 * np.pi
+    to_bins = alpha_bins / (2.0 * np.pi)
     r2 = radius_mm * radius_mm
     for k in range(k0, k1):
         s = refs[k]
@@ -68,6 +70,7 @@ def _vote_range(S, N, refs, Rs, ts, order, cell_start, dims, lo, cell_mm, radius
         cy = int((py - lo[1]) / cell_mm)
         cz = int((pz - lo[2]) / cell_mm)
         vmax = 0
+        imax = 0
         for ix in range(max(cx - 1, 0), min(cx + 2, dims[0])):
             for iy in range(max(cy - 1, 0), min(cy + 2, dims[1])):
                 for iz in range(max(cz - 1, 0), min(cz + 2, dims[2])):
@@ -96,25 +99,28 @@ def _vote_range(S, N, refs, Rs, ts, order, cell_start, dims, lo, cell_mm, radius
                         # the partner in the reference's aligned frame: angle about +x
                         u1 = Rs[k, 1, 0] * S[j, 0] + Rs[k, 1, 1] * S[j, 1] + Rs[k, 1, 2] * S[j, 2] + ts[k, 1]
                         u2 = Rs[k, 2, 0] * S[j, 0] + Rs[k, 2, 1] * S[j, 1] + Rs[k, 2, 2] * S[j, 2] + ts[k, 2]
-                        a_s = np.arctan2(-u2, u1)
+                        a_s = np.arctan2(-u2, u1) * to_bins
                         for b in range(b0, b1):
-                            # (m_alpha - a_s) mod 2 pi: both angles lie in [-pi, pi], so one wrap (no fmod)
+                            # (m_alpha - a_s) mod 2 pi, in bins: both angles lie in [-pi, pi], so one wrap (no fmod)
                             a = m_alpha[b] - a_s
                             if a < 0.0:
-                                a += two_pi
-                            ab = int(a / two_pi * alpha_bins)
+                                a += alpha_bins
+                            ab = int(a)
                             if ab >= alpha_bins:
                                 ab -= alpha_bins
-                            i = m_ref[b] * alpha_bins + ab
+                            i = m_ref[b] + ab
                             acc[i] += 1
+                            # the peak tracked as it grows: the lowest index among the bins at the running
+                            # maximum, so the first maximum in (model ref, alpha bin) order, as argmax took it,
+                            # without a scan of the whole accumulator per reference
                             if acc[i] > vmax:
                                 vmax = acc[i]
+                                imax = i
+                            elif acc[i] == vmax and i < imax:
+                                imax = i
         if vmax > 0:
-            for i in range(acc.shape[0]):  # the first maximum, as argmax
-                if acc[i] == vmax:
-                    best_m[k] = i // alpha_bins
-                    best_a[k] = i % alpha_bins
-                    break
+            best_m[k] = imax // alpha_bins
+            best_a[k] = imax % alpha_bins
             acc[:] = 0
         best_v[k] = vmax
 
