@@ -74,7 +74,9 @@ class MaskFreeConfig:
     # (``projective.py``); only the ``rescore`` best refined hypotheses of each search get the rendered score.
     # False: Open3D ICP with a ray-cast visibility render per round, and every hypothesis rendered and scored
     rescore: int = 10
-    polish: int = 3  # ... the best this many of them refined again by Open3D's ICP before the rendered score
+    polish: int = 0  # ... the best this many of them refined again by Open3D's ICP before the rendered score (3
+    # until session 11: 0.35 s per real frame, 0.6 s per synthetic one; the same synthetic recall, on the real
+    # frame the egg box found on one more of 8 seeds -- docs/registration.md "Robot time, session 11")
     icp_rounds: int = 1  # projective ICP: rounds, the seen points found again at the start of each (2 measured the
     # same on the LM-O frame, 3 seeds, and 12 synthetic scenes, at 1.3x the time)
     icp_points: int = 400  # projective ICP: at most this many of the seen model points (evenly thinned)
