@@ -409,10 +409,12 @@ class MaskFreePipeline(Pipeline):
         from scipy.spatial import cKDTree
 
         c = self.config
+        if not poses:  # (before the voxelisation: polish 0 asks for none)
+            return []
         md = self.models.get(obj_id)
         m, vox = md.model, md.voxel_mm
         scene_icp = scene.voxelised(vox)
-        if not poses or len(scene_icp.points) < 10:
+        if len(scene_icp.points) < 10:
             return list(poses) if keep else []
         tree = cKDTree(scene_icp.points)
         occ = observation.depth if c.icp_occlusion else None

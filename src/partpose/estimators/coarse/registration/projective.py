@@ -77,10 +77,7 @@ def icp(P, Nm, R0, t0, X, Nx, fx, fy, cx, cy, centre_mm, radius_mm, dists_mm, it
                         uu = u + du
                         if uu < 0 or uu >= W or X[vv, uu, 2] <= 0:
                             continue
-                        ez = X[vv, uu, 2] - qz
-                        if ez * ez >= best:  # farther in depth alone than the best so far: not nearer
-                            continue
-                        ex, ey = X[vv, uu, 0] - qx, X[vv, uu, 1] - qy
+                        ex, ey, ez = X[vv, uu, 0] - qx, X[vv, uu, 1] - qy, X[vv, uu, 2] - qz
                         e2 = ex * ex + ey * ey + ez * ez
                         if e2 < best:
                             best = e2
