@@ -124,13 +124,17 @@ class SparseViewpointModel:
 
     @classmethod
     def load(cls, path) -> SparseViewpointModel:
-        with np.load(path) as z:
-            if int(z["version"]) != FORMAT_VERSION:
-                raise ValueError(f"{path}: viewpoint model format {int(z['version'])}, expected {FORMAT_VERSION}")
-            inner = [z[k] if k in z.files else None for k in ("interior_pts", "interior_normals", "interior_count")]
-            return cls(int(z["obj_id"]), float(z["diameter_mm"]), z["centre"], z["view_dirs"], z["contour_pts"],
-                       z["contour_normals"], z["fg_dist_mm"], z["bg_dist_mm"], z["surface_pts"], z["surface_normals"],
-                       float(z["build_s"]), *inner)
+        """The model saved at ``path``, its per-view arrays memory-mapped (``data.cache.map_npz``: a refinement
+        reads the few views near its poses, not all 22 MB)."""
+        from partpose.data.cache import map_npz
+
+        z = map_npz(Path(path))
+        if int(z["version"]) != FORMAT_VERSION:
+            raise ValueError(f"{path}: viewpoint model format {int(z['version'])}, expected {FORMAT_VERSION}")
+        inner = [z.get(k) for k in ("interior_pts", "interior_normals", "interior_count")]
+        return cls(int(z["obj_id"]), float(z["diameter_mm"]), z["centre"], z["view_dirs"], z["contour_pts"],
+                   z["contour_normals"], z["fg_dist_mm"], z["bg_dist_mm"], z["surface_pts"], z["surface_normals"],
+                   float(z["build_s"]), *inner)
 
 
 def _resample_closed(poly: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
