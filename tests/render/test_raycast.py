@@ -70,3 +70,22 @@ def test_in_image_fraction_and_decimation():
     # symmetric surface exactly, so half of the area-weighted samples are outside (2000 samples: +- 0.011)
     border = Pose(np.eye(3), np.array([(-0.5 - CAM.cx) / CAM.fx * 600.0, 0.0, 600.0]))
     assert r.in_image_fraction(1, border, CAM) == pytest.approx(0.5, abs=0.04)
+
+
+def test_repeated_renders_are_handed_out_again_read_only():
+    r = RaycastRenderer()
+    r.add_model(cube(), 1)
+    a = Pose(np.eye(3), np.array([10.0, -5.0, 600.0]))
+    d1, roi1 = r.render_depth_roi(1, a, CAM, stride=2)
+    d2, roi2 = r.render_depth_roi(1, Pose(a.R.copy(), a.t.copy()), CAM, stride=2)  # equal arguments: the same render
+    assert d2 is d1 and roi2 == roi1 and not d1.flags.writeable
+    with pytest.raises(ValueError):
+        d1[0, 0] = 1.0
+    moved, _ = r.render_depth_roi(1, Pose(a.R, a.t + [0.0, 0.0, 50.0]), CAM, stride=2)  # 50 mm farther
+    assert moved is not d1 and moved.max() == pytest.approx(d1.max() + 50.0, abs=1e-2)
+    for k in range(RaycastRenderer.MEMO + 1):  # the memo stays bounded and keeps the latest
+        r.render_depth_roi(1, Pose(a.R, a.t + [float(k), 0.0, 0.0]), CAM)
+    assert len(r._last) == RaycastRenderer.MEMO
+    fresh = RaycastRenderer()
+    fresh.add_model(cube(), 1)
+    assert np.array_equal(fresh.render_depth_roi(1, a, CAM, stride=2)[0], d1)

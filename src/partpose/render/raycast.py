@@ -25,12 +25,15 @@ class RaycastRenderer:
     """Depth of one or several CAD models (``partpose.data.catalog.ObjectModel``, mm, object frame) seen by an
     ideal pinhole camera."""
 
+    MEMO = 4  # renders kept by ``render_depth_roi``
+
     def __init__(self, max_faces: int | None = None):
         self.max_faces = max_faces  # decimate meshes above this (fast scoring); None = exact meshes
         self._meshes: dict = {}
         self._models: dict = {}
         self._scenes: dict = {}
         self._samples: dict = {}
+        self._last: dict = {}  # the latest few ``render_depth_roi`` results by their exact arguments
 
     def add_model(self, model, key=None) -> None:
         """Register ``model`` under ``key`` (default ``model.obj_id``); a key already present is kept."""
@@ -85,7 +88,22 @@ class RaycastRenderer:
     def render_depth_roi(self, key, pose: Pose, camera: Camera, roi=None, stride: int = 1):
         """Depth (h, w) float32 of one model inside ``roi`` = (u0, v0, w, h) (default: its projected box),
         every ``stride``-th pixel (shape ``ceil(h / stride), ceil(w / stride)``).
-        Returns (depth, roi); depth is None when the model is off-image."""
+        Returns (depth, roi); depth is None when the model is off-image. The depth is read-only: the latest
+        ``MEMO`` renders are kept and handed out again for the same arguments (the mask-free score and its colour
+        agreement render each hypothesis once between them, not twice)."""
+        memo = (key, pose.R.tobytes(), pose.t.tobytes(), camera.K.tobytes(), camera.width, camera.height,
+                None if roi is None else tuple(roi), stride)
+        if memo in self._last:
+            return self._last[memo]
+        out = self._render_depth_roi(key, pose, camera, roi, stride)
+        if out[0] is not None:
+            out[0].flags.writeable = False
+        if len(self._last) >= self.MEMO:
+            self._last.pop(next(iter(self._last)))
+        self._last[memo] = out
+        return out
+
+    def _render_depth_roi(self, key, pose: Pose, camera: Camera, roi, stride: int):
         import open3d as o3d
 
         roi = self.roi(key, pose, camera) if roi is None else roi
