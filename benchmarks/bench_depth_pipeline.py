@@ -8,7 +8,7 @@ PPF reference subset and the table plane's RANSAC start), per seed the confident
 means and how many seeds meet the issue's bar (>= 7 of 8 confident and right, 0 confident wrong).
 
     .venv/bin/python benchmarks/bench_depth_pipeline.py [--runs 3] [--method rgbd-registration+refine]
-    .venv/bin/python benchmarks/bench_depth_pipeline.py --seeds 8 --runs 2
+    .venv/bin/python benchmarks/bench_depth_pipeline.py --seeds 8 --runs 2 [--set polish=3 ...]
 """
 
 from __future__ import annotations
@@ -25,9 +25,12 @@ REPO = Path(__file__).resolve().parents[1]
 if not os.environ.get("PYTHONPATH"):
     sys.path.insert(0, str(REPO / "src"))
 
+from compare_methods import maskfree_config  # noqa: E402  (beside this script)
+
 from partpose.data.bop import BopDataset  # noqa: E402
 from partpose.data.catalog import Catalog  # noqa: E402
 from partpose.estimators.base import Observation  # noqa: E402
+from partpose.estimators.coarse.registration import RegistrationConfig  # noqa: E402
 from partpose.estimators.presets import make_pipeline  # noqa: E402
 from partpose.eval.pose_error import add, adi  # noqa: E402
 
@@ -39,6 +42,8 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--method", default="rgbd-registration+refine")
     ap.add_argument("--seeds", type=int, default=0, help="the spread over MaskFreeConfig.seed 0 .. N-1")
+    ap.add_argument("--set", dest="maskfree_set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a MaskFreeConfig field, e.g. polish=3 or refs=1000 (repeatable): a knob against the default")
     a = ap.parse_args()
     import partpose
 
@@ -49,7 +54,7 @@ def main() -> int:
     print(f"{a.method} from {Path(partpose.__file__).parent}; load {os.getloadavg()[0]:.1f}")
     if a.seeds:
         return spread(a, cat, obs, gt)
-    pipe = make_pipeline(a.method, cat)
+    pipe = make_pipeline(a.method, cat, registration=RegistrationConfig(maskfree=maskfree_config(0, a.maskfree_set)))
     for k in range(a.runs):
         t0 = time.perf_counter()
         est = pipe.estimate(obs, cat)
@@ -82,13 +87,9 @@ def counts(pipe, est, cat, gt) -> tuple[int, int, list[str]]:
 
 
 def spread(a, cat, obs, gt) -> int:
-    from dataclasses import replace
-
-    from partpose.estimators.coarse.registration import MaskFreeConfig, RegistrationConfig
-
     got = []
     for seed in range(a.seeds):
-        reg = RegistrationConfig(maskfree=replace(MaskFreeConfig(), seed=seed))
+        reg = RegistrationConfig(maskfree=maskfree_config(seed, a.maskfree_set))
         pipe = make_pipeline(a.method, cat, registration=reg)
         for _ in range(max(a.runs, 1)):  # the last run is timed warm
             t0 = time.perf_counter()
@@ -105,4 +106,9 @@ def spread(a, cat, obs, gt) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from partpose.errors import InputError
+
+    try:
+        sys.exit(main())
+    except InputError as e:  # a bad option: the message, not a traceback
+        sys.exit(f"error: {e}")

@@ -334,6 +334,8 @@ def main() -> int:
     ap.add_argument("--no-sweeps", action="store_true", help="compare: no time-vs-parts / points sweeps")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/partpose-bench"), help="compare: scenes go here")
     ap.add_argument("--plot", type=Path, default=None, help="compare: sweep plot PNG (+ .json beside it)")
+    ap.add_argument("--set", dest="maskfree_set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="compare: set a MaskFreeConfig field of partpose's pipeline, e.g. polish=3 (repeatable)")
     a = ap.parse_args()
     if a.scenes is None:
         a.scenes = 20 if a.what == "compare" else 12
@@ -350,7 +352,7 @@ def main() -> int:
 
         run_compare(CompareConfig(scenes=a.scenes, seeds=a.seeds, scene_seed=a.seed, real=not a.no_real,
                                   search=a.search, methods=tuple(a.methods.split(",")), o3d_iterations=a.o3d_iterations,
-                                  sweeps=not a.no_sweeps, cache=a.cache, plot=a.plot,
+                                  sweeps=not a.no_sweeps, cache=a.cache, plot=a.plot, maskfree=tuple(a.maskfree_set),
                                   out_json=a.json or a.cache / "compare.json"), LMO)
     elif a.what == "synth" and a.maskfree:
         bench_synth_maskfree(a.scenes, a.per_scene, a.seed)
@@ -364,4 +366,9 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from partpose.errors import InputError
+
+    try:
+        sys.exit(main())
+    except InputError as e:  # a bad option: the message, not a traceback
+        sys.exit(f"error: {e}")

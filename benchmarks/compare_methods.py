@@ -122,15 +122,41 @@ class _Recording:
         return res
 
 
-class Partpose:
-    """``make_pipeline("rgbd-registration+refine", catalog)`` with ``maskfree.seed``; registration poses from its
-    coarse stage."""
+def maskfree_config(seed: int = 0, overrides=()):
+    """``MaskFreeConfig`` with ``seed`` and ``overrides`` ("field=value" strings, values as Python literals, e.g.
+    ``polish=3``, ``refs=1000``) -- the benchmarks' ``--set`` option, to measure a knob against the default in
+    one session. Unknown fields, nested configs and unparsable values raise ``InputError``."""
+    import ast
+    import dataclasses
 
-    def __init__(self, catalog, seed: int, reg_min_score: float = 0.5):
-        from partpose.estimators.coarse.registration import MaskFreeConfig, RegistrationConfig
+    from partpose.errors import InputError
+    from partpose.estimators.coarse.registration import MaskFreeConfig
+
+    fields = {f.name: f for f in dataclasses.fields(MaskFreeConfig)}
+    kw = {"seed": seed}
+    for o in overrides:
+        name, eq, text = o.partition("=")
+        if not eq or name.strip() not in fields:
+            raise InputError(f"--set {o!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
+        if dataclasses.is_dataclass(getattr(MaskFreeConfig(), name.strip())):
+            raise InputError(f"--set {o!r}: {name.strip()} is a nested config; only plain fields can be set")
+        try:
+            kw[name.strip()] = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            raise InputError(f"--set {o!r}: {text!r} is not a Python literal (a number, True / False, or a "
+                             "quoted string)") from None
+    return replace(MaskFreeConfig(), **kw)
+
+
+class Partpose:
+    """``make_pipeline("rgbd-registration+refine", catalog)`` with ``maskfree.seed`` (and ``maskfree``
+    overrides, ``maskfree_config``); registration poses from its coarse stage."""
+
+    def __init__(self, catalog, seed: int, reg_min_score: float = 0.5, maskfree=()):
+        from partpose.estimators.coarse.registration import RegistrationConfig
         from partpose.estimators.presets import make_pipeline
 
-        cfg = RegistrationConfig(maskfree=replace(MaskFreeConfig(), seed=seed))
+        cfg = RegistrationConfig(maskfree=maskfree_config(seed, maskfree))
         self.pipe = make_pipeline("rgbd-registration+refine", catalog, registration=cfg)
         self.rec = _Recording(self.pipe.coarse)
         self.pipe.coarse = self.rec
@@ -469,6 +495,7 @@ class CompareConfig:
     cache: Path = Path("/tmp/partpose-bench")
     out_json: Path = Path("/tmp/partpose-bench/compare.json")
     plot: Path | None = None  # PNG of the sweeps (its numbers beside it, .json)
+    maskfree: tuple[str, ...] = ()  # "field=value" overrides of partpose's MaskFreeConfig (``maskfree_config``)
 
 
 def _log_row(r: dict) -> None:
@@ -511,7 +538,7 @@ def run_compare(cfg: CompareConfig, lmo: Path) -> dict:
     notes: dict = {}
     if "partpose" in cfg.methods:
         for s in range(cfg.seeds):
-            pp = Partpose(catalog, s)
+            pp = Partpose(catalog, s, maskfree=cfg.maskfree)
             for f in frames:
                 reg, pipe = pp.run(f)
                 add("partpose-registration", s, f, reg)
