@@ -58,12 +58,14 @@ def load_npz(paths: list[Path], keys: tuple[str, ...]) -> dict | None:
     return None
 
 
-def map_npz(path: Path) -> dict[str, np.ndarray]:
-    """Every array of the .npz ``path``: the stored (uncompressed, as ``save_npz`` writes) ones larger than 64 KiB
-    memory-mapped copy-on-write -- pages are read when touched and a write stays private, so they behave as loaded
-    arrays --, the rest read. A cold ``partpose predict`` read 8 viewpoint models (22 MB each, a few views used)
-    in 0.22 s with ``np.load``. Raises ``ValueError`` / ``zipfile.BadZipFile`` / ``OSError`` on a damaged file.
-    Unlike ``np.load`` the mapped members' CRCs are not checked (the files are written atomically)."""
+def map_npz(path: Path, map_bytes: int = 4 << 20) -> dict[str, np.ndarray]:
+    """Every array of the .npz ``path``: the stored (uncompressed, as ``save_npz`` writes) ones of at least
+    ``map_bytes`` memory-mapped copy-on-write -- pages are read when touched and a write stays private, so they
+    behave as loaded arrays --, the rest read. A cold ``partpose predict`` read 8 viewpoint models (22 MB each, a
+    few views used) in 0.22 s with ``np.load``. A file with a mapped member keeps one file descriptor open while its
+    arrays live (hence the size floor: one per viewpoint model, not one per cache file). Raises ``ValueError`` /
+    ``zipfile.BadZipFile`` / ``OSError`` on a damaged file. Unlike ``np.load`` the mapped members' CRCs are not
+    checked (the files are written atomically)."""
     import mmap
 
     out: dict[str, np.ndarray] = {}
@@ -71,7 +73,7 @@ def map_npz(path: Path) -> dict[str, np.ndarray]:
         buf = None
         for info in zf.infolist():
             name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
-            if info.compress_type != zipfile.ZIP_STORED or info.file_size < 65536:
+            if info.compress_type != zipfile.ZIP_STORED or info.file_size < map_bytes:
                 with zf.open(info) as m:
                     out[name] = np.lib.format.read_array(m, allow_pickle=False)
                 continue
