@@ -70,7 +70,6 @@ def _vote_range(S, N, refs, Rs, ts, order, cell_start, dims, lo, cell_mm, radius
         cy = int((py - lo[1]) / cell_mm)
         cz = int((pz - lo[2]) / cell_mm)
         vmax = 0
-        imax = 0
         for ix in range(max(cx - 1, 0), min(cx + 2, dims[0])):
             for iy in range(max(cy - 1, 0), min(cy + 2, dims[1])):
                 for iz in range(max(cz - 1, 0), min(cz + 2, dims[2])):
@@ -110,17 +109,14 @@ def _vote_range(S, N, refs, Rs, ts, order, cell_start, dims, lo, cell_mm, radius
                                 ab -= alpha_bins
                             i = m_ref[b] + ab
                             acc[i] += 1
-                            # the peak tracked as it grows: the lowest index among the bins at the running
-                            # maximum, so the first maximum in (model ref, alpha bin) order, as argmax took it,
-                            # without a scan of the whole accumulator per reference
                             if acc[i] > vmax:
                                 vmax = acc[i]
-                                imax = i
-                            elif acc[i] == vmax and i < imax:
-                                imax = i
         if vmax > 0:
-            best_m[k] = imax // alpha_bins
-            best_a[k] = imax % alpha_bins
+            for i in range(acc.shape[0]):  # the first maximum, as argmax
+                if acc[i] == vmax:
+                    best_m[k] = i // alpha_bins
+                    best_a[k] = i % alpha_bins
+                    break
             acc[:] = 0
         best_v[k] = vmax
 
