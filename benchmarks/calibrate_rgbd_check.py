@@ -121,15 +121,8 @@ def main(argv=None) -> int:
     if not models:
         raise InputError("too few right or wrong samples for any term set: more --scenes")
 
-    def prob(ms, terms):
-        m = ms.get("+".join(term_names(terms)))
-        if m is None:
-            fits = [q for q in ms.values() if set(q["terms"]) <= set(terms)]
-            m = max(fits, key=lambda q: len(q["terms"]))
-        x = np.array([terms[k] for k in m["terms"]])
-        return float(1.0 / (1.0 + np.exp(-(np.dot(m["w"], x) + m["b"]))))
-
-    p = np.array([prob(models, r[0]) for r in rows])
+    # the verifier's own lookup (the term set's model, else the largest calibrated subset), on the new models
+    p = np.array([before._probability(r[0], term_names(r[0]), models) for r in rows])
     thr = 0.99
     for t in np.linspace(0.05, 0.99, 95):
         acc = p >= t

@@ -236,7 +236,7 @@ def test_tilted_starts_are_out_of_plane_turns_about_the_centre():
 
 
 def test_pose_distance_is_the_symmetry_aware_max_surface_distance():
-    from partpose.estimators.verify.verifier import pose_distance_mm
+    from partpose.estimators.verify.rivals import pose_distance_mm
 
     cat = Catalog.from_dir(MODELS)
     pts = cat[OBJ].sample_surface(200, seed=0)[0].astype(np.float64)

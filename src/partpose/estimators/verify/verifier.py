@@ -53,7 +53,7 @@ import numpy as np
 from partpose.estimators.base import Observation, PoseEstimates, PoseHypothesis
 from partpose.estimators.common.contour import LineConfig, measure_lines, pixels_of, projected_contour
 from partpose.estimators.verify.explained import explain_away
-from partpose.estimators.verify.rivals import best_distinct, half_turn_rivals, pose_distance_mm, rivalled
+from partpose.estimators.verify.rivals import best_distinct, half_turn_rivals, rivalled
 from partpose.estimators.verify.shading import blurred_grey, shading_fit
 from partpose.render.viewpoints import ViewpointCache, ViewpointConfig
 
@@ -64,7 +64,6 @@ COLOUR_TERMS = ("colour",)
 DEPTH_TERMS = ("depth_fit", "depth_close", "depth_violation")
 SHADING_TERMS = ("shading",)
 TERM_ORDER = RGB_TERMS + SHADING_TERMS + COLOUR_TERMS + DEPTH_TERMS
-__all__ = ["PoseVerifier", "VerifyConfig", "pose_distance_mm"]  # pose_distance_mm: from rivals.py, kept here
 
 
 @dataclass(frozen=True)
@@ -395,7 +394,8 @@ class PoseVerifier:
             flips = []
             if self.config.flip_rivals and self.config.rival_frac_d is not None and conf >= self.threshold:
                 m = catalog[oid]
-                vm, col = self.views.get(m), self.view_colours(m, self.views.get(m))
+                vm = self.views.get(m)
+                col = self.view_colours(m, vm)
 
                 def score(q, vm=vm, col=col):
                     t, why = self.terms(observation, vm, q, grad, col, grey)

@@ -1,5 +1,5 @@
 """Compiled (numba) loops of the per-frame scene preparation (``scene.py``): the robust table-plane refinement's
-weighted moments and a voxel-grid average. ``cache=True``: compiled once per machine (``projective.compile_kernels``),
+weighted moments. ``cache=True``: compiled once per machine (``projective.compile_kernels``),
 then loaded."""
 
 from __future__ import annotations
