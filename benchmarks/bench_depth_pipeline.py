@@ -61,29 +61,29 @@ def main() -> int:
         wall = time.perf_counter() - t0
         stages = {s: round(v, 2) for s, v in est.timings.items() if "." not in s}
         print(f"run {k}: {wall:.2f} s {stages} load {os.getloadavg()[0]:.1f}")
-        rows = []
-        for oid, pose, score, _ in est:
-            m = cat[oid]
-            err = (adi if m.symmetric else add)(pose.R, pose.t, gt[oid].R, gt[oid].t,
-                                                np.asarray(m.vertices[:: max(1, len(m.vertices) // 3000)], np.float64))
-            rows.append(f"{oid}:{score:.2f}/{err / m.diameter:.3f}d{'*' if score >= pipe.min_score else ''}")
+        rows = [f"{oid}:{score:.2f}/{err:.3f}d{'*' if score >= pipe.min_score else ''}"
+                for oid, score, err in errors_frac_d(est, cat, gt)]
         print("   obj:confidence/ADD(-S) (* confident):", " ".join(rows))
     return 0
 
 
-def counts(pipe, est, cat, gt) -> tuple[int, int, list[str]]:
-    """(confident right, confident wrong, per-part 'obj:confidence/ADD(-S)/d') of ``est``; right: < 0.1 d."""
-    right = wrong = 0
-    rows = []
+def errors_frac_d(est, cat, gt) -> list[tuple[int, float, float]]:
+    """Per estimate of ``est``: (obj_id, confidence, ADD(-S) to the ground truth ``gt`` as a fraction of d)."""
+    out = []
     for oid, pose, score, _ in est:
         m = cat[oid]
         err = (adi if m.symmetric else add)(pose.R, pose.t, gt[oid].R, gt[oid].t,
                                             np.asarray(m.vertices[:: max(1, len(m.vertices) // 3000)], np.float64))
-        ok, confident = err < 0.1 * m.diameter, score >= pipe.min_score
-        right += confident and ok
-        wrong += confident and not ok
-        rows.append(f"{oid}:{score:.2f}/{err / m.diameter:.2f}d")
-    return right, wrong, rows
+        out.append((int(oid), float(score), err / m.diameter))
+    return out
+
+
+def counts(pipe, est, cat, gt) -> tuple[int, int, list[str]]:
+    """(confident right, confident wrong, per-part 'obj:confidence/ADD(-S)/d') of ``est``; right: < 0.1 d."""
+    got = errors_frac_d(est, cat, gt)
+    right = sum(s >= pipe.min_score and e < 0.1 for _, s, e in got)
+    wrong = sum(s >= pipe.min_score and e >= 0.1 for _, s, e in got)
+    return right, wrong, [f"{oid}:{s:.2f}/{e:.2f}d" for oid, s, e in got]
 
 
 def spread(a, cat, obs, gt) -> int:
