@@ -132,20 +132,21 @@ def maskfree_config(seed: int = 0, overrides=()):
     from partpose.errors import InputError
     from partpose.estimators.coarse.registration import MaskFreeConfig
 
-    fields = {f.name: f for f in dataclasses.fields(MaskFreeConfig)}
+    default = MaskFreeConfig()
+    fields = sorted(f.name for f in dataclasses.fields(MaskFreeConfig))
     kw = {"seed": seed}
     for o in overrides:
-        name, eq, text = o.partition("=")
-        if not eq or name.strip() not in fields:
-            raise InputError(f"--set {o!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
-        if dataclasses.is_dataclass(getattr(MaskFreeConfig(), name.strip())):
-            raise InputError(f"--set {o!r}: {name.strip()} is a nested config; only plain fields can be set")
+        name, eq, text = (x.strip() for x in o.partition("="))
+        if not eq or name not in fields:
+            raise InputError(f"--set {o!r}: expected FIELD=VALUE with FIELD one of {', '.join(fields)}")
+        if dataclasses.is_dataclass(getattr(default, name)):
+            raise InputError(f"--set {o!r}: {name} is a nested config; only plain fields can be set")
         try:
-            kw[name.strip()] = ast.literal_eval(text.strip())
+            kw[name] = ast.literal_eval(text)
         except (ValueError, SyntaxError):
             raise InputError(f"--set {o!r}: {text!r} is not a Python literal (a number, True / False, or a "
                              "quoted string)") from None
-    return replace(MaskFreeConfig(), **kw)
+    return replace(default, **kw)
 
 
 class Partpose:
