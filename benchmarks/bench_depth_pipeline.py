@@ -25,12 +25,11 @@ REPO = Path(__file__).resolve().parents[1]
 if not os.environ.get("PYTHONPATH"):
     sys.path.insert(0, str(REPO / "src"))
 
-from compare_methods import maskfree_config  # noqa: E402  (beside this script)
+from compare_methods import pipeline_options  # noqa: E402  (beside this script)
 
 from partpose.data.bop import BopDataset  # noqa: E402
 from partpose.data.catalog import Catalog  # noqa: E402
 from partpose.estimators.base import Observation  # noqa: E402
-from partpose.estimators.coarse.registration import RegistrationConfig  # noqa: E402
 from partpose.estimators.presets import make_pipeline  # noqa: E402
 from partpose.eval.pose_error import add, adi  # noqa: E402
 
@@ -43,7 +42,8 @@ def main() -> int:
     ap.add_argument("--method", default="rgbd-registration+refine")
     ap.add_argument("--seeds", type=int, default=0, help="the spread over MaskFreeConfig.seed 0 .. N-1")
     ap.add_argument("--set", dest="maskfree_set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="a MaskFreeConfig field, e.g. polish=3 or refs=1000 (repeatable): a knob against the default")
+                    help="a MaskFreeConfig field, e.g. polish=3 or refs=1000, or a RefineConfig one as refine.FIELD=VALUE "
+                         "(repeatable): a knob against the default")
     a = ap.parse_args()
     import partpose
 
@@ -54,7 +54,7 @@ def main() -> int:
     print(f"{a.method} from {Path(partpose.__file__).parent}; load {os.getloadavg()[0]:.1f}")
     if a.seeds:
         return spread(a, cat, obs, gt)
-    pipe = make_pipeline(a.method, cat, registration=RegistrationConfig(maskfree=maskfree_config(0, a.maskfree_set)))
+    pipe = make_pipeline(a.method, cat, **pipeline_options(0, a.maskfree_set))
     for k in range(a.runs):
         t0 = time.perf_counter()
         est = pipe.estimate(obs, cat)
@@ -89,8 +89,7 @@ def counts(pipe, est, cat, gt) -> tuple[int, int, list[str]]:
 def spread(a, cat, obs, gt) -> int:
     got = []
     for seed in range(a.seeds):
-        reg = RegistrationConfig(maskfree=maskfree_config(seed, a.maskfree_set))
-        pipe = make_pipeline(a.method, cat, registration=reg)
+        pipe = make_pipeline(a.method, cat, **pipeline_options(seed, a.maskfree_set))
         for _ in range(max(a.runs, 1)):  # the last run is timed warm
             t0 = time.perf_counter()
             est = pipe.estimate(obs, cat)

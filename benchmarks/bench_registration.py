@@ -335,7 +335,8 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/partpose-bench"), help="compare: scenes go here")
     ap.add_argument("--plot", type=Path, default=None, help="compare: sweep plot PNG (+ .json beside it)")
     ap.add_argument("--set", dest="maskfree_set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="compare: set a MaskFreeConfig field of partpose's pipeline, e.g. polish=3 (repeatable)")
+                    help="compare: set a MaskFreeConfig field of partpose's pipeline, e.g. polish=3, or a RefineConfig "
+                         "one as refine.FIELD=VALUE (repeatable)")
     a = ap.parse_args()
     if a.scenes is None:
         a.scenes = 20 if a.what == "compare" else 12

@@ -122,43 +122,63 @@ class _Recording:
         return res
 
 
-def maskfree_config(seed: int = 0, overrides=()):
-    """``MaskFreeConfig`` with ``seed`` and ``overrides`` ("field=value" strings, values as Python literals, e.g.
-    ``polish=3``, ``refs=1000``) -- the benchmarks' ``--set`` option, to measure a knob against the default in
-    one session. Unknown fields, nested configs and unparsable values raise ``InputError``."""
+def _with_fields(default, overrides, option: str):
+    """``default`` (a frozen dataclass) with ``overrides`` ("field=value", values as Python literals) applied;
+    unknown fields, nested configs and unparsable values raise ``InputError`` naming ``option``."""
     import ast
     import dataclasses
 
     from partpose.errors import InputError
-    from partpose.estimators.coarse.registration import MaskFreeConfig
 
-    default = MaskFreeConfig()
-    fields = sorted(f.name for f in dataclasses.fields(MaskFreeConfig))
-    kw = {"seed": seed}
+    fields = sorted(f.name for f in dataclasses.fields(default))
+    kw = {}
     for o in overrides:
         name, eq, text = (x.strip() for x in o.partition("="))
         if not eq or name not in fields:
-            raise InputError(f"--set {o!r}: expected FIELD=VALUE with FIELD one of {', '.join(fields)}")
+            raise InputError(f"{option} {o!r}: expected FIELD=VALUE with FIELD one of {', '.join(fields)}")
         if dataclasses.is_dataclass(getattr(default, name)):
-            raise InputError(f"--set {o!r}: {name} is a nested config; only plain fields can be set")
+            raise InputError(f"{option} {o!r}: {name} is a nested config; only plain fields can be set")
         try:
             kw[name] = ast.literal_eval(text)
         except (ValueError, SyntaxError):
-            raise InputError(f"--set {o!r}: {text!r} is not a Python literal (a number, True / False, or a "
-                             "quoted string)") from None
+            raise InputError(f"{option} {o!r}: {text!r} is not a Python literal (a number, True / False, a tuple "
+                             "or a quoted string)") from None
     return replace(default, **kw)
+
+
+def maskfree_config(seed: int = 0, overrides=()):
+    """``MaskFreeConfig`` with ``seed`` and ``overrides`` ("field=value" strings, values as Python literals, e.g.
+    ``polish=3``, ``refs=1000``) -- the benchmarks' ``--set`` option, to measure a knob against the default in
+    one session; "refine.field=value" strings are left to ``pipeline_options``. Unknown fields, nested configs
+    and unparsable values raise ``InputError``."""
+    from partpose.estimators.coarse.registration import MaskFreeConfig
+
+    own = [o for o in overrides if not o.strip().startswith("refine.")]
+    return replace(_with_fields(MaskFreeConfig(), own, "--set"), seed=seed)
+
+
+def pipeline_options(seed: int = 0, overrides=()) -> dict:
+    """``make_pipeline`` keyword arguments for the RGB-D preset with ``maskfree_config(seed, overrides)`` and,
+    when ``overrides`` holds "refine.field=value" strings (e.g. ``refine.iterations=(2,2,2,6)``), a
+    ``RefineConfig`` with those fields."""
+    from partpose.estimators.coarse.registration import RegistrationConfig
+    from partpose.estimators.refine.region import RefineConfig
+
+    out = {"registration": RegistrationConfig(maskfree=maskfree_config(seed, overrides))}
+    ref = [o.strip()[len("refine."):] for o in overrides if o.strip().startswith("refine.")]
+    if ref:
+        out["refine"] = _with_fields(RefineConfig(), ref, "--set refine.")
+    return out
 
 
 class Partpose:
     """``make_pipeline("rgbd-registration+refine", catalog)`` with ``maskfree.seed`` (and ``maskfree``
-    overrides, ``maskfree_config``); registration poses from its coarse stage."""
+    overrides, ``pipeline_options``); registration poses from its coarse stage."""
 
     def __init__(self, catalog, seed: int, reg_min_score: float = 0.5, maskfree=()):
-        from partpose.estimators.coarse.registration import RegistrationConfig
         from partpose.estimators.presets import make_pipeline
 
-        cfg = RegistrationConfig(maskfree=maskfree_config(seed, maskfree))
-        self.pipe = make_pipeline("rgbd-registration+refine", catalog, registration=cfg)
+        self.pipe = make_pipeline("rgbd-registration+refine", catalog, **pipeline_options(seed, maskfree))
         self.rec = _Recording(self.pipe.coarse)
         self.pipe.coarse = self.rec
         self.catalog = catalog

@@ -1,5 +1,7 @@
-"""The table plane of the mask-free search (``scene.dominant_plane``): a known plane recovered under noise and
-clutter, the same plane from every RANSAC start, the moments kernel against numpy, and degenerate input."""
+"""The per-frame scene of the mask-free search: the table plane (``scene.dominant_plane``: a known plane recovered
+under noise and clutter, the same plane from every RANSAC start, the moments kernel against numpy, degenerate
+input), the search region's point normals (``scene_kernels.pca_normals``: the eigen solver against numpy, planes
+recovered exactly, no mixing across a depth jump) and its voxel averages against a per-cell loop."""
 
 import numpy as np
 import pytest
@@ -68,3 +70,79 @@ def test_too_few_or_collinear_points_give_no_plane():
     line = np.column_stack([np.arange(50.0), np.zeros(50), np.full(50, 900.0)])
     (_, _), inl = dominant_plane(line, 8.0)
     assert len(inl) == 0
+
+
+def test_smallest_eigenvector_equals_numpy():
+    from partpose.estimators.coarse.registration.scene_kernels import _smallest_eigvec
+
+    rng = np.random.default_rng(4)
+    checked = 0
+    for _ in range(200):
+        B = rng.normal(size=(3, 3)) * rng.uniform(0.01, 100.0)
+        A = B @ B.T
+        w, V = np.linalg.eigh(A)
+        if w[1] - w[0] < 1e-6 * max(w[2], 1e-12):
+            continue  # (nearly) repeated smallest eigenvalue: the vector is not defined
+        n = np.array(_smallest_eigvec(A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2]))
+        assert abs(abs(n @ V[:, 0]) - 1.0) < 1e-6
+        checked += 1
+    assert checked > 150
+    assert _smallest_eigvec(0.0, 0.0, 0.0, 0.0, 0.0, 0.0) == (0.0, 0.0, 0.0)
+
+
+def _organised_plane(n, d, K, shape=(60, 80)):
+    """The organised points (H, W, 3) mm of the plane n . p + d = 0 seen by a pinhole camera ``K``."""
+    h, w = shape
+    v, u = np.mgrid[0:h, 0:w]
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], axis=-1)
+    return rays * (-d / (rays @ n))[..., None]
+
+
+def test_pca_normals_of_a_tilted_plane_are_its_normal_towards_the_camera():
+    from partpose.estimators.coarse.registration.scene_kernels import pca_normals
+
+    K = np.array([[500.0, 0, 40], [0, 500.0, 30], [0, 0, 1]])
+    n = np.array([0.2, -0.3, 0.9])
+    n /= np.linalg.norm(n)  # facing away from the camera: the normals must come back as -n
+    X = _organised_plane(n, -800.0, K)
+    region = np.ones(X.shape[:2], bool)
+    region[:, :5] = False  # not in the region: neither computed nor used
+    v, u = np.nonzero(region)
+    N = pca_normals(X, region, v, u, K[0, 0], 6.0, 3.1, 10.0)
+    assert N.shape == (len(v), 3) and len(v) > 0
+    assert np.abs(N + n).max() < 1e-6
+    # an isolated pixel (no region neighbour within the radius) has no normal
+    lone = np.zeros_like(region)
+    lone[30, 40] = True
+    assert np.all(pca_normals(X, lone, np.array([30]), np.array([40]), K[0, 0], 6.0, 3.1, 10.0) == 0)
+
+
+def test_pca_normals_do_not_mix_surfaces_across_a_depth_jump():
+    from partpose.estimators.coarse.registration.scene_kernels import pca_normals
+
+    K = np.array([[500.0, 0, 40], [0, 500.0, 30], [0, 0, 1]])
+    X = _organised_plane(np.array([0.0, 0.0, 1.0]), -800.0, K)  # fronto-parallel, 800 mm
+    X[:, 40:] = _organised_plane(np.array([0.0, 0.6, 0.8]), -900.0, K)[:, 40:]  # a tilted one behind it
+    region = np.ones(X.shape[:2], bool)
+    v, u = np.full(2, 30), np.array([39, 40])  # the two pixels either side of the jump
+    N = pca_normals(X, region, v, u, K[0, 0], 6.0, 3.1, 10.0)
+    assert np.abs(N[0] - [0, 0, -1]).max() < 1e-6 and np.abs(N[1] + [0, 0.6, 0.8]).max() < 1e-6
+
+
+def test_voxel_average_equals_a_per_cell_loop():
+    from partpose.estimators.coarse.registration.scene import voxel_average
+
+    rng = np.random.default_rng(2)
+    P = rng.uniform(-50, 50, (3000, 3)) + [0, 0, 900]
+    N = rng.normal(size=(3000, 3))
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    Pv, Nv = voxel_average(P, N, 7.0)
+    cells = {}
+    for p, nn, c in zip(P, N, map(tuple, np.floor((P - P.min(axis=0)) / 7.0).astype(int)), strict=True):
+        cells.setdefault(c, []).append((p, nn))
+    assert len(Pv) == len(cells) > 100
+    want = {tuple(np.round(np.mean([p for p, _ in m], axis=0), 6)): np.sum([q for _, q in m], axis=0) for m in cells.values()}
+    for p, nn in zip(Pv, Nv, strict=True):
+        s = want[tuple(np.round(p, 6))]
+        assert np.allclose(nn, s / np.linalg.norm(s))
+    assert voxel_average(np.zeros((0, 3)), np.zeros((0, 3)), 5.0)[0].shape == (0, 3)

@@ -15,11 +15,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from partpose.errors import InputError
 from partpose.estimators.base import Observation, PoseEstimates
 from partpose.estimators.coarse.registration.models import ModelStore, Pipeline
 from partpose.estimators.coarse.registration.points import subset
 from partpose.estimators.coarse.registration.ppf import PpfConfig, PpfModel, cached_table, cluster_poses
-from partpose.estimators.coarse.registration.scene import Scene, dominant_plane
+from partpose.estimators.coarse.registration.scene import Scene, dominant_plane, region_pixels
 from partpose.estimators.coarse.registration.scoring import (
     ColourScorer,
     DepthScore,
@@ -34,7 +35,7 @@ from partpose.estimators.coarse.registration.segments import (
     point_labels,
     segment_image,
 )
-from partpose.estimators.common.depth import CloudConfig, depth_to_cloud
+from partpose.estimators.common.depth import CloudConfig, check_depth
 from partpose.geometry.pose import Pose
 
 
@@ -56,7 +57,7 @@ class MaskFreeConfig:
     support_float_frac_d: float = 0.15  # ... and this x d above the table plane (0: not checked; stacked parts: 0)
     support_floor: float = 0.1  # ... the factor never drops below this (a wrong plane does not zero every score)
     ppf: PpfConfig = PpfConfig(dist_step_frac_d=0.07, model_voxel_frac_d=0.07)  # point-pair-feature voting
-    scene_normal_radius_mm: float = 10.0  # scene normals for PPF from this neighbourhood
+    scene_normal_radius_mm: float = 10.0  # scene normals for PPF from this neighbourhood (~30 points at 2 mm)
     refs: int = 1500  # scene reference points (random subset) voted with per object
     seed: int = 0  # seed of that random subset (with the obj_id) and of the table plane's RANSAC start
     clusters: int = 16  # heaviest pose clusters refined by ICP and scored ...
@@ -202,16 +203,19 @@ class MaskFreePipeline(Pipeline):
         return R[keep], t[keep], v[keep]
 
     def scene(self, observation: Observation, max_height_mm: float | None = None) -> Scene:
-        """The search region: the scene cloud (2 mm voxels) without the dominant plane (the table): points on the
-        camera side of it only and, with ``max_height_mm``, at most that far above it and over the plane's
-        footprint (within ``plane_margin_mm`` of a plane point) -- parts rest on the table; walls and clutter
-        beyond it are not searched. Without a plane (fewer than ``plane_min_fraction`` inliers): every point."""
+        """The search region: the depth pixels (back-projected, ``region_pixels``) without the dominant plane (the
+        table): points on the camera side of it only and, with ``max_height_mm``, at most that far above it and over
+        the plane's footprint (within ``plane_margin_mm`` of a plane point) -- parts rest on the table; walls and
+        clutter beyond it are not searched. Without a plane (fewer than ``plane_min_fraction`` inliers): every point.
+        (Until session 12 the cloud was voxelised at 2 mm first: 0.25 s for 7 % fewer points on the LM-O frame.)"""
         from scipy.spatial import cKDTree
 
         c = self.config
-        depth = observation.require_depth("mask-free registration")
-        pcd = depth_to_cloud(depth, observation.camera, None, self.cloud, normals=False).voxel_down_sample(2.0)
-        pts = np.asarray(pcd.points)
+        depth = check_depth(observation.require_depth("mask-free registration"), observation.camera)
+        pts, pix = region_pixels(depth, observation.camera, self.cloud.min_depth_mm, self.cloud.max_depth_mm)
+        if len(pts) == 0:
+            raise InputError(f"depth: no measurement between {self.cloud.min_depth_mm:g} and "
+                             f"{self.cloud.max_depth_mm:g} mm")
         plane, inl = dominant_plane(pts, c.plane_distance_mm, seed=c.seed)
         found = None
         if len(inl) >= c.plane_min_fraction * len(pts):
@@ -228,8 +232,8 @@ class MaskFreePipeline(Pipeline):
                 near = cKDTree(onplane).query(foot, distance_upper_bound=c.plane_margin_mm)[0]
                 sel = np.flatnonzero(keep)
                 keep[sel[~np.isfinite(near)]] = False
-            pts = pts[keep]
-        return Scene(observation, pts, found, c.scene_normal_radius_mm)
+            pts, pix = pts[keep], pix[keep]
+        return Scene(observation, pts, found, pix, c.scene_normal_radius_mm)
 
     def ppf_model(self, obj_id: int) -> PpfModel:
         """The PPF table of ``obj_id``: its surface samples at ``ppf.model_voxel_frac_d`` x d."""

@@ -249,7 +249,7 @@ def compile_kernels() -> None:
     """Run every compiled loop of the mask-free path once on tiny inputs, so that numba compiles them into its
     on-disk cache now (``scripts/setup.sh``) rather than in a user's first estimate (~10 s)."""
     from partpose.estimators.coarse.registration.ppf import PpfConfig, PpfModel, cluster_poses
-    from partpose.estimators.coarse.registration.scene_kernels import tukey_plane_moments
+    from partpose.estimators.coarse.registration.scene_kernels import pca_normals, tukey_plane_moments
 
     rng = np.random.default_rng(0)
     P = rng.normal(size=(40, 3)) * 20.0
@@ -266,3 +266,5 @@ def compile_kernels() -> None:
     point_score(P, N, R, t, depth, X, 10.0, 10.0, 4.0, 4.0, 5.0, 0.5)
     visible(P, N, R, t, depth, 10.0, 10.0, 4.0, 4.0, 2.0, 5.0, 5.0)
     tukey_plane_moments(P, np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.0, 10.0)
+    X[..., 2] = 500.0
+    pca_normals(X, np.ones((8, 8), np.bool_), np.array([4]), np.array([4]), 10.0, 6.0, 3.1, 10.0)

@@ -12,16 +12,20 @@ from partpose.estimators.coarse.registration.scoring import observed_normals
 
 
 class Scene:
-    """Per-frame data shared by the objects searched: the search-region ``points`` (N, 3) mm, the table ``plane``
-    ``(n, d)`` (unit normal towards the camera side, ``n . p + d`` = height above it, mm) or None, and lazily the
-    scene cloud with normals, its voxel versions and the observed normal map (H, W, 3)."""
+    """Per-frame data shared by the objects searched: the search-region ``points`` (N, 3) mm -- back-projected depth
+    pixels, ``pixels`` (N, 2) int their (v, u) --, the table ``plane`` ``(n, d)`` (unit normal towards the camera
+    side, ``n . p + d`` = height above it, mm) or None, and lazily the observed normal map (H, W, 3), the organised
+    points of the projective ICP and the voxel versions of the points with normals."""
 
-    def __init__(self, observation: Observation, points: np.ndarray, plane, normal_radius_mm: float):
+    def __init__(self, observation: Observation, points: np.ndarray, plane, pixels: np.ndarray,
+                 normal_radius_mm: float = 10.0, normal_reach_mm: float = 6.0):
         self.observation = observation
-        self.points = points
-        self.plane = plane
         self.normal_radius_mm = normal_radius_mm
-        self._pcd = None
+        self.normal_reach_mm = normal_reach_mm
+        self._point_normals = None
+        self.points = points
+        self.pixels = pixels
+        self.plane = plane
         self._normals = None
         self._organised = None
         self._normals64 = None
@@ -66,20 +70,67 @@ class Scene:
             self._organised = X
         return self._organised
 
-    def voxelised(self, voxel_mm: float) -> PointSet:
-        """The search region at ``voxel_mm`` (rounded to 0.1 mm), with camera-facing normals."""
-        import open3d as o3d
+    @property
+    def point_normals(self) -> np.ndarray:
+        """(N, 3) unit normals of ``points``, towards the camera: PCA over the search-region pixels around each
+        (``scene_kernels.pca_normals``: the pixels within ``normal_radius_mm`` and a disk of ``normal_reach_mm``
+        at their depth, ~30 at least); (0, 0, 0) where fewer than 3 neighbours. Made once."""
+        if self._point_normals is None:
+            from partpose.estimators.coarse.registration.scene_kernels import pca_normals
 
+            h, w = self.observation.depth.shape
+            v, u = self.pixels[:, 0], self.pixels[:, 1]
+            X = np.zeros((h, w, 3))
+            X[v, u] = self.points
+            region = np.zeros((h, w), np.bool_)
+            region[v, u] = True
+            self._point_normals = pca_normals(X, region, v, u, float(self.observation.camera.K[0, 0]),
+                                              self.normal_reach_mm, 3.1, self.normal_radius_mm)
+        return self._point_normals
+
+    def voxelised(self, voxel_mm: float) -> PointSet:
+        """The search region at ``voxel_mm`` (rounded to 0.1 mm): per occupied voxel the mean of its points and the
+        normalised sum of their ``point_normals``; points without a normal are left out. Voxels in grid order."""
         key = round(float(voxel_mm), 1)
-        if self._pcd is None:
-            self._pcd = cloud(self.points)
-            self._pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(self.normal_radius_mm, 30))
-            self._pcd.orient_normals_towards_camera_location(np.zeros(3))
         if key not in self._voxels:
-            ds = self._pcd.voxel_down_sample(key)
-            ds.normalize_normals()
-            self._voxels[key] = PointSet(ds)
+            N = self.point_normals
+            ok = np.any(N != 0, axis=1)
+            P, N = voxel_average(self.points[ok], N[ok], key)
+            self._voxels[key] = PointSet(cloud(P, N))
         return self._voxels[key]
+
+
+def voxel_average(points: np.ndarray, normals: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel downsampling of ``points`` (N, 3) mm with unit ``normals`` (N, 3): per occupied cell of a ``voxel_mm``
+    grid (from the points' lower corner) the mean point and the normalised normal sum, cells in (x, y, z) grid
+    order; cells whose normals cancel are left out. (Open3D's ``voxel_down_sample`` does the same per cell, in a
+    hash map's order, at ~15x the time on a 75k-point search region.)"""
+    P = np.asarray(points, np.float64)
+    N = np.asarray(normals, np.float64)
+    if len(P) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    ijk = ((P - P.min(axis=0)) / float(voxel_mm)).astype(np.int64)
+    dims = ijk.max(axis=0) + 1
+    cell = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    uniq, inv, cnt = np.unique(cell, return_inverse=True, return_counts=True)
+    m = len(uniq)
+    mean = np.stack([np.bincount(inv, P[:, a], m) for a in range(3)], axis=1) / cnt[:, None]
+    nsum = np.stack([np.bincount(inv, N[:, a], m) for a in range(3)], axis=1)
+    norm = np.linalg.norm(nsum, axis=1)
+    ok = norm > 1e-9
+    return mean[ok], nsum[ok] / norm[ok, None]
+
+
+def region_pixels(depth: np.ndarray, camera, min_depth_mm: float, max_depth_mm: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The valid depth pixels (``min_depth_mm`` <= z <= ``max_depth_mm``) back-projected: points (N, 3) mm, camera
+    frame, and their (v, u) (N, 2) int64, row-major order."""
+    K = camera.K
+    d = np.asarray(depth, np.float32)
+    v, u = np.nonzero((d >= min_depth_mm) & (d <= max_depth_mm))
+    z = d[v, u].astype(np.float64)
+    pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    return pts, np.stack([v, u], axis=1)
 
 
 def dominant_plane(pts: np.ndarray, dist_mm: float, tukey_mm=(18.0, 12.0, 9.0, 6.0), sample: int = 4000,
