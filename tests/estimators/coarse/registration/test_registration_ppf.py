@@ -206,14 +206,14 @@ def test_a_catalog_subset_restricts_the_search_and_keeps_the_caches(part_est):
 def _vote_and_numpy_peaks(pm: PpfModel, S, N, refs):
     """(compiled ``vote`` output, per reference the numpy accumulator (model ref x alpha bin) of the same pairs)."""
     from partpose.estimators.coarse.registration.ppf import _align_to_x, _alpha, _features, _grid
-    from partpose.estimators.coarse.registration.ppf_kernels import vote
+    from partpose.estimators.coarse.registration.ppf_kernels import angle_lut, vote
 
     c = pm.config
     radius = c.max_dist_frac_d * pm.diameter
     cell_of, order, cell_start, dims, lo, cell = _grid(S, radius)
     Rs, ts = _align_to_x(S[refs], N[refs])
     got = vote(S, N, refs, Rs, ts, cell_of, order, cell_start, dims, lo, cell, radius, pm.d_step, c.angle_bins,
-               pm.table_start, *pm.vote_arrays(), len(pm.points), c.alpha_bins, 3)
+               pm.table_start, *pm.vote_arrays(), len(pm.points), c.alpha_bins, 3, angle_lut(c.angle_bins))
     n_keys, accs = len(pm.table_start) - 1, []
     for k, s in enumerate(refs):
         j = np.flatnonzero(np.sum((S - S[s]) ** 2, axis=1) <= radius**2)
@@ -261,3 +261,21 @@ def test_compiled_vote_peaks_equal_a_numpy_accumulator(part_est):
                 ties += int((acc == acc.max()).sum() > 1)
             checked += 1
     assert checked == 40 + 30 and ties >= 5
+
+
+def test_angle_bins_from_the_table_equal_arccos():
+    """``_quant_lut`` (the voting loop's angle bins from ``angle_lut``) equals ``_quant`` (arccos) on random cosines,
+    on the exact bin edges cos(k pi / bins), on the table's cell edges and just beside them, and beyond +-1."""
+    from partpose.estimators.coarse.registration.ppf_kernels import _quant, _quant_lut, angle_lut
+
+    for bins in (15, 12, 30):
+        lut = angle_lut(bins)
+        assert (lut >= 0).mean() > 0.97  # the table answers almost every cosine
+        cells = -1.0 + 2.0 * np.arange(len(lut) + 1) / (len(lut) - 1)
+        edges = np.cos(np.arange(bins + 1) * np.pi / bins)
+        c = np.concatenate([np.random.default_rng(bins).uniform(-1, 1, 20000), edges, cells,
+                            np.nextafter(edges, 2), np.nextafter(edges, -2), np.nextafter(cells, 2),
+                            np.nextafter(cells, -2), [-1.5, -1.0, 1.0, 1.5]])
+        got = np.array([_quant_lut(x, lut, bins) for x in c])
+        want = np.array([_quant(x, bins) for x in c])
+        assert len(c) > 20000 and np.array_equal(got, want)

@@ -137,7 +137,7 @@ class PpfModel:
                      rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``match`` as arrays: cam_from_obj rotations (K, 3, 3), translations (K, 3) mm and votes (K,), most votes
         first (stable: reference order among equal votes); references with fewer than 3 votes are left out."""
-        from partpose.estimators.coarse.registration.ppf_kernels import vote
+        from partpose.estimators.coarse.registration.ppf_kernels import angle_lut, vote
 
         c = self.config
         S = np.ascontiguousarray(scene_pts, np.float64)
@@ -155,7 +155,7 @@ class PpfModel:
         m_cell, m_alpha = self.vote_arrays()
         m_idx, a_bin, votes = vote(S, N, refs.astype(np.int64), Rs, ts, cell_of, order, cell_start, dims, lo, cell,
                                    radius, self.d_step, c.angle_bins, self.table_start, m_cell, m_alpha,
-                                   len(self.points), c.alpha_bins, min(len(refs), 8))
+                                   len(self.points), c.alpha_bins, min(len(refs), 8), angle_lut(c.angle_bins))
         ok = np.flatnonzero(votes >= 3)
         if len(ok) == 0:
             return empty

@@ -28,9 +28,35 @@ def _quant(c, bins):
     return min(b, bins - 1)
 
 
+@njit(cache=True, nogil=True)
+def _quant_lut(c, lut, bins):
+    """``_quant(c, bins)`` from the table ``angle_lut`` made: the bin of c's table cell where the whole cell (and
+    its neighbours) lies in one bin, ``_quant`` itself in the few cells at a bin edge -- the same bin, without an
+    arccos for ~99 % of the cosines (an arccos costs ~14x the look-up; the voting loop takes three per pair)."""
+    m = lut.shape[0]
+    i = int((c + 1.0) * (0.5 * (m - 1)))
+    if i < 0:
+        i = 0
+    elif i >= m:
+        i = m - 1
+    b = lut[i]
+    if b < 0:
+        return _quant(c, bins)
+    return b
+
+
+def angle_lut(bins: int, cells: int = 4096) -> np.ndarray:
+    """(cells,) int64 for ``_quant_lut``: cell i covers the cosines [-1 + 2 i / (cells - 1), -1 + 2 (i + 1) / (cells
+    - 1)); its ``_quant`` bin where that cell and both neighbours lie in one bin, else -1 (computed exactly there)."""
+    edge = -1.0 + 2.0 * np.arange(-1, cells + 2) / (cells - 1)  # edge[j + 1]: where cell j starts, j = -1 .. cells + 1
+    q = np.minimum((np.arccos(np.clip(edge, -1.0, 1.0)) / np.pi * bins).astype(np.int64), bins - 1)
+    # arccos is monotone: one bin from the start of cell i - 1 to the end of cell i + 1 means one bin in all three
+    return np.where(q[:cells] == q[3:], q[1 : cells + 1], -1).astype(np.int64)
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def vote(S, N, refs, Rs, ts, cell_of, order, cell_start, dims, lo, cell_mm, radius_mm, d_step, a_bins,
-         table_start, m_ref, m_alpha, n_model, alpha_bins, n_chunks):
+         table_start, m_ref, m_alpha, n_model, alpha_bins, n_chunks, lut):
     """Per scene reference ``refs[k]``: the peak (model ref, alpha bin, votes) of its accumulator.
 
     ``S``, ``N`` (P, 3) scene points / unit normals (mm); ``Rs``, ``ts`` (K, 3, 3) / (K, 3) the transforms taking
@@ -41,7 +67,8 @@ def vote(S, N, refs, Rs, ts, cell_of, order, cell_start, dims, lo, cell_mm, radi
     their angle ``m_alpha`` in alpha bins (radians x ``alpha_bins`` / 2 pi; ``PpfModel.vote_arrays``: a multiply
     per table entry saved in the innermost loop). Returns (K,) int64 model ref,
     (K,) int64 alpha bin, (K,) int64 votes. The references are split into ``n_chunks`` chunks voted in parallel
-    threads, each with its own accumulator (the result does not depend on the split)."""
+    threads, each with its own accumulator (the result does not depend on the split). ``lut``: ``angle_lut(a_bins)``
+    (the angle bins without an arccos)."""
     K = refs.shape[0]
     best_m = np.zeros(K, np.int64)
     best_a = np.zeros(K, np.int64)
@@ -50,13 +77,13 @@ def vote(S, N, refs, Rs, ts, cell_of, order, cell_start, dims, lo, cell_mm, radi
     for ch in prange(n_chunks):
         _vote_range(S, N, refs, Rs, ts, order, cell_start, dims, lo, cell_mm, radius_mm, d_step, a_bins,
                     table_start, m_ref, m_alpha, n_model, alpha_bins, ch * per, min(K, (ch + 1) * per),
-                    best_m, best_a, best_v)
+                    best_m, best_a, best_v, lut)
     return best_m, best_a, best_v
 
 
 @njit(cache=True, nogil=True)
 def _vote_range(S, N, refs, Rs, ts, order, cell_start, dims, lo, cell_mm, radius_mm, d_step, a_bins,
-                table_start, m_ref, m_alpha, n_model, alpha_bins, k0, k1, best_m, best_a, best_v):
+                table_start, m_ref, m_alpha, n_model, alpha_bins, k0, k1, best_m, best_a, best_v, lut):
     """``vote`` for the references ``k0 .. k1``, written into ``best_*``."""
     acc = np.zeros(n_model * alpha_bins, np.int32)
     n_keys = table_start.shape[0] - 1
@@ -85,9 +112,9 @@ def _vote_range(S, N, refs, Rs, ts, order, cell_start, dims, lo, cell_mm, radius
                         dn = np.sqrt(dd)
                         inv = 1.0 / max(dn, 1e-9)
                         ux, uy, uz = dx * inv, dy * inv, dz * inv
-                        f1 = _quant(nx * ux + ny * uy + nz * uz, a_bins)
-                        f2 = _quant(N[j, 0] * ux + N[j, 1] * uy + N[j, 2] * uz, a_bins)
-                        f3 = _quant(nx * N[j, 0] + ny * N[j, 1] + nz * N[j, 2], a_bins)
+                        f1 = _quant_lut(nx * ux + ny * uy + nz * uz, lut, a_bins)
+                        f2 = _quant_lut(N[j, 0] * ux + N[j, 1] * uy + N[j, 2] * uz, lut, a_bins)
+                        f3 = _quant_lut(nx * N[j, 0] + ny * N[j, 1] + nz * N[j, 2], lut, a_bins)
                         fd = int(dn / d_step)
                         key = ((fd * a_bins + f1) * a_bins + f2) * a_bins + f3
                         if key >= n_keys:
