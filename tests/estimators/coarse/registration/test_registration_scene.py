@@ -145,6 +145,4 @@ def test_voxel_average_equals_a_per_cell_loop():
     for p, nn in zip(Pv, Nv, strict=True):
         s = want[tuple(np.round(p, 6))]
         assert np.allclose(nn, s / np.linalg.norm(s))
-    sorted_ = voxel_average(P, N, 7.0, max_dense_cells=0)  # the sorting path: the same cells, the same order
-    assert np.array_equal(sorted_[0], Pv) and np.array_equal(sorted_[1], Nv)
     assert voxel_average(np.zeros((0, 3)), np.zeros((0, 3)), 5.0)[0].shape == (0, 3)

@@ -103,12 +103,10 @@ class Scene:
         return self._voxels[key]
 
 
-def voxel_average(points: np.ndarray, normals: np.ndarray, voxel_mm: float, max_dense_cells: int = 4_000_000
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def voxel_average(points: np.ndarray, normals: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """Voxel downsampling of ``points`` (N, 3) mm with unit ``normals`` (N, 3): per occupied cell of a ``voxel_mm``
     grid (from the points' lower corner) the mean point and the normalised normal sum, cells in (x, y, z) grid
-    order; cells whose normals cancel are left out. Grids of more than ``max_dense_cells`` cells are sorted instead
-    of summed densely (the same result). (Open3D's ``voxel_down_sample`` does the same per cell, in a hash map's
+    order; cells whose normals cancel are left out. (Open3D's ``voxel_down_sample`` does the same per cell, in a hash map's
     order: its output order then decided which points were PPF references.)"""
     P = np.asarray(points, np.float64)
     N = np.asarray(normals, np.float64)
@@ -117,17 +115,10 @@ def voxel_average(points: np.ndarray, normals: np.ndarray, voxel_mm: float, max_
     ijk = ((P - P.min(axis=0)) / float(voxel_mm)).astype(np.int64)
     dims = ijk.max(axis=0) + 1
     cell = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    m = int(np.prod(dims))
-    if m <= max_dense_cells:  # sums over the dense grid: no sort (3x faster than np.unique on the LM-O frame)
-        cnt = np.bincount(cell, minlength=m)
-        occ = np.flatnonzero(cnt)
-        mean = np.stack([np.bincount(cell, P[:, a], m)[occ] for a in range(3)], axis=1) / cnt[occ, None]
-        nsum = np.stack([np.bincount(cell, N[:, a], m)[occ] for a in range(3)], axis=1)
-    else:
-        uniq, inv, cnt = np.unique(cell, return_inverse=True, return_counts=True)
-        k = len(uniq)
-        mean = np.stack([np.bincount(inv, P[:, a], k) for a in range(3)], axis=1) / cnt[:, None]
-        nsum = np.stack([np.bincount(inv, N[:, a], k) for a in range(3)], axis=1)
+    uniq, inv, cnt = np.unique(cell, return_inverse=True, return_counts=True)
+    k = len(uniq)
+    mean = np.stack([np.bincount(inv, P[:, a], k) for a in range(3)], axis=1) / cnt[:, None]
+    nsum = np.stack([np.bincount(inv, N[:, a], k) for a in range(3)], axis=1)
     norm = np.linalg.norm(nsum, axis=1)
     ok = norm > 1e-9
     return mean[ok], nsum[ok] / norm[ok, None]
