@@ -128,6 +128,8 @@ def measure_lines(image: np.ndarray, centres: np.ndarray, normals: np.ndarray, s
     background ends along the line (samples beyond are left out: they belong to another contour). Histograms
     come from the lines' own inside/outside halves unless ``histograms`` ``(p_fg, p_bg)`` (each ``BINS**3``,
     normalised) is given."""
+    from partpose.estimators.common.contour_kernels import contour_moments
+
     L = config.half_steps
     cols, inside = sample_lines(image, centres, normals, step_px, L)
     bins = quantise(cols)
@@ -160,13 +162,8 @@ def measure_lines(image: np.ndarray, centres: np.ndarray, normals: np.ndarray, s
     x = np.arange(2 * L) - L + 0.5  # sample positions in steps
     d = np.arange(-L + 1, L).astype(np.float64)  # candidate contour positions
     hstep = 0.5 - config.alpha * np.tanh((x[None, :] - d[:, None]) / (2 * config.slope))  # (D, 2L) P(fg | x, d)
-    like = pf[:, None, :] * hstep[None] + (1 - pf[:, None, :]) * (1 - hstep[None])  # (N, D, 2L)
-    logp = np.log(np.maximum(like, 1e-12)).sum(axis=2)
-    logp -= logp.max(axis=1, keepdims=True)
-    p = np.exp(logp)
-    p /= p.sum(axis=1, keepdims=True)
-    mean = p @ d
-    var = p @ d**2 - mean**2
+    # p(d) ~ prod over the samples of pf h + (1 - pf)(1 - h): compiled (the (N, D, 2L) arrays took 0.1 s per frame)
+    mean, var = contour_moments(np.ascontiguousarray(pf, np.float64), hstep, d)
     # a line needs samples on both sides near the contour
     valid = inside[:, L - 1] & inside[:, L] & (inside.mean(axis=1) > 0.25)
     sep = float(pf[:, :L][inside[:, :L]].mean() - pf[:, L:][inside[:, L:]].mean()) if inside.any() else 0.0
