@@ -146,3 +146,39 @@ def test_voxel_average_equals_a_per_cell_loop():
         s = want[tuple(np.round(p, 6))]
         assert np.allclose(nn, s / np.linalg.norm(s))
     assert voxel_average(np.zeros((0, 3)), np.zeros((0, 3)), 5.0)[0].shape == (0, 3)
+
+
+def _numpy_normal_map(depth, K, u0, v0):
+    """The numpy normal map the compiled ``depth_normals`` replaced (central differences, cross product)."""
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w) + u0, np.arange(h) + v0)
+    z = depth.astype(np.float64)
+    P = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
+    du, dv = np.zeros_like(P), np.zeros_like(P)
+    du[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dv[1:-1] = P[2:] - P[:-2]
+    n = np.cross(du, dv)
+    ok = z > 0
+    ok[:, 1:-1] &= (z[:, 2:] > 0) & (z[:, :-2] > 0)
+    ok[1:-1] &= (z[2:] > 0) & (z[:-2] > 0)
+    ok[[0, -1]] = False
+    ok[:, [0, -1]] = False
+    nn = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.where(ok[..., None] & (nn > 0), n / np.maximum(nn, 1e-12), 0.0)
+    return n * np.where(n[..., 2:3] > 0, -1.0, 1.0)
+
+
+def test_compiled_normal_map_equals_numpy_and_a_plane():
+    from partpose.estimators.coarse.registration.views import normal_map
+
+    rng = np.random.default_rng(3)
+    K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
+    z = 800 + rng.normal(0, 3, (70, 50)).cumsum(axis=1)
+    z[rng.uniform(size=z.shape) < 0.05] = 0  # holes: no normal there or beside them
+    got = normal_map(z, K, 100.0, 50.0)
+    assert got.shape == (70, 50, 3) and np.array_equal(got, _numpy_normal_map(z, K, 100.0, 50.0))
+    assert 0.5 < np.mean(np.any(got != 0, axis=-1)) < 0.9
+    n = np.array([0.2, -0.3, 0.9]) / np.linalg.norm([0.2, -0.3, 0.9])
+    X = _organised_plane(n, -800.0, K, (40, 60))
+    plane = normal_map(X[..., 2], K)
+    assert np.abs(plane[1:-1, 1:-1] + n).max() < 1e-9 and np.all(plane[0] == 0)

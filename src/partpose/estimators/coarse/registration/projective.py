@@ -249,7 +249,7 @@ def compile_kernels() -> None:
     """Run every compiled loop of the mask-free path once on tiny inputs, so that numba compiles them into its
     on-disk cache now (``scripts/setup.sh``) rather than in a user's first estimate (~10 s)."""
     from partpose.estimators.coarse.registration.ppf import PpfConfig, PpfModel, cluster_poses
-    from partpose.estimators.coarse.registration.scene_kernels import pca_normals, tukey_plane_moments
+    from partpose.estimators.coarse.registration.scene_kernels import depth_normals, pca_normals, tukey_plane_moments
     from partpose.estimators.common.contour_kernels import contour_moments
 
     rng = np.random.default_rng(0)
@@ -269,4 +269,5 @@ def compile_kernels() -> None:
     tukey_plane_moments(P, np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.0, 10.0)
     X[..., 2] = 500.0
     pca_normals(X, np.ones((8, 8), np.bool_), np.array([4]), np.array([4]), 10.0, 6.0, 3.1, 10.0)
+    depth_normals(depth, 10.0, 10.0, 4.0, 4.0, 0.0, 0.0)
     contour_moments(np.full((2, 4), 0.5), np.full((3, 4), 0.5), np.arange(3.0))  # the refine stage's line model

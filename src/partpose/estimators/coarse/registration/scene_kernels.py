@@ -147,3 +147,35 @@ def pca_normals(X, region, pv, pu, fx, reach_mm, min_px, radius_mm):
         out[i, 1] = ny
         out[i, 2] = nz
     return out
+
+
+@njit(cache=True, nogil=True)
+def depth_normals(z, fx, fy, cx, cy, u0, v0):
+    """``views.normal_map`` compiled: camera-frame unit normals (H, W, 3) of the depth ``z`` (H, W) float64 mm, whose
+    top-left pixel is (``u0``, ``v0``) of the camera (fx, fy, cx, cy): the cross product of the central differences
+    of the back-projected points along u and v, towards the camera; 0 on the border and wherever the pixel or one of
+    its four neighbours has no depth (or the cross product vanishes)."""
+    h, w = z.shape
+    out = np.zeros((h, w, 3))
+    for v in range(1, h - 1):
+        for u in range(1, w - 1):
+            if z[v, u] <= 0 or z[v, u + 1] <= 0 or z[v, u - 1] <= 0 or z[v + 1, u] <= 0 or z[v - 1, u] <= 0:
+                continue
+            # the back-projected neighbours, in numpy's order of operations (the same floats as normal_map)
+            xr, yr, zr = (u + 1 + u0 - cx) * z[v, u + 1] / fx, (v + v0 - cy) * z[v, u + 1] / fy, z[v, u + 1]
+            xl, yl, zl = (u - 1 + u0 - cx) * z[v, u - 1] / fx, (v + v0 - cy) * z[v, u - 1] / fy, z[v, u - 1]
+            xd, yd, zd = (u + u0 - cx) * z[v + 1, u] / fx, (v + 1 + v0 - cy) * z[v + 1, u] / fy, z[v + 1, u]
+            xu, yu, zu = (u + u0 - cx) * z[v - 1, u] / fx, (v - 1 + v0 - cy) * z[v - 1, u] / fy, z[v - 1, u]
+            ax, ay, az = xr - xl, yr - yl, zr - zl
+            bx, by, bz = xd - xu, yd - yu, zd - zu
+            nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+            nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+            if nn <= 0:
+                continue
+            nx, ny, nz = nx / nn, ny / nn, nz / nn
+            if nz > 0:  # towards the camera
+                nx, ny, nz = -nx, -ny, -nz
+            out[v, u, 0] = nx
+            out[v, u, 1] = ny
+            out[v, u, 2] = nz
+    return out
