@@ -7,8 +7,12 @@ they replace (``view_batch._march``, the per-view projection of before) without 
 
 from __future__ import annotations
 
+import numba
 import numpy as np
-from numba import njit
+from numba import njit, prange
+
+# OpenMP before TBB, as in the registration kernels (whichever parallel kernel runs first picks the layer)
+numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
 
 @njit(cache=True, nogil=True)
@@ -46,17 +50,19 @@ def march(mask: np.ndarray, pix: np.ndarray, nrm2: np.ndarray, sign: float, want
     lo, hi = np.zeros((B, 2)), np.full((B, 2), S - 1.0)
     if want:
         lo[:], hi[:] = S, -1.0  # no wanted pixel: an empty box, every line stops at once
-        for b in range(B):
-            ys, xs = np.nonzero(mask[b])
-            if len(ys):
-                lo[b], hi[b] = (xs.min(), ys.min()), (xs.max(), ys.max())
+        rows, cols = mask.any(axis=2), mask.any(axis=1)  # (B, S): the box from them, not from every pixel's index
+        has = rows.any(axis=1)
+        first_r, first_c = rows.argmax(axis=1), cols.argmax(axis=1)
+        last_r, last_c = S - 1 - rows[:, ::-1].argmax(axis=1), S - 1 - cols[:, ::-1].argmax(axis=1)
+        lo[has] = np.stack([first_c, first_r], axis=1)[has]
+        hi[has] = np.stack([last_c, last_r], axis=1)[has]
     out = np.empty(pix.shape[:2], np.int64)
     _march_kernel(mask, np.ascontiguousarray(pix, np.float64), np.ascontiguousarray(nrm2, np.float64),
                   float(sign), np.uint8(want), lo, hi, out)
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def visible_samples(pts, nrm, n_dot_p, eye, R_co, depth, f, c, tol, idx, count):
     """Per view ``b``: the samples ``pts`` (P, 3) mm (unit normals ``nrm`` (P, 3), ``n_dot_p`` (P,) = n . p) that
     face the camera at ``eye[b]`` (n . eye > n . p), project into ``depth[b]`` (S, S) mm (pinhole ``f`` px, centre
@@ -64,7 +70,7 @@ def visible_samples(pts, nrm, n_dot_p, eye, R_co, depth, f, c, tol, idx, count):
     within ``tol`` mm of its depth -> their indices, ascending, in ``idx[b, :count[b]]`` (``idx`` (B, P) int64)."""
     B, S = depth.shape[0], depth.shape[1]
     P = pts.shape[0]
-    for b in range(B):
+    for b in prange(B):  # the views in parallel threads: each writes its own row of idx and count
         ex, ey, ez = eye[b, 0], eye[b, 1], eye[b, 2]
         # the rotation in scalars: the stores into idx could alias it, so read from the array it would be reloaded
         r00, r01, r02 = R_co[b, 0, 0], R_co[b, 0, 1], R_co[b, 0, 2]
