@@ -108,13 +108,13 @@ def test_pca_normals_of_a_tilted_plane_are_its_normal_towards_the_camera():
     region = np.ones(X.shape[:2], bool)
     region[:, :5] = False  # not in the region: neither computed nor used
     v, u = np.nonzero(region)
-    N = pca_normals(X, region, v, u, K[0, 0], 6.0, 3.1, 10.0)
+    N = pca_normals(X, region, v, u, K[0, 0], 6.0, 3.1, 10.0, 15)
     assert N.shape == (len(v), 3) and len(v) > 0
     assert np.abs(N + n).max() < 1e-6
     # an isolated pixel (no region neighbour within the radius) has no normal
     lone = np.zeros_like(region)
     lone[30, 40] = True
-    assert np.all(pca_normals(X, lone, np.array([30]), np.array([40]), K[0, 0], 6.0, 3.1, 10.0) == 0)
+    assert np.all(pca_normals(X, lone, np.array([30]), np.array([40]), K[0, 0], 6.0, 3.1, 10.0, 15) == 0)
 
 
 def test_pca_normals_do_not_mix_surfaces_across_a_depth_jump():
@@ -125,7 +125,7 @@ def test_pca_normals_do_not_mix_surfaces_across_a_depth_jump():
     X[:, 40:] = _organised_plane(np.array([0.0, 0.6, 0.8]), -900.0, K)[:, 40:]  # a tilted one behind it
     region = np.ones(X.shape[:2], bool)
     v, u = np.full(2, 30), np.array([39, 40])  # the two pixels either side of the jump
-    N = pca_normals(X, region, v, u, K[0, 0], 6.0, 3.1, 10.0)
+    N = pca_normals(X, region, v, u, K[0, 0], 6.0, 3.1, 10.0, 15)
     assert np.abs(N[0] - [0, 0, -1]).max() < 1e-6 and np.abs(N[1] + [0, 0.6, 0.8]).max() < 1e-6
 
 

@@ -268,6 +268,6 @@ def compile_kernels() -> None:
     visible(P, N, R, t, depth, 10.0, 10.0, 4.0, 4.0, 2.0, 5.0, 5.0)
     tukey_plane_moments(P, np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.0, 10.0)
     X[..., 2] = 500.0
-    pca_normals(X, np.ones((8, 8), np.bool_), np.array([4]), np.array([4]), 10.0, 6.0, 3.1, 10.0)
+    pca_normals(X, np.ones((8, 8), np.bool_), np.array([4]), np.array([4]), 10.0, 6.0, 3.1, 10.0, 15)
     depth_normals(depth, 10.0, 10.0, 4.0, 4.0, 0.0, 0.0)
     contour_moments(np.full((2, 4), 0.5), np.full((3, 4), 0.5), np.arange(3.0))  # the refine stage's line model

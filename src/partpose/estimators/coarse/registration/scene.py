@@ -86,7 +86,7 @@ class Scene:
             region = np.zeros((h, w), np.bool_)
             region[v, u] = True
             self._point_normals = pca_normals(X, region, v, u, float(self.observation.camera.K[0, 0]),
-                                              self.normal_reach_mm, 3.1, self.normal_radius_mm)
+                                              self.normal_reach_mm, 3.1, self.normal_radius_mm, 15)
         return self._point_normals
 
     def voxelised(self, voxel_mm: float) -> PointSet:

@@ -93,14 +93,56 @@ def _smallest_eigvec(a00, a01, a02, a11, a12, a22):
     return x * inv, y * inv, z * inv
 
 
+@njit(cache=True, nogil=True)
+def _disk_moments(X, region, v, u, rpx, r2):
+    """Count and covariance (about the mean) of the ``region`` pixels within ``rpx`` px of (v, u) whose points lie
+    within sqrt(``r2``) mm of its point: (count, c00, c01, c02, c11, c12, c22)."""
+    H, W = region.shape
+    px, py, pz = X[v, u, 0], X[v, u, 1], X[v, u, 2]
+    w = int(rpx)
+    rr = rpx * rpx
+    cnt = 0
+    sx = sy = sz = 0.0
+    sxx = sxy = sxz = syy = syz = szz = 0.0
+    for dv in range(-w, w + 1):
+        vv = v + dv
+        if vv < 0 or vv >= H:
+            continue
+        for du in range(-w, w + 1):
+            if dv * dv + du * du > rr:
+                continue
+            uu = u + du
+            if uu < 0 or uu >= W or not region[vv, uu]:
+                continue
+            x, y, z = X[vv, uu, 0] - px, X[vv, uu, 1] - py, X[vv, uu, 2] - pz
+            if x * x + y * y + z * z > r2:
+                continue
+            cnt += 1
+            sx += x
+            sy += y
+            sz += z
+            sxx += x * x
+            sxy += x * y
+            sxz += x * z
+            syy += y * y
+            syz += y * z
+            szz += z * z
+    if cnt == 0:
+        return 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    mx, my, mz = sx / cnt, sy / cnt, sz / cnt
+    return (cnt, sxx / cnt - mx * mx, sxy / cnt - mx * my, sxz / cnt - mx * mz, syy / cnt - my * my,
+            syz / cnt - my * mz, szz / cnt - mz * mz)
+
+
 @njit(cache=True, nogil=True, parallel=True)
-def pca_normals(X, region, pv, pu, fx, reach_mm, min_px, radius_mm):
+def pca_normals(X, region, pv, pu, fx, reach_mm, min_px, radius_mm, min_count):
     """Unit normals (N, 3), towards the camera, of the organised points ``X`` (H, W, 3) mm at the pixels (``pv``,
     ``pu``) (N,): the least-variance direction of the covariance of the ``region`` (H, W) pixels in a disk around
     the pixel -- of the radius that spans ``reach_mm`` at the pixel's depth, at least ``min_px`` -- that lie within
-    ``radius_mm`` of it in 3-D (a point-cloud normal from its neighbourhood, found in the image instead of a k-d
-    tree; ``min_px`` 3.1 holds ~30 pixels). (0, 0, 0) with fewer than 3 neighbours."""
-    H, W = region.shape
+    ``radius_mm`` of it in 3-D; where that holds fewer than ``min_count`` of them (holes, sparse far depth), the disk
+    that spans ``radius_mm``. A point-cloud normal from its neighbourhood (as a hybrid k-d tree search: the nearest
+    few, farther out up to the radius where there are few), found in the image; ``min_px`` 3.1 holds 29 pixels.
+    (0, 0, 0) with fewer than 3 neighbours."""
     n = pv.shape[0]
     out = np.zeros((n, 3))
     r2 = radius_mm * radius_mm
@@ -108,39 +150,13 @@ def pca_normals(X, region, pv, pu, fx, reach_mm, min_px, radius_mm):
         v, u = pv[i], pu[i]
         px, py, pz = X[v, u, 0], X[v, u, 1], X[v, u, 2]
         rpx = max(reach_mm * fx / pz, min_px)
-        w = int(rpx)
-        rr = rpx * rpx
-        cnt = 0
-        sx = sy = sz = 0.0
-        sxx = sxy = sxz = syy = syz = szz = 0.0
-        for dv in range(-w, w + 1):
-            vv = v + dv
-            if vv < 0 or vv >= H:
-                continue
-            for du in range(-w, w + 1):
-                if dv * dv + du * du > rr:
-                    continue
-                uu = u + du
-                if uu < 0 or uu >= W or not region[vv, uu]:
-                    continue
-                x, y, z = X[vv, uu, 0] - px, X[vv, uu, 1] - py, X[vv, uu, 2] - pz
-                if x * x + y * y + z * z > r2:
-                    continue
-                cnt += 1
-                sx += x
-                sy += y
-                sz += z
-                sxx += x * x
-                sxy += x * y
-                sxz += x * z
-                syy += y * y
-                syz += y * z
-                szz += z * z
-        if cnt < 3:
+        m = _disk_moments(X, region, v, u, rpx, r2)
+        wide = radius_mm * fx / pz
+        if m[0] < min_count and wide > rpx:
+            m = _disk_moments(X, region, v, u, wide, r2)
+        if m[0] < 3:
             continue
-        mx, my, mz = sx / cnt, sy / cnt, sz / cnt
-        nx, ny, nz = _smallest_eigvec(sxx / cnt - mx * mx, sxy / cnt - mx * my, sxz / cnt - mx * mz,
-                                      syy / cnt - my * my, syz / cnt - my * mz, szz / cnt - mz * mz)
+        nx, ny, nz = _smallest_eigvec(m[1], m[2], m[3], m[4], m[5], m[6])
         if nx * px + ny * py + nz * pz > 0:  # towards the camera at the origin
             nx, ny, nz = -nx, -ny, -nz
         out[i, 0] = nx
