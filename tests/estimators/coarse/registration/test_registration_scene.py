@@ -182,3 +182,18 @@ def test_compiled_normal_map_equals_numpy_and_a_plane():
     X = _organised_plane(n, -800.0, K, (40, 60))
     plane = normal_map(X[..., 2], K)
     assert np.abs(plane[1:-1, 1:-1] + n).max() < 1e-9 and np.all(plane[0] == 0)
+
+
+def test_pca_normals_widen_to_the_radius_where_the_depth_is_sparse():
+    from partpose.estimators.coarse.registration.scene_kernels import pca_normals
+
+    K = np.array([[500.0, 0, 40], [0, 500.0, 30], [0, 0, 1]])
+    n = np.array([0.1, 0.2, -0.97])
+    n /= np.linalg.norm(n)
+    X = _organised_plane(n, 800.0, K)
+    region = np.zeros(X.shape[:2], bool)
+    region[::4, ::4] = True  # every 4th pixel: none within the 6 mm disk (3.75 px here), 8 within 10 mm (6.25 px)
+    v, u = np.array([28]), np.array([40])
+    N = pca_normals(X, region, v, u, K[0, 0], 6.0, 3.1, 10.0, 15)
+    assert np.abs(N[0] - n).max() < 1e-6  # n faces the camera already
+    assert np.all(pca_normals(X, region, v, u, K[0, 0], 6.0, 3.1, 10.0, 0) == 0)  # without widening: none
