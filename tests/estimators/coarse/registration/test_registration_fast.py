@@ -123,6 +123,24 @@ def test_batched_projective_icp_equals_one_hypothesis_at_a_time(scene_and_est):
         assert np.linalg.norm(tk - p.t) > 0.1  # each one moved
 
 
+def test_batched_point_scores_equal_one_pose_at_a_time(scene_and_est):
+    """``MaskFreePipeline.point_scores`` (one compiled call for K poses) gives each pose exactly its ``point_score``;
+    the GT scores high, a pose 30 mm off low, one behind the camera 0."""
+    part, est, sc = scene_and_est
+    mf = est.maskfree
+    frame = Observation(None, sc.camera, sc.depth)
+    scene = mf.scene(frame, 200.0)
+    gt = sc.poses[0]
+    rng = np.random.default_rng(2)
+    poses = [gt] + [Pose(gt.R, gt.t + rng.normal(size=3) * 10.0) for _ in range(4)]
+    poses += [Pose(gt.R, gt.t + np.array([30.0, 0.0, 0.0])), Pose(gt.R, -gt.t)]
+    got = mf.point_scores(scene, 1, poses)
+    want = [mf.point_score(scene, 1, p) for p in poses]
+    assert len(got) == 7 and got == want
+    assert got[0] > 0.5 and got[5] < 0.5 * got[0] and got[6] == 0.0
+    assert mf.point_scores(scene, 1, []) == []
+
+
 def test_a_scene_without_the_part_gives_no_confident_pose(scene_and_est):
     part, est, _ = scene_and_est
     other = l_part(2)

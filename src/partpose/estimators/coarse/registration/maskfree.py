@@ -297,7 +297,7 @@ class MaskFreePipeline(Pipeline):
         if c.prescore > c.clusters and c.prescore_top > 0:
             # the heaviest by votes plus the best of the next ones by the (pre-ICP) score
             rest = clusters[c.clusters :]
-            pre = ([self.point_score(scene, obj_id, q[0]) for q in rest] if c.fast else
+            pre = (self.point_scores(scene, obj_id, [q[0] for q in rest]) if c.fast else
                    [self.score(obj_id, q[0], observation, nrm, plane).score for q in rest])
             order = np.argsort(-np.asarray(pre), kind="stable")[: c.prescore_top]
             clusters = clusters[: c.clusters] + [rest[k] for k in order]
@@ -343,6 +343,30 @@ class MaskFreePipeline(Pipeline):
         s = (inl / max(inl + viol, 1)) ** c.score.fit_power * inl / len(idx)
         return s * self.support_plausibility(obj_id, pose, scene.plane) if scene.plane is not None else s
 
+    def point_scores(self, scene: Scene, obj_id: int, poses) -> list[float]:
+        """``point_score`` of each pose, in one compiled call (``projective.point_scores``): the same numbers."""
+        from partpose.estimators.coarse.registration.projective import point_scores
+
+        if not poses:
+            return []
+        md = self.models.get(obj_id)
+        c = self.config
+        K = scene.observation.camera.K
+        Rs = np.ascontiguousarray(np.stack([p.R for p in poses]), np.float64)
+        ts = np.ascontiguousarray(np.stack([p.t for p in poses]), np.float64)
+        cells = np.array([max(1.5 * md.voxel_mm * K[0, 0] / max(float(p.t[2]), 100.0), 1.0) for p in poses])
+        got = point_scores(md.point_set.points, md.point_set.normals, Rs, ts, scene.depth64, scene.normals64,
+                           K[0, 0], K[1, 1], K[0, 2], K[1, 2], cells, max(2 * md.voxel_mm, 0.02 * md.model.diameter),
+                           c.score.tau(md.model.diameter), float(np.cos(np.radians(c.score.normal_deg))))
+        out = []
+        for p, (inl, viol, seen) in zip(poses, got, strict=True):
+            if seen == 0:
+                out.append(0.0)
+                continue
+            s = (inl / max(inl + viol, 1)) ** c.score.fit_power * inl / seen
+            out.append(s * self.support_plausibility(obj_id, p, scene.plane) if scene.plane is not None else s)
+        return out
+
     def refine_fast(self, observation: Observation, obj_id: int, scene: Scene, poses) -> list[tuple[Pose, float]]:
         """Each pose refined by projective ICP (``projective.icp_batch``, the hypotheses in parallel threads:
         ``icp_rounds`` rounds of the ``model.icp`` stages, the seen points found at the start of each round) against
@@ -384,11 +408,8 @@ class MaskFreePipeline(Pipeline):
                 if n[j] >= 6:  # too few pairs: the pose as it was before this round, and no further round
                     cur[k] = (R[j], t[j])
                     live.append(k)
-        out = []
-        for R, t in cur:
-            q = Pose(R, t).orthonormalized()
-            out.append((q, self.point_score(scene, obj_id, q)))
-        return out
+        done = [Pose(R, t).orthonormalized() for R, t in cur]
+        return list(zip(done, self.point_scores(scene, obj_id, done), strict=True))
 
     def refine_and_score(self, observation: Observation, obj_id: int, scene: Scene, poses, tag: str
                          ) -> list[tuple[Pose, DepthScore, str]]:

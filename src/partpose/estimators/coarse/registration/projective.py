@@ -245,6 +245,25 @@ def visible(P, Nm, R, t, depth, fx, fy, cx, cy, cell_px, self_tol_mm, occl_tau_m
     return vis
 
 
+@njit(cache=True, nogil=True)
+def point_scores(P, Nm, Rs, ts, depth, Nx, fx, fy, cx, cy, cells_px, self_tol_mm, tau_mm, cos_normal):
+    """``point_score`` of the points ``visible`` at each of K poses (``Rs`` (K, 3, 3), ``ts`` (K, 3); z-buffer cell
+    ``cells_px[k]``, no occluder test) in one call: (K, 3) int64 rows (inliers, violations, points seen) -- the same
+    numbers as the two kernels called pose by pose from Python."""
+    K = Rs.shape[0]
+    out = np.zeros((K, 3), np.int64)
+    for k in range(K):
+        vis = visible(P, Nm, Rs[k], ts[k], depth, fx, fy, cx, cy, cells_px[k], self_tol_mm, 0.0)
+        idx = np.flatnonzero(vis)
+        if len(idx) == 0:
+            continue
+        inl, viol, _ = point_score(P[idx], Nm[idx], Rs[k], ts[k], depth, Nx, fx, fy, cx, cy, tau_mm, cos_normal)
+        out[k, 0] = inl
+        out[k, 1] = viol
+        out[k, 2] = len(idx)
+    return out
+
+
 def compile_kernels() -> None:
     """Run every compiled loop of the mask-free path once on tiny inputs, so that numba compiles them into its
     on-disk cache now (``scripts/setup.sh``) rather than in a user's first estimate (~10 s)."""
@@ -265,6 +284,7 @@ def compile_kernels() -> None:
     icp_batch(P, N, np.array([0, 20, 40]), np.stack([R, R]), np.stack([t, t]), X, X, 10.0, 10.0, 4.0, 4.0,
               np.stack([t, t]), 100.0, np.array([5.0]), np.array([2]), 1.0, np.array([[2], [2]]), np.array([[1], [1]]))
     point_score(P, N, R, t, depth, X, 10.0, 10.0, 4.0, 4.0, 5.0, 0.5)
+    point_scores(P, N, np.stack([R, R]), np.stack([t, t]), depth, X, 10.0, 10.0, 4.0, 4.0, np.array([2.0, 2.0]), 5.0, 5.0, 0.5)
     visible(P, N, R, t, depth, 10.0, 10.0, 4.0, 4.0, 2.0, 5.0, 5.0)
     tukey_plane_moments(P, np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.0, 10.0)
     X[..., 2] = 500.0
