@@ -123,9 +123,26 @@ def test_batched_projective_icp_equals_one_hypothesis_at_a_time(scene_and_est):
         assert np.linalg.norm(tk - p.t) > 0.1  # each one moved
 
 
+def _point_score_one(mf, scene, pose):
+    """The pre-score of one pose from Python, kernel by kernel (the reference for the batched call)."""
+    from partpose.estimators.coarse.registration.projective import point_score
+
+    md = mf.models.get(1)
+    idx = mf.seen(scene, 1, pose)
+    if len(idx) == 0:
+        return 0.0
+    K, c = scene.observation.camera.K, mf.config
+    inl, viol, _ = point_score(md.point_set.points[idx], md.point_set.normals[idx], pose.R, pose.t, scene.depth64,
+                               scene.normals64, K[0, 0], K[1, 1], K[0, 2], K[1, 2], c.score.tau(md.model.diameter),
+                               float(np.cos(np.radians(c.score.normal_deg))))
+    s = (inl / max(inl + viol, 1)) ** c.score.fit_power * inl / len(idx)
+    return s * mf.support_plausibility(1, pose, scene.plane) if scene.plane is not None else s
+
+
 def test_batched_point_scores_equal_one_pose_at_a_time(scene_and_est):
-    """``MaskFreePipeline.point_scores`` (one compiled call for K poses) gives each pose exactly its ``point_score``;
-    the GT scores high, a pose 30 mm off low, one behind the camera 0."""
+    """``MaskFreePipeline.point_scores`` (one compiled call for K poses) gives each pose exactly what the two kernels
+    called for it alone give (``seen`` + ``projective.point_score``, the pre-score before session 12); the GT scores
+    high, a pose 30 mm off low, one behind the camera 0."""
     part, est, sc = scene_and_est
     mf = est.maskfree
     frame = Observation(None, sc.camera, sc.depth)
@@ -135,7 +152,7 @@ def test_batched_point_scores_equal_one_pose_at_a_time(scene_and_est):
     poses = [gt] + [Pose(gt.R, gt.t + rng.normal(size=3) * 10.0) for _ in range(4)]
     poses += [Pose(gt.R, gt.t + np.array([30.0, 0.0, 0.0])), Pose(gt.R, -gt.t)]
     got = mf.point_scores(scene, 1, poses)
-    want = [mf.point_score(scene, 1, p) for p in poses]
+    want = [_point_score_one(mf, scene, p) for p in poses]
     assert len(got) == 7 and got == want
     assert got[0] > 0.5 and got[5] < 0.5 * got[0] and got[6] == 0.0
     assert mf.point_scores(scene, 1, []) == []

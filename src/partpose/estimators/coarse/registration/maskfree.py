@@ -325,26 +325,10 @@ class MaskFreePipeline(Pipeline):
                       K[0, 2], K[1, 2], cell, max(2 * md.voxel_mm, 0.02 * md.model.diameter), occlusion_tau_mm)
         return np.flatnonzero(vis)
 
-    def point_score(self, scene: Scene, obj_id: int, pose: Pose) -> float:
-        """Render-free pre-score of ``pose``: fit^2 x coverage (``DepthScorer``'s, normals included, without
-        rendering) of the model's ICP points seen at it (the view table) against the observed depth, x the table
-        support plausibility."""
-        from partpose.estimators.coarse.registration.projective import point_score
-
-        md = self.models.get(obj_id)
-        idx = self.seen(scene, obj_id, pose)
-        if len(idx) == 0:
-            return 0.0
-        K = scene.observation.camera.K
-        c = self.config
-        inl, viol, _ = point_score(md.point_set.points[idx], md.point_set.normals[idx], pose.R, pose.t, scene.depth64,
-                                   scene.normals64, K[0, 0], K[1, 1], K[0, 2], K[1, 2], c.score.tau(md.model.diameter),
-                                   float(np.cos(np.radians(c.score.normal_deg))))
-        s = (inl / max(inl + viol, 1)) ** c.score.fit_power * inl / len(idx)
-        return s * self.support_plausibility(obj_id, pose, scene.plane) if scene.plane is not None else s
-
     def point_scores(self, scene: Scene, obj_id: int, poses) -> list[float]:
-        """``point_score`` of each pose, in one compiled call (``projective.point_scores``): the same numbers."""
+        """Render-free pre-score of each pose: fit^2 x coverage (``DepthScorer``'s, normals included, without rendering)
+        of the model's ICP points seen at it (``projective.visible``, as ``seen``) against the observed depth, x the
+        table support plausibility -- all poses in one compiled call (``projective.point_scores``)."""
         from partpose.estimators.coarse.registration.projective import point_scores
 
         if not poses:
@@ -371,7 +355,7 @@ class MaskFreePipeline(Pipeline):
         """Each pose refined by projective ICP (``projective.icp_batch``, the hypotheses in parallel threads:
         ``icp_rounds`` rounds of the ``model.icp`` stages, the seen points found at the start of each round) against
         the search region's observed points within ``icp_radius_frac_d`` x d of its origin; occlusion-aware with
-        ``icp_occlusion``. Returns (pose, ``point_score``) for every pose (a round with fewer than 6 pairs leaves
+        ``icp_occlusion``. Returns (pose, its ``point_scores``) for every pose (a round with fewer than 6 pairs leaves
         it as it was, and ends its refinement)."""
         from partpose.estimators.coarse.registration.projective import icp_batch
 
