@@ -232,3 +232,20 @@ def test_view_spacing_is_that_of_a_hexagonal_cover(n):
     g = d @ d.T
     np.fill_diagonal(g, -1)
     assert np.degrees(np.arccos(g.max())) > 1.35 * hex_r
+
+
+def test_contour_resampling_of_a_square_is_equally_spaced_with_its_tangents():
+    """``view_kernels.resample_closed``: a 40 px square traced corner to corner -> points every 160 / n px along its
+    perimeter (starting half a spacing in), tangents along the sides mid-side and, 5 px from a corner, from the points
+    15 px either side: (20, -10) / |.| at (5, 0)."""
+    from partpose.render.view_kernels import resample_closed
+
+    side = np.arange(40.0)
+    poly = np.concatenate([np.stack([side, np.zeros(40)], 1), np.stack([np.full(40, 40.0), side], 1),
+                           np.stack([40.0 - side, np.full(40, 40.0)], 1), np.stack([np.zeros(40), 40.0 - side], 1)])
+    pts, tan = resample_closed(poly, 16)  # 10 px apart
+    assert pts.shape == (16, 2) and np.allclose(pts[:4], [[5, 0], [15, 0], [25, 0], [35, 0]])
+    assert np.allclose(pts[4:8], [[40, 5], [40, 15], [40, 25], [40, 35]]) and np.allclose(pts[-1], [0, 5])
+    assert np.allclose(tan[[1, 2]], [1, 0]) and np.allclose(tan[[5, 6]], [0, 1]) and np.allclose(tan[[9, 10]], [-1, 0])
+    assert np.allclose(tan[0], np.array([20.0, -10.0]) / np.sqrt(500.0))
+    assert np.allclose(np.linalg.norm(tan, axis=1), 1.0)

@@ -137,24 +137,6 @@ class SparseViewpointModel:
                    float(z["build_s"]), *inner)
 
 
-def _resample_closed(poly: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """A closed polyline (K, 2) -> ``n`` points equally spaced by arc length and their unit tangents."""
-    seg = np.roll(poly, -1, axis=0) - poly
-    L = np.linalg.norm(seg, axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(L)])
-    s = (np.arange(n) + 0.5) * cum[-1] / n
-    k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(poly) - 1)
-    a = (s - cum[k]) / np.maximum(L[k], 1e-9)
-    pts = poly[k] + a[:, None] * seg[k]
-    # tangent from a few points either side (pixel contours are jagged)
-    step = max(cum[-1] / n, 1.0) * 1.5
-    idx_f = np.clip(np.searchsorted(cum, (s + step) % cum[-1], side="right") - 1, 0, len(poly) - 1)
-    idx_b = np.clip(np.searchsorted(cum, (s - step) % cum[-1], side="right") - 1, 0, len(poly) - 1)
-    tan = poly[idx_f] - poly[idx_b]
-    tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-9)
-    return pts, tan
-
-
 # Views rendered per batch before the first read-back: llvmpipe rasterises a view on its worker threads while the
 # next one's triangles are set up on the calling thread (one view per read-back leaves them idle in turn).
 def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), renderer=None,
@@ -165,7 +147,7 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     (``config.n_interior`` > 0); the depth images come from a tiled renderer of this module."""
     import cv2
 
-    from partpose.render.view_kernels import march, visible_samples  # numba: imported only to build
+    from partpose.render.view_kernels import march, resample_closed, visible_samples  # numba: only to build
 
     t0 = time.perf_counter()
     v = np.asarray(model.vertices, np.float64)
@@ -255,7 +237,7 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
                 contours, _ = cv2.findContours(mask[j], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
                 if contours:
                     poly = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
-                    pix[j], tan = _resample_closed(poly, N)
+                    pix[j], tan = resample_closed(poly, N)
                     nrm2[j] = np.stack([tan[:, 1], -tan[:, 0]], axis=1)
                     has[j] = True
             if has.any():
