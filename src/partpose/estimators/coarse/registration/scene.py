@@ -18,10 +18,13 @@ class Scene:
     points of the projective ICP and the voxel versions of the points with normals."""
 
     def __init__(self, observation: Observation, points: np.ndarray, plane, pixels: np.ndarray,
-                 normal_radius_mm: float = 10.0, normal_reach_mm: float = 6.0):
+                 normal_radius_mm: float = 10.0, normal_reach_mm: float = 6.0, normal_min_px: float = 3.1,
+                 normal_min_count: int = 15):
         self.observation = observation
         self.normal_radius_mm = normal_radius_mm
         self.normal_reach_mm = normal_reach_mm
+        self.normal_min_px = normal_min_px
+        self.normal_min_count = normal_min_count
         self._point_normals = None
         self._with_normal = None
         self.points = points
@@ -74,8 +77,9 @@ class Scene:
     @property
     def point_normals(self) -> np.ndarray:
         """(N, 3) unit normals of ``points``, towards the camera: PCA over the search-region pixels around each
-        (``scene_kernels.pca_normals``: the pixels within ``normal_radius_mm`` and a disk of ``normal_reach_mm``
-        at their depth, ~30 at least); (0, 0, 0) where fewer than 3 neighbours. Made once."""
+        (``scene_kernels.pca_normals``: the pixels within ``normal_radius_mm`` in 3-D and in a disk spanning
+        ``normal_reach_mm`` at their depth, at least ``normal_min_px`` (29 pixels); the disk spanning the radius where
+        that holds fewer than ``normal_min_count``); (0, 0, 0) where fewer than 3 neighbours. Made once."""
         if self._point_normals is None:
             from partpose.estimators.coarse.registration.scene_kernels import pca_normals
 
@@ -86,7 +90,8 @@ class Scene:
             region = np.zeros((h, w), np.bool_)
             region[v, u] = True
             self._point_normals = pca_normals(X, region, v, u, float(self.observation.camera.K[0, 0]),
-                                              self.normal_reach_mm, 3.1, self.normal_radius_mm, 15)
+                                              self.normal_reach_mm, self.normal_min_px, self.normal_radius_mm,
+                                              self.normal_min_count)
         return self._point_normals
 
     def voxelised(self, voxel_mm: float) -> PointSet:
@@ -106,8 +111,8 @@ class Scene:
 def voxel_average(points: np.ndarray, normals: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """Voxel downsampling of ``points`` (N, 3) mm with unit ``normals`` (N, 3): per occupied cell of a ``voxel_mm``
     grid (from the points' lower corner) the mean point and the normalised normal sum, cells in (x, y, z) grid
-    order; cells whose normals cancel are left out. (Open3D's ``voxel_down_sample`` does the same per cell, in a hash map's
-    order: its output order then decided which points were PPF references.)"""
+    order; cells whose normals cancel are left out. (Open3D's ``voxel_down_sample`` does the same per cell, in a
+    hash map's order: its output order then decided which points were PPF references.)"""
     P = np.asarray(points, np.float64)
     N = np.asarray(normals, np.float64)
     if len(P) == 0:
