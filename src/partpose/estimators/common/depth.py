@@ -179,22 +179,31 @@ class CloudConfig:
     normal_max_nn: int = 30  # neighbours used for a normal
 
 
+def depth_points(depth, camera: Camera, mask=None, config: CloudConfig = CloudConfig()
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Validated depth (mm) -> the points (N, 3) mm, camera frame, of its pixels within the working range (and
+    ``mask``) and their (v, u) (N, 2), row-major. Raises InputError when none remains (all-zero depth, or a mask
+    with no depth under it)."""
+    d = check_depth(depth, camera)
+    d = np.where((d >= config.min_depth_mm) & (d <= config.max_depth_mm), d, 0.0)
+    if mask is not None:
+        mask = check_mask(mask, d)
+    pts, pix = backproject_depth(d, camera.K, mask)
+    if len(pts) == 0:
+        raise InputError(
+            f"depth: no measurement between {config.min_depth_mm:g} and {config.max_depth_mm:g} mm"
+            + (" under the mask" if mask is not None else "")
+        )
+    return pts, pix
+
+
 def depth_to_cloud(depth, camera: Camera, mask=None, config: CloudConfig = CloudConfig(), normals: bool = True):
     """Depth (mm) -> Open3D point cloud (mm, camera frame) with normals oriented towards the camera.
 
     Raises InputError when no valid point remains (all-zero depth, or a mask with no depth under it)."""
     import open3d as o3d
 
-    d = check_depth(depth, camera)
-    d = np.where((d >= config.min_depth_mm) & (d <= config.max_depth_mm), d, 0.0)
-    if mask is not None:
-        mask = check_mask(mask, d)
-    pts, _ = backproject_depth(d, camera.K, mask)
-    if len(pts) == 0:
-        raise InputError(
-            f"depth: no measurement between {config.min_depth_mm:g} and {config.max_depth_mm:g} mm"
-            + (" under the mask" if mask is not None else "")
-        )
+    pts, _ = depth_points(depth, camera, mask, config)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     if normals:
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(config.normal_radius_mm, config.normal_max_nn))

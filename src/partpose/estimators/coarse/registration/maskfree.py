@@ -15,12 +15,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from partpose.errors import InputError
 from partpose.estimators.base import Observation, PoseEstimates
 from partpose.estimators.coarse.registration.models import ModelStore, Pipeline
 from partpose.estimators.coarse.registration.points import subset
 from partpose.estimators.coarse.registration.ppf import PpfConfig, PpfModel, cached_table, cluster_poses
-from partpose.estimators.coarse.registration.scene import Scene, dominant_plane, region_pixels
+from partpose.estimators.coarse.registration.scene import Scene, dominant_plane
 from partpose.estimators.coarse.registration.scoring import (
     ColourScorer,
     DepthScore,
@@ -35,7 +34,7 @@ from partpose.estimators.coarse.registration.segments import (
     point_labels,
     segment_image,
 )
-from partpose.estimators.common.depth import CloudConfig, check_depth
+from partpose.estimators.common.depth import CloudConfig, depth_points
 from partpose.geometry.pose import Pose
 
 
@@ -203,7 +202,7 @@ class MaskFreePipeline(Pipeline):
         return R[keep], t[keep], v[keep]
 
     def scene(self, observation: Observation, max_height_mm: float | None = None) -> Scene:
-        """The search region: the depth pixels (back-projected, ``region_pixels``) without the dominant plane (the
+        """The search region: the depth pixels (back-projected, ``common.depth.depth_points``) without the dominant plane (the
         table): points on the camera side of it only and, with ``max_height_mm``, at most that far above it and over
         the plane's footprint (within ``plane_margin_mm`` of a plane point) -- parts rest on the table; walls and
         clutter beyond it are not searched. Without a plane (fewer than ``plane_min_fraction`` inliers): every point.
@@ -211,11 +210,8 @@ class MaskFreePipeline(Pipeline):
         from scipy.spatial import cKDTree
 
         c = self.config
-        depth = check_depth(observation.require_depth("mask-free registration"), observation.camera)
-        pts, pix = region_pixels(depth, observation.camera, self.cloud.min_depth_mm, self.cloud.max_depth_mm)
-        if len(pts) == 0:
-            raise InputError(f"depth: no measurement between {self.cloud.min_depth_mm:g} and "
-                             f"{self.cloud.max_depth_mm:g} mm")
+        pts, pix = depth_points(observation.require_depth("mask-free registration"), observation.camera,
+                                config=self.cloud)
         plane, inl = dominant_plane(pts, c.plane_distance_mm, seed=c.seed)
         found = None
         if len(inl) >= c.plane_min_fraction * len(pts):

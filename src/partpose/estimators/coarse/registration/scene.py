@@ -129,18 +129,6 @@ def voxel_average(points: np.ndarray, normals: np.ndarray, voxel_mm: float) -> t
     return mean[ok], nsum[ok] / norm[ok, None]
 
 
-def region_pixels(depth: np.ndarray, camera, min_depth_mm: float, max_depth_mm: float
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """The valid depth pixels (``min_depth_mm`` <= z <= ``max_depth_mm``) back-projected: points (N, 3) mm, camera
-    frame, and their (v, u) (N, 2) int64, row-major order."""
-    K = camera.K
-    d = np.asarray(depth, np.float32)
-    v, u = np.nonzero((d >= min_depth_mm) & (d <= max_depth_mm))
-    z = d[v, u].astype(np.float64)
-    pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
-    return pts, np.stack([v, u], axis=1)
-
-
 def dominant_plane(pts: np.ndarray, dist_mm: float, tukey_mm=(18.0, 12.0, 9.0, 6.0), sample: int = 4000,
                    trials: int = 300, seed: int = 0) -> tuple[tuple[np.ndarray, float], np.ndarray]:
     """The dominant plane of ``pts`` (N, 3) mm, well defined: a RANSAC start (``trials`` random point triples of a
