@@ -65,12 +65,15 @@ def scene_and_est():
     return part, est, sc
 
 
-def test_projective_icp_recovers_a_known_pose_to_1mm_and_half_a_degree(scene_and_est):
-    part, est, sc = scene_and_est
-    mf = est.maskfree
+def _frame(scene_and_est):
+    """(mask-free pipeline, the noise-free frame, its search region, the GT pose) of the fixture."""
+    _, est, sc = scene_and_est
     frame = Observation(None, sc.camera, sc.depth)
-    scene = mf.scene(frame, 200.0)
-    gt = sc.poses[0]
+    return est.maskfree, frame, est.maskfree.scene(frame, 200.0), sc.poses[0]
+
+
+def test_projective_icp_recovers_a_known_pose_to_1mm_and_half_a_degree(scene_and_est):
+    mf, frame, scene, gt = _frame(scene_and_est)
     rng = np.random.default_rng(0)
     starts = []
     for _ in range(4):  # 6 degrees and 8 mm off
@@ -85,7 +88,7 @@ def test_projective_icp_recovers_a_known_pose_to_1mm_and_half_a_degree(scene_and
         assert np.linalg.norm(p.t - gt.t) < 1.0 and rotation_angle_deg(p.R, gt.R) < 0.5
         assert pscore > 0.5
     # the whole mask-free search on the same noise-free frame
-    res = est.estimate(frame)
+    res = scene_and_est[1].estimate(frame)
     assert np.linalg.norm(res.poses[0].t - gt.t) < 1.0 and rotation_angle_deg(res.poses[0].R, gt.R) < 0.5
 
 
@@ -94,13 +97,9 @@ def test_batched_projective_icp_equals_one_hypothesis_at_a_time(scene_and_est):
     exactly what ``icp`` returns for it alone."""
     from partpose.estimators.coarse.registration.projective import icp, icp_batch
 
-    part, est, sc = scene_and_est
-    mf = est.maskfree
-    frame = Observation(None, sc.camera, sc.depth)
-    scene = mf.scene(frame, 200.0)
+    mf, frame, scene, gt = _frame(scene_and_est)
     md = mf.models.get(1)
-    K = sc.camera.K
-    gt = sc.poses[0]
+    K = frame.camera.K
     rng = np.random.default_rng(1)
     poses, subsets = [], []
     for k in range(5):
@@ -143,11 +142,7 @@ def test_batched_point_scores_equal_one_pose_at_a_time(scene_and_est):
     """``MaskFreePipeline.point_scores`` (one compiled call for K poses) gives each pose exactly what the two kernels
     called for it alone give (``seen`` + ``projective.point_score``, the pre-score before session 12); the GT scores
     high, a pose 30 mm off low, one behind the camera 0."""
-    part, est, sc = scene_and_est
-    mf = est.maskfree
-    frame = Observation(None, sc.camera, sc.depth)
-    scene = mf.scene(frame, 200.0)
-    gt = sc.poses[0]
+    mf, frame, scene, gt = _frame(scene_and_est)
     rng = np.random.default_rng(2)
     poses = [gt] + [Pose(gt.R, gt.t + rng.normal(size=3) * 10.0) for _ in range(4)]
     poses += [Pose(gt.R, gt.t + np.array([30.0, 0.0, 0.0])), Pose(gt.R, -gt.t)]
