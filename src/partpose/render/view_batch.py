@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from partpose.geometry.pose import Pose
-from partpose.geometry.rotations import look_at_rotmat
 from partpose.render.passes import _VS_GEOM
 
 _BATCH = 16
@@ -193,16 +191,23 @@ def front_winding(vertices: np.ndarray, faces: np.ndarray) -> str | None:
 
 def view_poses(dirs: np.ndarray, centre: np.ndarray, dist: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The cameras of the views: for unit ``dirs`` (V, 3) (object centre -> camera), cameras ``dist`` mm from
-    ``centre`` looking at it (up = +z, or +y near the poles) -> ``obj_from_cam`` rotations (V, 3, 3), camera
-    centres ``eye`` (V, 3) and ``cam_from_obj`` (V, 4, 4), object frame mm."""
-    V = len(dirs)
-    R_oc, eyes, T = np.zeros((V, 3, 3)), np.zeros((V, 3)), np.zeros((V, 4, 4))
-    for i, d in enumerate(dirs):
-        eye = centre + d * dist
-        up = (0.0, 0.0, 1.0) if abs(d[2]) < 0.99 else (0.0, 1.0, 0.0)
-        R_oc[i] = look_at_rotmat(eye, centre, up)
-        eyes[i] = eye
-        T[i] = Pose(R_oc[i], eye).inverse().matrix
+    ``centre`` looking at it (up = +z, or +y near the poles; ``geometry.rotations.look_at_rotmat`` for all views at
+    once) -> ``obj_from_cam`` rotations (V, 3, 3), camera centres ``eye`` (V, 3) and ``cam_from_obj`` (V, 4, 4),
+    object frame mm."""
+    d = np.asarray(dirs, np.float64).reshape(-1, 3)
+    eyes = np.asarray(centre, np.float64) + d * dist
+    z = np.asarray(centre, np.float64) - eyes
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    up = np.where(np.abs(d[:, 2:3]) < 0.99, [0.0, 0.0, 1.0], [0.0, 1.0, 0.0])
+    x = np.cross(z, up)
+    along = np.linalg.norm(x, axis=1) < 1e-8  # looking along up: another up
+    x[along] = np.cross(z[along], np.array([0.0, 1.0, 0.0]))
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    R_oc = np.stack([x, np.cross(z, x), z], axis=2)
+    T = np.zeros((len(d), 4, 4))
+    T[:, :3, :3] = R_oc.transpose(0, 2, 1)
+    T[:, :3, 3] = -np.einsum("vji,vj->vi", R_oc, eyes)
+    T[:, 3, 3] = 1.0
     return R_oc, eyes, T
 
 

@@ -17,13 +17,12 @@ from __future__ import annotations
 
 import hashlib
 import os
-import time
-from dataclasses import asdict, dataclass, fields
+import threading
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
-from partpose.geometry.camera import Camera
 from partpose.geometry.pose import Pose
 from partpose.render.view_batch import (  # noqa: F401  (re-exported: tests and callers import them from here)
     _BATCH,
@@ -36,7 +35,9 @@ from partpose.render.view_batch import (  # noqa: F401  (re-exported: tests and 
     render_mesh,
     view_poses,
 )
+from partpose.render.view_build import ViewBuilder, fibonacci_sphere  # noqa: F401  (re-exported)
 
+_FILL_LOCK = threading.Lock()
 FORMAT_VERSION = 3
 
 
@@ -66,15 +67,6 @@ class ViewpointConfig:
     # interior edges (n_interior > 0), whose creases need the full mesh
 
 
-def fibonacci_sphere(n: int) -> np.ndarray:
-    """(n, 3) unit vectors spread evenly on the sphere (golden-angle spiral)."""
-    i = np.arange(n) + 0.5
-    z = 1.0 - 2.0 * i / n
-    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
-    phi = np.pi * (1.0 + 5**0.5) * i
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-
-
 @dataclass(eq=False)
 class SparseViewpointModel:
     """Arrays per view ``v`` (object frame, mm): ``view_dirs[v]`` unit vector from the object centre towards the
@@ -101,13 +93,47 @@ class SparseViewpointModel:
     interior_normals: np.ndarray | None = None
     interior_count: np.ndarray | None = None
 
+    builder: ViewBuilder | None = field(default=None, repr=False)  # a lazy model's: renders views as they are asked for
+
     def closest_view(self, cam_from_obj: Pose) -> int:
-        """Index of the view whose direction is closest to the direction from the object centre to the camera."""
+        """Index of the view whose direction is closest to the direction from the object centre to the camera (a
+        lazy model renders it first, with the nearest views not yet built: ``fill``)."""
         cam_in_obj = -cam_from_obj.R.T @ cam_from_obj.t - self.centre
         d = cam_in_obj / max(np.linalg.norm(cam_in_obj), 1e-9)
-        return int(np.argmax(self.view_dirs @ d))
+        v = int(np.argmax(self.view_dirs @ d))
+        if self.builder is not None and not self.builder.ready[v]:
+            self.fill(v)
+        return v
+
+    @property
+    def missing(self) -> int:
+        """Views not built yet (0 unless lazy)."""
+        return 0 if self.builder is None else int((~self.builder.ready).sum())
+
+    def fill(self, view: int | None = None, n: int = _BATCH) -> None:
+        """A lazy model: render ``view`` and the ``n`` - 1 nearest views not built yet (one batch: a refinement's
+        next poses look from nearby; their own surface-point draws); ``view`` None: every view, as one build (those
+        built already again: the arrays of ``build_viewpoint_model`` bit for bit, as a cache file must hold). The
+        arrays fill in place; once all are built the model is an ordinary one."""
+        b = self.builder
+        if b is None:
+            return
+        with _FILL_LOCK:  # one GL build at a time; a second caller finds its view built
+            if view is None:
+                todo = np.arange(len(b.ready))
+            elif b.ready[view]:
+                return
+            else:
+                near = np.argsort(-(self.view_dirs @ self.view_dirs[view]), kind="stable")
+                todo = near[~b.ready[near]][:n]
+            b.build(todo)
+            self.build_s = b.build_s
+            if b.ready.all():
+                self.builder = None
 
     def save(self, path) -> None:
+        """Written atomically; a lazy model renders its missing views first (a file always holds them all)."""
+        self.fill()
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
@@ -137,153 +163,33 @@ class SparseViewpointModel:
                    float(z["build_s"]), *inner)
 
 
-# Views rendered per batch before the first read-back: llvmpipe rasterises a view on its worker threads while the
-# next one's triangles are set up on the calling thread (one view per read-back leaves them idle in turn).
 def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), renderer=None,
                           progress=None) -> SparseViewpointModel:
     """Render ``model`` (``partpose.data.catalog.ObjectModel``) from ``config.n_views`` directions and extract
-    contour and surface points per view. ``progress(done, total)`` is called every 100 views. ``renderer`` (a
-    ``partpose.render.Renderer``, optional) draws the flat-lit colours of the interior edges
+    contour and surface points per view (``view_build.ViewBuilder``). ``progress(done, total)`` is called every 100
+    views. ``renderer`` (a ``partpose.render.Renderer``, optional) draws the flat-lit colours of the interior edges
     (``config.n_interior`` > 0); the depth images come from a tiled renderer of this module."""
-    import cv2
+    b = ViewBuilder(model, config, renderer)
+    b.build(np.arange(config.n_views), progress)
+    return _from_builder(b)
 
-    from partpose.render.view_kernels import march, resample_closed, visible_samples  # numba: only to build
 
-    t0 = time.perf_counter()
-    v = np.asarray(model.vertices, np.float64)
-    centre = (v.min(axis=0) + v.max(axis=0)) / 2
-    diameter = float(model.diameter)
-    S = config.image_px
-    dist = config.distance_frac_d * diameter
-    f = 0.8 * S * dist / diameter  # the object spans 80 % of the view
-    cam = Camera(np.array([[f, 0, S / 2 - 0.5], [0, f, S / 2 - 0.5], [0, 0, 1.0]]), S, S)
-    K = cam.K
-    pts_s, nrm_s = model.sample_surface(config.surface_samples, seed=config.seed)
-    rng = np.random.default_rng(config.seed)
-    dirs = fibonacci_sphere(config.n_views)
-    V, N, M, E = len(dirs), config.n_contour, config.n_surface, config.n_interior
-    R_oc_all, eyes, T_all = view_poses(dirs, centre, dist)
-    c_pts = np.zeros((V, N, 3), np.float32)
-    c_nrm = np.zeros((V, N, 3), np.float32)
-    fg_d = np.zeros((V, N), np.float32)
-    bg_d = np.zeros((V, N), np.float32)
-    s_pts = np.zeros((V, M, 3), np.float32)
-    s_nrm = np.zeros((V, M, 3), np.float32)
-    i_pts, i_nrm, i_cnt = np.zeros((V, E, 3), np.float32), np.zeros((V, E, 3), np.float32), np.zeros(V, np.int32)
-    pts_s, nrm_s = np.ascontiguousarray(pts_s, np.float64), np.ascontiguousarray(nrm_s, np.float64)
-    n_dot_p = (nrm_s * pts_s).sum(axis=1)  # (P,)
-    vis_idx, vis_cnt = np.zeros((_BATCH, len(pts_s)), np.int64), np.zeros(_BATCH, np.int64)
-    tol_mm = 0.01 * diameter + 0.5  # a sample is visible within this of the rendered depth
-    caller_gl = _egl_current()
-    try:
-        # with interior edges, each view's depth and flat-lit colours come from one Renderer draw of the mesh as it
-        # is (creases need its fine geometry; one GL context, as before): the same depth as the batches' below
-        if E == 0:
-            rv, rf = render_mesh(model, config.render_faces)
-        gl = None if E > 0 else _DepthBatch(rv, rf, S, batch=_BATCH, front=front_winding(rv, rf))
-    except Exception:
-        _egl_restore(caller_gl)
-        raise
-    r, own = renderer, False
-    if E > 0:
-        from partpose.render import Renderer
-        from partpose.render.lighting import Lighting
+def lazy_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig()) -> SparseViewpointModel:
+    """``build_viewpoint_model``'s model with no view rendered yet: each is rendered (with its nearest neighbours)
+    the first time ``closest_view`` returns it -- a part's first estimate needs a few of the 2000 views, not all
+    (seconds). Without interior edges only (``n_interior`` 0; those build in full)."""
+    if config.n_interior > 0:
+        raise ValueError("a viewpoint model with interior edges is built in full (n_interior > 0)")
+    return _from_builder(ViewBuilder(model, config), lazy=True)
 
-        own = r is None
-        r = Renderer(S, S) if own else r
-        key = ("viewpoints", model.obj_id)
-        if not r.has_model(key):
-            r.add_model(model, key)
-        flat = Lighting(ambient=1.0, lights=[])  # the vertex colours as they are
-        rng_e = np.random.default_rng(config.seed + 1)  # its own draws: the contour and surface points stay the same
-    try:
-        if gl is not None:
-            gl.draw(T_all[:_BATCH], K, 0)
-        for b0 in range(0, V, _BATCH):
-            sl = slice(b0, min(b0 + _BATCH, V))
-            if gl is not None:  # read this batch, queue the next one: it rasterises while this one is worked on
-                slot = (b0 // _BATCH) % 2
-                depth = gl.read(slot)
-                if b0 + _BATCH < V:
-                    gl.draw(T_all[b0 + _BATCH : b0 + 2 * _BATCH], K, 1 - slot)
-            else:
-                outs = [r.render([(key, Pose.from_matrix(T))], cam, masks=False, lights=flat) for T in T_all[sl]]
-                depth = np.stack([o.depth for o in outs])
-            B = len(depth)
-            R_oc, eye = R_oc_all[sl], eyes[sl]
-            mask = (depth > 0).astype(np.uint8)
-            if E > 0:
-                for j in range(B):
-                    i = b0 + j
-                    pix_e, nrm_e = interior_edges(depth[j], outs[j].rgb, f, diameter, E, config, rng_e)
-                    if len(pix_e):
-                        pi = np.round(pix_e).astype(int)
-                        # the nearer side of an edge (at an inner occluding contour the farther one is hidden)
-                        zmin = -cv2.dilate(np.where(depth[j] > 0, -depth[j], -np.inf).astype(np.float32),
-                                           np.ones((3, 3), np.uint8))
-                        z = zmin[pi[:, 1], pi[:, 0]]
-                        xc = np.stack([(pix_e[:, 0] - K[0, 2]) * z / f, (pix_e[:, 1] - K[1, 2]) * z / f, z], axis=1)
-                        k = len(pix_e)
-                        sel = np.arange(E) % k
-                        i_pts[i] = (xc @ R_oc[j].T + eye[j])[sel].astype(np.float32)
-                        i_nrm[i] = (np.concatenate([nrm_e, np.zeros((k, 1))], axis=1) @ R_oc[j].T)[sel].astype(
-                            np.float32)
-                        i_cnt[i] = k
-            # silhouettes: the outer contour of each view resampled to N points
-            pix = np.zeros((B, N, 2))
-            nrm2 = np.zeros((B, N, 2))
-            has = np.zeros(B, bool)
-            for j in range(B):
-                contours, _ = cv2.findContours(mask[j], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-                if contours:
-                    poly = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
-                    pix[j], tan = resample_closed(poly, N)
-                    nrm2[j] = np.stack([tan[:, 1], -tan[:, 0]], axis=1)
-                    has[j] = True
-            if has.any():
-                h = np.flatnonzero(has)
-                pix, nrm2, mk, dep = pix[h], nrm2[h], mask[h], depth[h]
-                vi = np.arange(len(h))[:, None]
-                # outward: the pixel 2 px along the normal must be background
-                probe = np.clip(np.round(pix + 2.0 * nrm2).astype(int), 0, S - 1)
-                inside = mk[vi, probe[..., 1], probe[..., 0]] > 0
-                nrm2 = np.where((inside.mean(axis=1) > 0.5)[:, None, None], -nrm2, nrm2)
-                pi = np.clip(np.round(pix).astype(int), 0, S - 1)
-                z = dep[vi, pi[..., 1], pi[..., 0]]
-                # contour pixels of a grazing surface may read 0 after rounding: use the nearest depth inside
-                for j in np.flatnonzero((z <= 0).any(axis=1)):
-                    zz = cv2.dilate(np.where(dep[j] > 0, dep[j], 0).astype(np.float32), np.ones((3, 3), np.uint8))
-                    z[j] = np.where(z[j] > 0, z[j], zz[pi[j, :, 1], pi[j, :, 0]])
-                z = np.where(z > 0, z, dist)
-                xc = np.stack([(pix[..., 0] - K[0, 2]) * z / f, (pix[..., 1] - K[1, 2]) * z / f, z], axis=-1)
-                Rt = R_oc[h].transpose(0, 2, 1)
-                c_pts[b0 + h] = (xc @ Rt + eye[h][:, None, :]).astype(np.float32)
-                n3 = np.concatenate([nrm2, np.zeros((len(h), N, 1))], axis=-1)
-                c_nrm[b0 + h] = (n3 @ Rt).astype(np.float32)
-                # continuous distances: first pixel along -n that leaves the mask, along +n that enters it
-                fg_d[b0 + h] = march(mk, pix, nrm2, -1.0, 0) * z / f
-                bg_d[b0 + h] = march(mk, pix, nrm2, 1.0, 1) * z / f
-            # visible surface samples: facing the camera and in front of the rendered depth (a compiled loop over
-            # the samples per view), M drawn at random from them
-            visible_samples(pts_s, nrm_s, n_dot_p, eye, R_oc.transpose(0, 2, 1), depth, f, K[0, 2], tol_mm,
-                            vis_idx, vis_cnt)
-            for j in range(B):
-                if vis_cnt[j]:
-                    pick = rng.choice(vis_idx[j, : vis_cnt[j]], M, replace=vis_cnt[j] < M)
-                    s_pts[b0 + j] = pts_s[pick]
-                    s_nrm[b0 + j] = nrm_s[pick]
-            if progress is not None:
-                for done in range((b0 // 100 + 1) * 100, b0 + B + 1, 100):
-                    progress(done, V)
-    finally:
-        if gl is not None:
-            gl.release()
-        if own:
-            r.release()
-        _egl_restore(caller_gl)
-    inner = (i_pts, i_nrm, i_cnt) if E > 0 else (None, None, None)
-    return SparseViewpointModel(int(model.obj_id), diameter, centre, dirs.astype(np.float32), c_pts, c_nrm,
-                                fg_d, bg_d, s_pts, s_nrm, time.perf_counter() - t0, *inner)
+
+def _from_builder(b: ViewBuilder, lazy: bool = False) -> SparseViewpointModel:
+    a, E = b.arrays, b.config.n_interior
+    inner = (a["interior_pts"], a["interior_normals"], a["interior_count"]) if E > 0 else (None, None, None)
+    return SparseViewpointModel(int(b.model.obj_id), b.diameter, b.centre, b.dirs.astype(np.float32),
+                                a["contour_pts"], a["contour_normals"], a["fg_dist_mm"], a["bg_dist_mm"],
+                                a["surface_pts"], a["surface_normals"], b.build_s, *inner,
+                                builder=b if lazy else None)
 
 
 def model_digest(model, config: ViewpointConfig) -> str:
@@ -337,9 +243,12 @@ def check_model(vm: SparseViewpointModel, model, config: ViewpointConfig) -> Non
         raise ValueError(f"viewpoint model: obj {vm.obj_id}, diameter {vm.diameter_mm}; expected obj {model.obj_id}")
 
 
-def load_or_build(model, config: ViewpointConfig = ViewpointConfig(), renderer=None, log=None) -> SparseViewpointModel:
+def load_or_build(model, config: ViewpointConfig = ViewpointConfig(), renderer=None, log=None,
+                  lazy: bool = False) -> SparseViewpointModel:
     """The cached viewpoint model of ``model``, built (and cached) on first use; ``log(msg)`` reports a build. A
-    cache file that cannot be read or fails ``check_model`` is rebuilt (and replaced), never used."""
+    cache file that cannot be read or fails ``check_model`` is rebuilt (and replaced), never used. ``lazy`` (and no
+    interior edges): with no usable cache file, a ``lazy_viewpoint_model`` (its views rendered as they are asked
+    for, nothing saved) instead of the full build."""
     import zipfile
 
     cands = viewpoint_model_path(model, config)
@@ -359,28 +268,48 @@ def load_or_build(model, config: ViewpointConfig = ViewpointConfig(), renderer=N
                 return vm
             except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
                 why = f" (the cache file {p} was unusable: {type(e).__name__}: {e})"  # stale or damaged: rebuild
+    if lazy and config.n_interior == 0:
+        if log is not None:
+            log(f"obj {model.obj_id} has no viewpoint model yet: its views are rendered as they are needed{why}")
+        return lazy_viewpoint_model(model, config)
     vm = build_viewpoint_model(model, config, renderer)
-    for p in cands:
-        try:
-            vm.save(p)
-            break
-        except OSError:
-            continue
+    save_cached(vm, model, config)
     if log is not None:
         log(f"built the viewpoint model of obj {model.obj_id} ({config.n_views} views) in {vm.build_s:.1f} s{why}")
     return vm
 
 
-class ViewpointCache:
-    """Viewpoint models by object, loaded or built on first use (``load_or_build``), kept in memory."""
+def save_cached(vm: SparseViewpointModel, model, config: ViewpointConfig) -> Path | None:
+    """``vm`` (a lazy one completed first) into the first writable cache file of ``model``; None when none is."""
+    for p in viewpoint_model_path(model, config):
+        try:
+            vm.save(p)
+            return p
+        except OSError:
+            continue
+    return None
 
-    def __init__(self, config: ViewpointConfig = ViewpointConfig(), log=None):
+
+class ViewpointCache:
+    """Viewpoint models by object, loaded or built on first use (``load_or_build``), kept in memory. ``lazy``: a
+    part with no cache file gets a lazy model (a first estimate renders the few views it needs); ``get(model,
+    full=True)`` -- a service's start -- builds and caches every view."""
+
+    def __init__(self, config: ViewpointConfig = ViewpointConfig(), log=None, lazy: bool = False):
         self.config = config
         self.log = log
+        self.lazy = lazy
         self._models: dict = {}
 
-    def get(self, model) -> SparseViewpointModel:
+    def get(self, model, full: bool = False) -> SparseViewpointModel:
         key = (int(model.obj_id), id(model))
         if key not in self._models:
-            self._models[key] = load_or_build(model, self.config, log=self.log)
-        return self._models[key]
+            self._models[key] = load_or_build(model, self.config, log=self.log, lazy=self.lazy and not full)
+        vm = self._models[key]
+        if full and vm.missing:
+            n = vm.missing
+            vm.fill()
+            save_cached(vm, model, self.config)
+            if self.log is not None:
+                self.log(f"built the {n} remaining views of obj {model.obj_id} in {vm.build_s:.1f} s")
+        return vm

@@ -114,10 +114,13 @@ def refined(base: Callable[..., Pipeline], edges: bool = False,
         refine = refine or (RefineConfig(**EDGE_OPTION) if edges else RefineConfig())
         verify = verify or VerifyConfig(**(verify_options or {}))
 
-        def log(msg: str) -> None:  # a first use builds a part's viewpoint model (seconds): say so
-            print(f"[partpose] {msg} (cached; `partpose info MODELS --views` builds them ahead)", file=sys.stderr)
+        def log(msg: str) -> None:  # a part without a cached viewpoint model: say so, and how to build it ahead
+            print(f"[partpose] {msg} (`partpose info MODELS --views` builds and caches them ahead)", file=sys.stderr)
 
-        views = ViewpointCache(refine.viewpoints, log=log) if refine.viewpoints == verify.viewpoints else None
+        # lazy: a part without a cache file gets its views rendered as the refiner asks for them (a first predict
+        # of a new part needs a few of the 2000: ~0.1 s, not a 3-5 s build); a service's prepare builds them all
+        views = (ViewpointCache(refine.viewpoints, log=log, lazy=True) if refine.viewpoints == verify.viewpoints
+                 else None)
         pipe = base(catalog, weights=weights, **overrides)
         pipe.refiners = (*pipe.refiners, RegionRefiner(refine, log=log, views=views))
         pipe.verifier = PoseVerifier(verify, log=log, views=views)

@@ -142,10 +142,11 @@ class RegionRefiner:
         self._interior_views: ViewpointCache | None = None
 
     def prepare(self, catalog) -> None:
-        """The viewpoint model of every part of ``catalog`` loaded (or built) now, not in the first refinement."""
+        """The viewpoint model of every part of ``catalog`` loaded (or built in full and cached) now, not in the
+        first refinement."""
         if catalog is not None:
             for oid in catalog.obj_ids:
-                self.viewpoint_model(catalog, int(oid))
+                self.views.get(catalog[int(oid)], full=True)
 
     def viewpoint_model(self, catalog, obj_id: int) -> SparseViewpointModel:
         return self.views.get(catalog[obj_id])

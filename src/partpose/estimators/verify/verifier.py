@@ -352,7 +352,7 @@ class PoseVerifier:
         if catalog is not None:
             for oid in catalog.obj_ids:
                 m = catalog[int(oid)]
-                self.view_colours(m, self.views.get(m))
+                self.view_colours(m, self.views.get(m, full=True))
                 self._rival_points(m)
 
     def verify(self, observation: Observation, catalog, estimates: PoseEstimates) -> PoseEstimates:
