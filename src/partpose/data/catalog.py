@@ -166,8 +166,6 @@ class ObjectModel:
         """A copy with at most ``target_faces`` triangles (quadric decimation, Open3D), for collision/registration."""
         if len(self.faces) <= target_faces:
             return self
-        import open3d as o3d
-
         from partpose.data.cache import cache_paths, load_npz, save_npz
 
         # cached (quadric decimation of an LM-O mesh takes 0.2 s), keyed by the mesh itself and the target
@@ -177,6 +175,8 @@ class ObjectModel:
         if z is not None:
             return ObjectModel(self.obj_id, z["vertices"], z["faces"], z["normals"], None, info=dict(self.info),
                                path=self.path)
+        import open3d as o3d  # only to decimate (its import takes 0.6 s)
+
         m = o3d.geometry.TriangleMesh(
             o3d.utility.Vector3dVector(self.vertices.astype(np.float64)),
             o3d.utility.Vector3iVector(self.faces.astype(np.int32)),
