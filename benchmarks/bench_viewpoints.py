@@ -1,4 +1,4 @@
-"""Viewpoint-model build time per part, the FORMAT 2 build (one ``Renderer.render_depth`` and one read-back per
+"""Viewpoint-model build time per part (and a lazy model's, for 5 poses), the FORMAT 2 build (one ``Renderer.render_depth`` and one read-back per
 view, the per-view numpy of before) against ``render.viewpoints.build_viewpoint_model``, in one run, and how far
 the new model's arrays are from the old ones.
 
@@ -31,12 +31,13 @@ sys.path.insert(0, str(REPO / "src"))
 from partpose.geometry.camera import Camera  # noqa: E402
 from partpose.geometry.pose import Pose  # noqa: E402
 from partpose.geometry.rotations import look_at_rotmat  # noqa: E402
+from partpose.render.view_kernels import resample_closed as _resample_closed  # noqa: E402  (the numpy one's floats)
 from partpose.render.viewpoints import (  # noqa: E402
     SparseViewpointModel,
     ViewpointConfig,
-    _resample_closed,
     build_viewpoint_model,
     fibonacci_sphere,
+    lazy_viewpoint_model,
     view_poses,
 )
 
@@ -192,6 +193,20 @@ def main() -> int:
         t_new, c_new = time.perf_counter() - t, time.process_time() - c
         # CPU seconds of all the process's threads (llvmpipe's included): less sensitive to a shared machine's load
         line = f"obj {oid:2d} ({len(m.faces)} faces): new {t_new:5.2f} s (CPU {c_new:5.2f} s)"
+        # a lazy model (a part with no cache file, ``lazy_viewpoint_model``): the views of 5 random poses
+        rng = np.random.default_rng(oid)
+        t = time.perf_counter()
+        lz = lazy_viewpoint_model(m, cfg)
+        for q in rng.normal(size=(5, 3)):
+            d = q / np.linalg.norm(q)
+            R = look_at_rotmat(lz.centre + 8 * m.diameter * d, lz.centre, (0.0, 0.0, 1.0) if abs(d[2]) < 0.99
+                               else (0.0, 1.0, 0.0))
+            lz.closest_view(Pose(R, lz.centre + 8 * m.diameter * d).inverse())
+        got = lz.builder.ready if lz.builder is not None else np.ones(cfg.n_views, bool)
+        same = all(np.array_equal(getattr(lz, k)[got], getattr(new, k)[got]) for k in
+                   ("contour_pts", "contour_normals", "fg_dist_mm", "bg_dist_mm"))
+        line += (f"; lazy: 5 poses' views {time.perf_counter() - t:.2f} s ({int(got.sum())} views rendered, "
+                 f"contours {'the same' if same else 'DIFFERENT'})")
         if not a.no_old:
             t = time.perf_counter()
             old = build_reference(m, cfg)
