@@ -225,7 +225,7 @@ class MaskFreePipeline(Pipeline):
                 keep &= s < max_height_mm
                 onplane = pts[np.asarray(inl)][::4]
                 foot = pts[keep] - s[keep, None] * n  # projections onto the plane
-                near = cKDTree(onplane).query(foot, distance_upper_bound=c.plane_margin_mm)[0]
+                near = cKDTree(onplane).query(foot, distance_upper_bound=c.plane_margin_mm, workers=-1)[0]
                 sel = np.flatnonzero(keep)
                 keep[sel[~np.isfinite(near)]] = False
             pts, pix = pts[keep], pix[keep]
