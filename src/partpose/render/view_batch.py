@@ -1,4 +1,4 @@
-"""The GL side of a viewpoint-model build (``viewpoints.build_viewpoint_model``): many views rendered per
+"""The GL side of a viewpoint-model build (``view_build.ViewBuilder``): many views rendered per
 read-back in the build's own EGL context (``_DepthBatch``), the render mesh (decimated, back-face culling when
 closed), the view poses on the sphere and the interior edges of a view. Split from ``viewpoints.py``; the compiled
 per-view loops are in ``view_kernels.py``.

@@ -72,6 +72,7 @@ class ViewBuilder:
                                interior_normals=np.zeros((V, E, 3), np.float32), interior_count=np.zeros(V, np.int32))
         self.ready = np.zeros(V, bool)
         self.build_s = 0.0
+        self._vis = np.zeros((_BATCH, len(self.pts)), np.int64)  # a batch's visible samples (visible_samples)
         self._mesh = None
 
     def build(self, views, progress=None) -> None:
@@ -185,7 +186,7 @@ class ViewBuilder:
         # visible surface samples: facing the camera and in front of the rendered depth (a compiled loop over the
         # samples per view), M drawn at random from them
         tol_mm = 0.01 * self.diameter + 0.5
-        vis_idx, vis_cnt = np.zeros((B, len(self.pts)), np.int64), np.zeros(B, np.int64)
+        vis_idx, vis_cnt = self._vis[:B], np.zeros(B, np.int64)
         visible_samples(self.pts, self.nrm, self.n_dot_p, eye, R_oc.transpose(0, 2, 1), depth, f, K[0, 2], tol_mm,
                         vis_idx, vis_cnt)
         for j in range(B):

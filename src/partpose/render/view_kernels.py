@@ -1,4 +1,4 @@
-"""Compiled (numba) per-view loops of a viewpoint-model build (``viewpoints.build_viewpoint_model``): the SRT3D
+"""Compiled (numba) per-view loops of a viewpoint-model build (``view_build.ViewBuilder``): the SRT3D
 line lengths (``march``), the visible surface samples (``visible_samples``) and the contour resampling
 (``resample_closed``, 14x the numpy version's speed, the same floats). They give the answers of the numpy
 they replace (``view_batch._march``, the per-view projection of before) without building (views x samples) or

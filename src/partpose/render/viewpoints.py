@@ -9,7 +9,9 @@ depth term.
 
 The build (2000 views; issue 24) renders 16 views per read-back in its own GL context, from a copy of the mesh
 decimated to ``ViewpointConfig.render_faces`` triangles (software GL's cost is per triangle), and does the per-view
-work in arrays over the batch or compiled loops (``view_kernels.py``); ``benchmarks/bench_viewpoints.py`` times it against the build of FORMAT 2 and
+work in arrays over the batch or compiled loops (``view_build.py``, ``view_kernels.py``) -- for any subset of the
+views: a part without a cache file gets a lazy model whose views are rendered as poses ask for them
+(``lazy_viewpoint_model``). ``benchmarks/bench_viewpoints.py`` times it against the build of FORMAT 2 and
 measures how far the arrays moved.
 """
 
@@ -168,7 +170,7 @@ def build_viewpoint_model(model, config: ViewpointConfig = ViewpointConfig(), re
     """Render ``model`` (``partpose.data.catalog.ObjectModel``) from ``config.n_views`` directions and extract
     contour and surface points per view (``view_build.ViewBuilder``). ``progress(done, total)`` is called every 100
     views. ``renderer`` (a ``partpose.render.Renderer``, optional) draws the flat-lit colours of the interior edges
-    (``config.n_interior`` > 0); the depth images come from a tiled renderer of this module."""
+    (``config.n_interior`` > 0); the depth images come from ``view_batch._DepthBatch``."""
     b = ViewBuilder(model, config, renderer)
     b.build(np.arange(config.n_views), progress)
     return _from_builder(b)
